@@ -1,0 +1,32 @@
+# Two commands do all the set-up on a fresh machine with only Python:
+#   make demo   - create .venv if missing, install the package, run the main job
+#   make test   - the same set-up, then the test suite
+PYTHON ?= python3
+VENV   ?= .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed
+
+.PHONY: demo test lint check-model clean
+
+$(BIN)/python:
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+
+$(STAMP): pyproject.toml | $(BIN)/python
+	$(BIN)/python -m pip install --quiet -e ".[dev]"
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/scara-drake check-model
+
+test: $(STAMP)
+	MPLBACKEND=Agg $(BIN)/python -m pytest -q
+
+lint: $(STAMP)
+	$(BIN)/ruff check scara_drake tests examples
+
+check-model: $(STAMP)
+	$(BIN)/scara-drake check-model
+
+clean:
+	rm -rf $(VENV) build *.egg-info .pytest_cache
