@@ -11,8 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 from pydrake.autodiffutils import ExtractGradient, InitializeAutoDiff
-from pydrake.systems.primitives import FirstOrderTaylorApproximation
 from pydrake.systems.framework import OutputPortSelection
+from pydrake.systems.primitives import FirstOrderTaylorApproximation
 
 from scara_drake.model import ScaraModel
 from scara_drake.plant import make_plant

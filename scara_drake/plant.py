@@ -34,8 +34,10 @@ def _resolve_urdf(urdf) -> Path:
 
 def _parse_and_finalize(plant: MultibodyPlant, urdf) -> MultibodyPlant:
     path = _resolve_urdf(urdf)
+    parser = Parser(plant)
+    parser.SetStrictParsing()  # Drake otherwise only warns, e.g. about a non-physical inertia
     try:
-        (model,) = Parser(plant).AddModels(str(path))
+        (model,) = parser.AddModels(str(path))
     except RuntimeError as err:  # Drake reports malformed XML and bad inertias this way.
         raise ModelStructureError(f"URDF {path} could not be parsed: {err}") from err
     children = {plant.get_joint(j).child_body().index() for j in plant.GetJointIndices(model)}
@@ -71,10 +73,13 @@ def scara_joints(plant: MultibodyPlant, where: str = "plant") -> list:
                            np.eye(3), atol=1e-12) or not np.allclose(
                 joint.frame_on_child().GetFixedPoseInBodyFrame().rotation().matrix(),
                 np.eye(3), atol=1e-12):
-            raise ModelStructureError(f"{where}: joint {i + 1} '{joint.name()}' must not be rotated (rpy = 0)")
+            raise ModelStructureError(
+                f"{where}: joint {i + 1} '{joint.name()}' must not be rotated (rpy = 0)")
         if not np.allclose(joint.frame_on_child().GetFixedPoseInBodyFrame().translation(), 0, atol=1e-12):
-            raise ModelStructureError(f"{where}: joint {i + 1} '{joint.name()}' child frame must be the link origin")
-        if not np.allclose(joint.translation_axis() if kind is PrismaticJoint else joint.revolute_axis(), axis):
+            raise ModelStructureError(
+                f"{where}: joint {i + 1} '{joint.name()}' child frame must be the link origin")
+        joint_axis = joint.translation_axis() if kind is PrismaticJoint else joint.revolute_axis()
+        if not np.allclose(joint_axis, axis):
             raise ModelStructureError(
                 f"{where}: joint {i + 1} '{joint.name()}' axis must be {axis} (the paper's sign convention)")
         if joint.position_start() != i:
