@@ -1,0 +1,257 @@
+"""Reference trajectories: the eight setpoint tests and user trajectories from CSV.
+
+The paper's tests 1-8 (section 7) show their setpoints only in figures, so the project
+defines eight of its own in ``scara_drake/data/setpoints.json``. As in section 6.1 the
+velocity setpoints are the derivatives of the position setpoints; accelerations are
+provided too (for the feedforward and flatness controllers). All positions are in the
+paper's joint order (theta1, theta2 [rad], theta3 [m], theta4 [rad]).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from scara_drake.state import join
+
+_DATA = Path(__file__).resolve().parent / "data" / "setpoints.json"
+
+
+class ReferenceError(ValueError):
+    """A reference trajectory that cannot be used (malformed, outside the joint limits...)."""
+
+
+def _quintic_blend(s):
+    """Rest-to-rest quintic 10 s^3 - 15 s^4 + 6 s^5 and its first two derivatives in s."""
+    s = np.clip(s, 0.0, 1.0)
+    return (10 * s**3 - 15 * s**4 + 6 * s**5,
+            30 * s**2 - 60 * s**3 + 30 * s**4,
+            60 * s - 180 * s**2 + 120 * s**3)
+
+
+class JointProfile:
+    """One joint's position as a function of time, with exact first and second derivatives."""
+
+    def evaluate(self, t):  # pragma: no cover - interface
+        raise NotImplementedError
+
+
+@dataclass
+class Constant(JointProfile):
+    value: float
+
+    def evaluate(self, t):
+        z = np.zeros_like(t, dtype=float)
+        return z + self.value, z, z
+
+
+@dataclass
+class Steps(JointProfile):
+    """Starts at ``initial``; at each time in ``times`` moves to the next value of ``values``
+    along a rest-to-rest quintic lasting ``transition`` seconds."""
+
+    initial: float
+    times: list
+    values: list
+    transition: float = 0.5
+
+    def __post_init__(self):
+        if len(self.times) != len(self.values):
+            raise ReferenceError("steps: 'times' and 'values' must have the same length")
+        if self.transition <= 0:
+            raise ReferenceError(f"steps: transition = {self.transition} must be > 0")
+        if np.any(np.diff(self.times) < self.transition):
+            raise ReferenceError("steps: step times must be increasing and at least one transition apart")
+
+    def evaluate(self, t):
+        t = np.asarray(t, dtype=float)
+        q = np.full_like(t, self.initial, dtype=float)
+        qd = np.zeros_like(q)
+        qdd = np.zeros_like(q)
+        previous = self.initial
+        for t0, value in zip(self.times, self.values):
+            s, ds, dds = _quintic_blend((t - t0) / self.transition)
+            delta = value - previous
+            q = q + delta * s
+            qd = qd + delta * ds / self.transition
+            qdd = qdd + delta * dds / self.transition**2
+            previous = value
+        return q, qd, qdd
+
+
+@dataclass
+class Sines(JointProfile):
+    """offset + sum_k amplitude_k sin(2 pi frequency_k t + phase_k)."""
+
+    offset: float
+    amplitudes: list
+    frequencies: list
+    phases: list = field(default_factory=list)
+
+    def evaluate(self, t):
+        t = np.asarray(t, dtype=float)
+        phases = self.phases or [0.0] * len(self.amplitudes)
+        q = np.full_like(t, self.offset, dtype=float)
+        qd = np.zeros_like(q)
+        qdd = np.zeros_like(q)
+        for a, f, p in zip(self.amplitudes, self.frequencies, phases):
+            w = 2 * np.pi * f
+            q = q + a * np.sin(w * t + p)
+            qd = qd + a * w * np.cos(w * t + p)
+            qdd = qdd - a * w * w * np.sin(w * t + p)
+        return q, qd, qdd
+
+
+class Trajectory:
+    """A reference for all four joints: ``evaluate(t) -> (q, qd, qdd)``, each (..., 4)."""
+
+    def __init__(self, name: str, description: str = "", duration: float | None = None):
+        self.name = name
+        self.description = description
+        self.duration = duration
+
+    def evaluate(self, t):  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def state(self, t):
+        """x_ref(t) in the paper's state order (eq. 11)."""
+        q, qd, _ = self.evaluate(t)
+        return join(q, qd)
+
+    def check_limits(self, params, samples: int = 2001, margin: float = 0.0):
+        """Raise :class:`ReferenceError` if the positions leave the joint limits."""
+        t_end = self.duration if self.duration else 10.0
+        t = np.linspace(0.0, t_end, samples)
+        q, _, _ = self.evaluate(t)
+        lo = np.array(params.q_lower) + margin
+        hi = np.array(params.q_upper) - margin
+        for j in range(4):
+            bad = (q[:, j] < lo[j]) | (q[:, j] > hi[j])
+            if bad.any():
+                k = int(np.argmax(bad))
+                raise ReferenceError(
+                    f"reference '{self.name}': joint {j + 1} = {q[k, j]:.4g} at t = {t[k]:.3f} s is "
+                    f"outside the joint limits [{lo[j]:.4g}, {hi[j]:.4g}]")
+
+
+class ProfileTrajectory(Trajectory):
+    """Four independent :class:`JointProfile` s."""
+
+    def __init__(self, name, profiles, description="", duration=None, x0=None):
+        super().__init__(name, description, duration)
+        if len(profiles) != 4:
+            raise ReferenceError(f"reference '{name}' needs 4 joint profiles, got {len(profiles)}")
+        self.profiles = list(profiles)
+        self.x0 = None if x0 is None else np.asarray(x0, dtype=float)
+
+    def evaluate(self, t):
+        t = np.asarray(t, dtype=float)
+        cols = [p.evaluate(t) for p in self.profiles]
+        return tuple(np.stack([c[k] for c in cols], axis=-1) for k in range(3))
+
+
+class PolynomialTrajectory(Trajectory):
+    """A Drake ``PiecewisePolynomial`` through user waypoints (cubic, continuous second
+    derivative); held constant outside its time span."""
+
+    def __init__(self, name, times, positions, description=""):
+        from pydrake.trajectories import PiecewisePolynomial
+
+        super().__init__(name, description, float(times[-1]))
+        self._pp = PiecewisePolynomial.CubicWithContinuousSecondDerivatives(
+            np.asarray(times, float), np.asarray(positions, float).T,
+            np.zeros(4), np.zeros(4))  # rest at both ends
+        self._d1 = self._pp.derivative(1)
+        self._d2 = self._pp.derivative(2)
+        self._t0, self._t1 = float(times[0]), float(times[-1])
+        self.x0 = None
+
+    def evaluate(self, t):
+        t = np.asarray(t, dtype=float)
+        flat = np.atleast_1d(t).ravel()
+        inside = (flat >= self._t0) & (flat <= self._t1)
+        tc = np.clip(flat, self._t0, self._t1)
+        q = np.stack([self._pp.value(ti).ravel() for ti in tc])
+        qd = np.stack([self._d1.value(ti).ravel() for ti in tc]) * inside[:, None]
+        qdd = np.stack([self._d2.value(ti).ravel() for ti in tc]) * inside[:, None]
+        shape = t.shape + (4,)
+        return q.reshape(shape), qd.reshape(shape), qdd.reshape(shape)
+
+
+def _profile(spec) -> JointProfile:
+    kind = spec.get("type")
+    args = {k: v for k, v in spec.items() if k != "type"}
+    try:
+        return {"constant": Constant, "steps": Steps, "sines": Sines}[kind](**args)
+    except KeyError:
+        raise ReferenceError(f"unknown joint profile type {kind!r}") from None
+
+
+def _load_tests() -> dict:
+    with open(_DATA) as fh:
+        return json.load(fh)["tests"]
+
+
+def setpoint_names() -> list[str]:
+    """Names of the packaged setpoint tests: setpoint1 .. setpoint8."""
+    return list(_load_tests())
+
+
+def setpoint(name: str) -> ProfileTrajectory:
+    """One of the eight packaged setpoint tests (``"setpoint1"`` .. ``"setpoint8"``, or 1..8)."""
+    tests = _load_tests()
+    key = f"setpoint{name}" if isinstance(name, int) or str(name).isdigit() else str(name)
+    if key not in tests:
+        raise ReferenceError(f"unknown reference {name!r}; choose one of {', '.join(tests)} or a CSV file")
+    spec = tests[key]
+    x0 = join(spec["initial_state"]["q"], spec["initial_state"]["v"])
+    return ProfileTrajectory(key, [_profile(p) for p in spec["joints"]], spec["description"],
+                             spec.get("duration"), x0=x0)
+
+
+def load_csv(path) -> PolynomialTrajectory:
+    """A user trajectory from a CSV file with header ``t,q1,q2,q3,q4`` (s; rad, rad, m, rad).
+
+    Velocities and accelerations come from a cubic spline with continuous second
+    derivative (Drake ``PiecewisePolynomial``), at rest at both ends.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ReferenceError(f"reference file not found: {path}")
+    with open(path, newline="") as fh:
+        rows = list(csv.reader(fh))
+    rows = [r for r in rows if r and not r[0].lstrip().startswith("#")]
+    expected = ["t", "q1", "q2", "q3", "q4"]
+    if not rows or [c.strip() for c in rows[0]] != expected:
+        got = rows[0] if rows else []
+        raise ReferenceError(f"{path}: the header must be {','.join(expected)}, got {','.join(got)}")
+    body = rows[1:]
+    if len(body) < 3:
+        raise ReferenceError(f"{path}: at least 3 rows of data are needed, got {len(body)}")
+    try:
+        data = np.array([[float(v) for v in r] for r in body])
+    except ValueError as err:
+        raise ReferenceError(f"{path}: non-numeric value ({err})") from None
+    if data.shape[1] != 5:
+        raise ReferenceError(f"{path}: every row needs 5 values (t,q1,q2,q3,q4)")
+    if not np.all(np.isfinite(data)):
+        row = int(np.argmax(~np.all(np.isfinite(data), axis=1))) + 2
+        raise ReferenceError(f"{path}: row {row} has a NaN or infinite value")
+    if np.any(np.diff(data[:, 0]) <= 0):
+        row = int(np.argmax(np.diff(data[:, 0]) <= 0)) + 3
+        raise ReferenceError(f"{path}: time must be strictly increasing (row {row})")
+    return PolynomialTrajectory(path.stem, data[:, 0], data[:, 1:], description=f"from {path.name}")
+
+
+def resolve(reference) -> Trajectory:
+    """A Trajectory from a name (``setpoint3`` or ``3``), a CSV path, or a Trajectory."""
+    if isinstance(reference, Trajectory):
+        return reference
+    text = str(reference)
+    if text.lower().endswith(".csv") or Path(text).is_file():
+        return load_csv(text)
+    return setpoint(text)

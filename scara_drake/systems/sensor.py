@@ -1,0 +1,53 @@
+"""Joint position sensor with seeded Gaussian noise."""
+
+import numpy as np
+from pydrake.systems.framework import BasicVector, LeafSystem
+
+_BLOCK = 4096
+
+
+class PositionSensor(LeafSystem):
+    """Measures y = (theta1, theta2, theta3, theta4) + n(k) from the plant state.
+
+    Input ``plant_state`` (8, Drake's [q; v] order); output ``y`` (4). The noise is
+    white Gaussian with standard deviation ``noise_std`` (scalar or one per joint), held
+    over each sampling interval k = floor(t / Ts). Sample k is a pure function of
+    ``(seed, k)`` (drawn in blocks of 4096 from a generator seeded with (seed, block)), so
+    results do not depend on how often or in which order the port is evaluated.
+    """
+
+    def __init__(self, noise_std=0.0, seed: int = 0, Ts: float = 1e-3):
+        super().__init__()
+        self.set_name("sensor")
+        std = np.broadcast_to(np.asarray(noise_std, dtype=float), (4,)).copy()
+        if not np.all(np.isfinite(std)) or np.any(std < 0):
+            raise ValueError(f"noise_std = {noise_std!r}: must be finite and >= 0")
+        if not Ts > 0:
+            raise ValueError(f"Ts = {Ts!r}: the sampling period must be > 0")
+        self.noise_std = std
+        self.seed = int(seed)
+        self.Ts = float(Ts)
+        self._blocks = {}
+        self._state = self.DeclareVectorInputPort("plant_state", 8)
+        self.DeclareVectorOutputPort("y", BasicVector(4), self._calc_y,
+                                     prerequisites_of_calc={self.time_ticket(),
+                                                            self._state.ticket()})
+
+    def noise(self, k: int) -> np.ndarray:
+        """The noise sample n(k) added on sampling interval k."""
+        if not self.noise_std.any():
+            return np.zeros(4)
+        block, offset = divmod(int(k), _BLOCK)
+        table = self._blocks.get(block)
+        if table is None:
+            rng = np.random.default_rng([self.seed, block])
+            table = rng.standard_normal((_BLOCK, 4)) * self.noise_std
+            self._blocks = {block: table}  # keep one block: memory stays bounded
+        return table[offset]
+
+    def sample_index(self, t: float) -> int:
+        return int(np.floor(t / self.Ts + 1e-6))
+
+    def _calc_y(self, context, output):
+        q = self._state.Eval(context)[:4]
+        output.SetFromVector(q + self.noise(self.sample_index(context.get_time())))
