@@ -62,6 +62,7 @@ class ClosedLoop:
     visualizer: object = None
     integrator: str = "runge_kutta3:fixed"
     integrator_step: float | None = None
+    integrator_accuracy: float = 1e-6
 
     def create_context(self, x0=None, x_hat0=None):
         """A root context with the true robot's parameters and the initial state set."""
@@ -90,7 +91,7 @@ class ClosedLoop:
         return SimulatorConfig(
             integration_scheme=scheme,
             max_step_size=self.integrator_step or self.Ts / 2,
-            accuracy=1e-6 if mode != "fixed" else 1e-4,
+            accuracy=self.integrator_accuracy,
             use_error_control=(mode != "fixed"),
             publish_every_time_step=False)
 
@@ -100,7 +101,8 @@ def build_closed_loop(*, controller: str = "hinf", reference="setpoint1", urdf=N
                       noise_std: float = 0.0, seed: int = 0, Ts: float = 1e-3,
                       controller_options: dict | None = None, kf_options: dict | None = None,
                       x0=None, meshcat=None, log: bool = True, integrator: str = "runge_kutta3:fixed",
-                      integrator_step: float | None = None) -> ClosedLoop:
+                      integrator_step: float | None = None, integrator_accuracy: float = 1e-6,
+                      plant_time_step: float = 0.0) -> ClosedLoop:
     """Build plant (MultibodyPlant + SceneGraph from the URDF) -> sensor -> H-inf KF ->
     controller -> plant, with the reference source, loggers and, if ``meshcat`` is given,
     a MeshcatVisualizer.
@@ -117,6 +119,9 @@ def build_closed_loop(*, controller: str = "hinf", reference="setpoint1", urdf=N
         seed: noise seed.
         Ts: sampling period of sensor, filter and controller [s].
         x0: initial state (paper order); default: the reference's own initial state.
+        integrator: Drake integration scheme for a continuous plant, ``:fixed`` for fixed
+            steps of ``integrator_step`` (default Ts/2).
+        plant_time_step: > 0 makes the plant a discrete MultibodyPlant (SAP) instead.
     """
     if not (np.isfinite(Ts) and Ts > 0):
         raise ValueError(f"Ts = {Ts!r}: the sampling period must be > 0")
@@ -134,7 +139,7 @@ def build_closed_loop(*, controller: str = "hinf", reference="setpoint1", urdf=N
     x0 = np.asarray(x0, dtype=float)
 
     builder = DiagramBuilder()
-    plant, scene_graph = add_scara_plant(builder, urdf)
+    plant, scene_graph = add_scara_plant(builder, urdf, time_step=plant_time_step)
     sensor = builder.AddSystem(PositionSensor(noise_std=noise_std, seed=seed, Ts=Ts))
     kf_opts = {"R": max(float(np.max(noise_std)) ** 2, 1e-10)}
     kf_opts.update(kf_options or {})
@@ -172,4 +177,5 @@ def build_closed_loop(*, controller: str = "hinf", reference="setpoint1", urdf=N
                       estimator=estimator, sensor=sensor, reference_source=source,
                       trajectory=trajectory, model=model, true_params=true_params, Ts=Ts, x0=x0,
                       loggers=loggers, meshcat=meshcat, visualizer=visualizer,
-                      integrator=integrator, integrator_step=integrator_step)
+                      integrator=integrator, integrator_step=integrator_step,
+                      integrator_accuracy=integrator_accuracy)

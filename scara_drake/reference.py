@@ -232,12 +232,13 @@ def load_csv(path) -> PolynomialTrajectory:
     body = rows[1:]
     if len(body) < 3:
         raise ReferenceError(f"{path}: at least 3 rows of data are needed, got {len(body)}")
+    for i, r in enumerate(body):
+        if len(r) != 5:
+            raise ReferenceError(f"{path}: row {i + 2} has {len(r)} values; every row needs 5 (t,q1,q2,q3,q4)")
     try:
         data = np.array([[float(v) for v in r] for r in body])
     except ValueError as err:
         raise ReferenceError(f"{path}: non-numeric value ({err})") from None
-    if data.shape[1] != 5:
-        raise ReferenceError(f"{path}: every row needs 5 values (t,q1,q2,q3,q4)")
     if not np.all(np.isfinite(data)):
         row = int(np.argmax(~np.all(np.isfinite(data), axis=1))) + 2
         raise ReferenceError(f"{path}: row {row} has a NaN or infinite value")

@@ -241,15 +241,15 @@ class HinfRiccatiSolver:
 
     def _newton(self, A, S, P):
         for k in range(self.max_newton):
-            Ak = A - S @ P
-            rhs = -self.Q - P @ S @ P
-            P_next = sla.solve_continuous_lyapunov(Ak.T, rhs)
-            P_next = 0.5 * (P_next + P_next.T)
-            change = np.abs(P_next - P).max() / max(np.abs(P_next).max(), 1e-300)
-            P = P_next
+            PSP = P @ S @ P
+            AtP = A.T @ P
+            residual = AtP + AtP.T + self.Q - PSP
+            size = 2 * np.abs(AtP).max() + np.abs(self.Q).max() + np.abs(PSP).max()
+            if np.abs(residual).max() <= self.newton_tol * size:
+                return P, k  # quadratic convergence: usually 1 step from the last period's P
+            P = sla.solve_continuous_lyapunov((A - S @ P).T, -self.Q - PSP)
+            P = 0.5 * (P + P.T)
             self.stats["newton_iterations"] += 1
-            if change < self.newton_tol:
-                return P, k + 1
         return P, None
 
     def solve(self, A, B, P_guess=None):

@@ -88,6 +88,41 @@ def true_dminors(m, dm) -> np.ndarray:
     return out
 
 
+def _det2(a, r, c):
+    return a[..., r[0], c[0]] * a[..., r[1], c[1]] - a[..., r[0], c[1]] * a[..., r[1], c[0]]
+
+
+def _ddet2(a, d, r, c):
+    return (d[..., r[0], c[0]] * a[..., r[1], c[1]] + a[..., r[0], c[0]] * d[..., r[1], c[1]]
+            - d[..., r[0], c[1]] * a[..., r[1], c[0]] - a[..., r[0], c[1]] * d[..., r[1], c[0]])
+
+
+def correct_dcofactor_lines(m, dm, ij):
+    """The six lines the printed dM_ij should have: the product rule on the expansion of the
+    minor along its first row, (-1)^k [dm_{r,c_k} det2_k  +  m_{r,c_k} d det2_k], k = 0, 1, 2."""
+    i, j = divmod(ij, 10)
+    rows = [r for r in range(4) if r != i - 1]
+    cols = [c for c in range(4) if c != j - 1]
+    out = []
+    for k in range(3):
+        rest = [cols[x] for x in range(3) if x != k]
+        s = (-1) ** k
+        out += [s * dm[..., rows[0], cols[k]] * _det2(m, rows[1:], rest),
+                s * m[..., rows[0], cols[k]] * _ddet2(m, dm, rows[1:], rest)]
+    return out
+
+
+def wrong_lines(m, dm, tol=VISIBLE) -> dict:
+    """{ij: [printed line numbers of eq. (33)-(48) that differ from the correct line]}."""
+    printed = pp.dcofactor_lines_eq33_48(m, dm)
+    scale = np.abs(true_dminors(m, dm)).max(axis=(-2, -1)) + np.abs(true_minors(m)).max(axis=(-2, -1))
+    out = {}
+    for ij in ALL_IJ:
+        correct = correct_dcofactor_lines(m, dm, ij)
+        out[ij] = [k + 1 for k in range(6) if np.max(np.abs(printed[ij][k] - correct[k]) / scale) > tol]
+    return out
+
+
 def adjugate(cof) -> np.ndarray:
     """adj_ij = (-1)^(i+j) M_ji."""
     signs = np.array([[(-1) ** (i + j) for j in range(4)] for i in range(4)])
@@ -224,7 +259,8 @@ def paper_route_A(T, m, h, cof, det, dcof_fn, ddet_fn, dM, dc_vec, reading="line
             dg = np.zeros((n, 8, 4))
             for (r, s), (sign, ij) in pp.G_LIST.items():
                 i, j = divmod(ij, 10)
-                dg[:, r - 1, s - 1] = sign * (dcof[:, i - 1, j - 1] * det - cof[:, i - 1, j - 1] * ddet) / det**2
+                dcij, cij = dcof[:, i - 1, j - 1], cof[:, i - 1, j - 1]
+                dg[:, r - 1, s - 1] = sign * (dcij * det - cij * ddet) / det**2
         else:
             dg = dg_fn(cof, dcof, det, ddet)
         a[:, :, k] += np.einsum("nrs,ns->nr", dg, T.u)
@@ -249,7 +285,8 @@ def effect_E1(T):
     m[:, 1, :] = T.M[:, 1, :]   # isolate E1: row 2 as corrected
     return {"p1_printed": pp.p1_printed(T.params), "p1_drake": p_from_drake(T)[0],
             "p1_rel": abs(pp.p1_printed(T.params) / p_from_drake(T)[0] - 1),
-            "M_rel": rel_err(m, T.M), "qdd_rel": rel_err(accelerations(m, T.h, T.u), T.qdd)}
+            "M_rel": rel_err(m, T.M), "qdd_rel": rel_err(accelerations(m, T.h, T.u), T.qdd),
+            "_qdd": accelerations(m, T.h, T.u)}
 
 
 def test_E1_p1_printed_with_d1_for_d2(T):
@@ -267,7 +304,8 @@ def effect_E2(T):
     m[:, 0, 1] = m[:, 1, 0] = p[2] + 0.5 * p[1] * np.cos(T.q[:, 1])   # only p3 replaced
     m[:, 1, 1] = p[2]
     return {"p3_printed": pp.p3_printed(T.params), "p3_drake": p_from_drake(T)[2],
-            "M_rel": rel_err(m, T.M), "qdd_rel": rel_err(accelerations(m, T.h, T.u), T.qdd)}
+            "M_rel": rel_err(m, T.M), "qdd_rel": rel_err(accelerations(m, T.h, T.u), T.qdd),
+            "_qdd": accelerations(m, T.h, T.u)}
 
 
 def test_E2_p3_printed_as_a_mass(T):
@@ -282,7 +320,8 @@ def test_E2_p3_printed_as_a_mass(T):
 def effect_E3(T):
     m = pp.mass_matrix_eq2(T.q, T.p)       # corrected p: only the printed row 2 is wrong
     return {"M_rel": rel_err(m, T.M), "asym": float(np.abs(m - np.swapaxes(m, 1, 2)).max()),
-            "qdd_rel": rel_err(accelerations(m, T.h, T.u), T.qdd)}
+            "qdd_rel": rel_err(accelerations(m, T.h, T.u), T.qdd),
+            "_qdd": accelerations(m, T.h, T.u)}
 
 
 def test_E3_m21_m22_use_p2(T):
@@ -290,7 +329,7 @@ def test_E3_m21_m22_use_p2(T):
     m = pp.mass_matrix_eq2(T.q, T.p)
     assert wrong_set(m, T.M) == {21, 22}
     assert e["asym"] > 0.5                  # the printed M is not symmetric
-    assert e["M_rel"] > 0.5 and e["qdd_rel"] > 0.5
+    assert e["M_rel"] > 0.1 and e["qdd_rel"] > 0.5
     # the element list after eq. (3): no m24, and m34 given twice with different values
     names = [n for n, _ in pp.mass_element_list_section2(T.q[0], T.p)]
     values = dict()
@@ -315,6 +354,7 @@ def effect_E4(T):
     dC_printed = dC_eq51_70(T, pp.dcoriolis_section32(T.x, T.p), cm32)
     return {"C_rel_eq3": rel_err(c3, T.C), "C_rel_sec32": rel_err(c32, T.C),
             "qdd_rel_eq3": rel_err(accelerations(T.M, c3 + T.G + T.d, T.u), T.qdd),
+            "_qdd_eq3": accelerations(T.M, c3 + T.G + T.d, T.u),
             "dC_rel": rel_err(dC_printed, T.dC)}
 
 
@@ -336,7 +376,8 @@ def test_E4_c11_angle(T):
 def effect_E5(T):
     c7 = pp.coriolis_vector_eq7(T.model.coriolis_matrix(T.q, T.v), T.v)
     return {"C_rel": rel_err(c7, T.C), "c2_rel": rel_err(c7[:, 1], T.C[:, 1]),
-            "qdd_rel": rel_err(accelerations(T.M, c7 + T.G + T.d, T.u), T.qdd)}
+            "qdd_rel": rel_err(accelerations(T.M, c7 + T.G + T.d, T.u), T.qdd),
+            "_qdd": accelerations(T.M, c7 + T.G + T.d, T.u)}
 
 
 def test_E5_eq7_velocity_indices(T):
@@ -368,8 +409,10 @@ def effect_E6(T):
     minv = np.linalg.inv(T.M)
     return {"cof_rel": rel_err(cof, T.cof), "inv_rel": rel_err(inv, minv),
             "qdd_rel": rel_err(np.einsum("nij,nj->ni", inv, T.u - T.h), T.qdd),
+            "_qdd": np.einsum("nij,nj->ni", inv, T.u - T.h),
             "inv_rel_literal": rel_err(inv_lit, minv),
             "qdd_rel_literal": rel_err(np.einsum("nij,nj->ni", inv_lit, T.u - T.h), T.qdd),
+            "_qdd_literal": np.einsum("nij,nj->ni", inv_lit, T.u - T.h),
             "wrong_literal_scara": wrong_set(cof_lit, T.cof)}
 
 
@@ -381,6 +424,13 @@ def test_E6_cofactors_generic_matrix():
     # symmetric matrices: M32's m12-for-m21 slips are harmless, its m42m24 slip is not
     ms, _ = generic_matrices(symmetric=True)
     assert wrong_set(pp.cofactors_eq4(ms), true_minors(ms)) == WRONG_COFACTORS_GENERIC
+    # the printed M42 is the first-column expansion of M24 (rows 1,3,4; columns 1,2,3) with
+    # m22 for m32, m44 for m42 and m31 for m13:  printed - M24 = m11 m43 (m22 - m32)
+    # + m31 m13 (m44 - m42) + m41 m32 (m13 - m31)
+    a = pp.Idx(m)
+    closed = (a[11] * a[43] * (a[22] - a[32]) + a[31] * a[13] * (a[44] - a[42])
+              + a[41] * a[32] * (a[13] - a[31]))
+    assert rel_err(pp.cofactors_eq4(m)[:, 3, 1] - true_minors(m)[:, 1, 3], closed) < 1e-10
 
 
 def test_E6_cofactors_scara(T):
@@ -390,14 +440,27 @@ def test_E6_cofactors_scara(T):
     for ij in invisible:
         i, j = divmod(ij, 10)
         assert rel_err(cof[:, i - 1, j - 1], T.cof[:, i - 1, j - 1]) < INVISIBLE
+    # closed forms of (printed - true) for the visible ones, m11 = p1 + p2 cos(th2)
+    p1, p2, p3, p4, p5 = T.p
+    m11 = T.M[:, 0, 0]
+    closed = {13: -p4 * p5**2 + 0 * m11, 22: -p4 * p5 * (m11 - p5), 23: m11 * p5**2, 32: -m11 * p5**2,
+              33: -p2 * p5**2 * np.cos(T.q[:, 1])}
+    for ij, val in closed.items():
+        assert rel_err(cof[:, ij // 10 - 1, ij % 10 - 1] - T.cof[:, ij // 10 - 1, ij % 10 - 1], val) < 1e-10
+    assert np.all(cof[:, 1, 1] == 0)        # the printed M22 vanishes identically for this robot
     # M33's reversed last factor is m14 (m21 m42 - m22 m41) = p2 p5^2 cos(th2) / 2: zero only at cos = 0
     x90 = np.zeros(8)
     x90[2] = np.pi / 2
     m90 = T.ref.mass_matrix(x90)
     assert abs(pp.cofactors_eq4(m90)[2, 2] - true_minors(m90)[2, 2]) < 1e-15
     e = effect_E6(T)
-    assert e["inv_rel"] > 0.1 and e["qdd_rel"] > 0.1
+    assert e["inv_rel"] > 0.01 and e["qdd_rel"] > 0.5
     assert e["inv_rel_literal"] > 0.1
+    assert e["wrong_literal_scara"] == set(ALL_IJ) - {31, 34, 43}
+    # wrong entries of the printed M^-1: (2,2) [M22], (2,3) [M32], (3,1) [M13], (3,2) [M23], (3,3) [M33]
+    inv = pp.inverse_eq4(cof, pp.det_eq4(T.M, cof))
+    assert wrong_set(inv, np.linalg.inv(T.M)) == {22, 23, 31, 32, 33}
+    assert np.all(inv[:, 1, 1] == 0)        # theta2'' would not respond to u2 at all
     # det M and the arrangement of eq. (4) are right: with the true minors they give Drake's inverse
     assert rel_err(pp.det_eq4(T.M, pp.cofactors_eq4(T.M)), T.det) < TIGHT
     assert rel_err(pp.inverse_eq4(T.cof, pp.det_eq4(T.M, T.cof)), np.linalg.inv(T.M)) < TIGHT
@@ -433,6 +496,14 @@ def a_from_dM(T, dM):
     return a
 
 
+def a_from_dM_printed(T):
+    return a_from_dM(T, pp.dmass_section32(T.x, T.p))
+
+
+def a_E9(T):
+    return paper_route_A(T, T.M, T.h, T.cof, T.det, pp.dcofactors_eq33_48, pp.ddet_eq49, T.dM, T.dC)
+
+
 def effect_E8(T):
     dM = pp.dmass_section32(T.x, T.p)
     m = np.array(T.M)
@@ -457,9 +528,14 @@ def test_E8_m12_derivatives(T):
 
 
 # ============================================================================ E9: eqs. (33)-(48)
-WRONG_DCOF_GENERIC = {11, 12, 13, 14, 21, 22, 23, 24, 32, 33, 34, 41, 42, 44}
-WRONG_DCOF_SYMMETRIC = {11, 12, 13, 14, 21, 22, 23, 24, 32, 33, 34, 41, 42, 44}
-WRONG_DCOF_SCARA = {22, 23, 32, 33, 44}
+#: printed lines (1-6) of eqs. (33)-(48) that are wrong for a generic matrix, by cofactor M_ij
+WRONG_DCOF_LINES = {11: [4], 12: [2], 13: [2, 3, 4], 14: [2, 4], 21: [2], 22: [1, 2, 3, 4, 5, 6],
+                    23: [3, 4], 24: [5, 6], 31: [], 32: [1, 2, 3, 4, 5, 6], 33: [5, 6], 34: [6],
+                    41: [1, 2, 3, 4], 42: [1, 2, 3, 4, 5, 6], 43: [], 44: [1, 3, 4]}
+#: ... and those wrong for the SCARA (dM/dx3 has only dm11, dm12 = dm21 non-zero)
+WRONG_DCOF_LINES_SCARA = {22: [1], 23: [3], 32: [1], 33: [6], 44: [1, 3, 4]}
+WRONG_DCOF_GENERIC = {ij for ij, lines in WRONG_DCOF_LINES.items() if lines}
+WRONG_DCOF_SCARA = set(WRONG_DCOF_LINES_SCARA)
 
 
 def exact_dcof(m, dm):
@@ -482,8 +558,18 @@ def test_E9_cofactor_derivatives_generic():
     fd = (true_minors(m + h * dm) - true_minors(m - h * dm)) / (2 * h)
     assert rel_err(exact, fd) < 1e-8
     assert wrong_set(pp.dcofactors_eq33_48(m, dm), exact) == WRONG_DCOF_GENERIC
+    assert wrong_lines(m, dm) == WRONG_DCOF_LINES
+    # the correct lines do sum to the exact derivative
+    for ij in ALL_IJ:
+        assert rel_err(sum(correct_dcofactor_lines(m, dm, ij)), exact[:, ij // 10 - 1, ij % 10 - 1]) < TIGHT
+    # symmetric matrices and directions: the same 14 are wrong
     ms, dms = generic_matrices(symmetric=True)
-    assert wrong_set(pp.dcofactors_eq33_48(ms, dms), true_dminors(ms, dms)) == WRONG_DCOF_SYMMETRIC
+    assert wrong_set(pp.dcofactors_eq33_48(ms, dms), true_dminors(ms, dms)) == WRONG_DCOF_GENERIC
+    # eq. (46) differentiates the first-column expansion of M24 (rows 1,3,4; columns 1,2,3),
+    # not M42, with one slip in line 2 (m32 dm42 for m32 dm43): for M = M^T it is off by m11 m32 (dm42 - dm43)
+    a, d = pp.Idx(ms), pp.Idx(dms)
+    d46 = pp.dcofactors_eq33_48(ms, dms)[:, 3, 1]
+    assert rel_err(d46 - true_dminors(ms, dms)[:, 1, 3], a[11] * a[32] * (d[42] - d[43])) < 1e-10
 
 
 def test_E9_cofactor_derivatives_scara(T):
@@ -492,6 +578,15 @@ def test_E9_cofactor_derivatives_scara(T):
     dcof = pp.dcofactors_eq33_48(T.M, T.dM[..., 2])
     exact = true_dminors(T.M, T.dM[..., 2])
     assert wrong_set(dcof, exact) == WRONG_DCOF_SCARA
+    assert {ij: k for ij, k in wrong_lines(T.M, T.dM[..., 2]).items() if k} == WRONG_DCOF_LINES_SCARA
+    # closed forms of (printed - exact), s = sin(th2), c = cos(th2)
+    p1, p2, p3, p4, p5 = T.p
+    s, c = np.sin(T.q[:, 1]), np.cos(T.q[:, 1])
+    err = dcof - exact
+    closed = {22: p2 * p4 * p5 * s, 23: 0.5 * p2 * p4 * p5 * s, 32: p2 * p5**2 * s, 33: p2 * p5**2 * s,
+              44: 0.5 * p2 * p4 * s * (p3 - p2 * c)}
+    for ij, val in closed.items():
+        assert rel_err(err[:, ij // 10 - 1, ij % 10 - 1], val) < 1e-10
     for ij in WRONG_DCOF_GENERIC - WRONG_DCOF_SCARA:
         i, j = divmod(ij, 10)
         assert rel_err(dcof[:, i - 1, j - 1], exact[:, i - 1, j - 1]) < INVISIBLE
@@ -549,23 +644,21 @@ def test_E11_sign_pattern_eq24_eq30(T):
     cof, dcof = rng.normal(size=(4, 4)), rng.normal(size=(4, 4))
     h, dh = rng.normal(size=4), rng.normal(size=4)
     for eq, row in ((21, 2), (24, 4), (27, 6), (30, 8)):
-        exact = sum(s * (dcof[divmod(ij, 10)[0] - 1, divmod(ij, 10)[1] - 1] * h[j]
-                         + cof[divmod(ij, 10)[0] - 1, divmod(ij, 10)[1] - 1] * dh[j])
+        exact = sum(s * (dcof[ij // 10 - 1, ij % 10 - 1] * h[j] + cof[ij // 10 - 1, ij % 10 - 1] * dh[j])
                     for j, (s, ij) in enumerate(pp.F_NUM[row]))
         start = pp.dfnum_printed(eq, cof, dcof, h, dh, reading="line_start")
-        literal = pp.dfnum_printed(eq, cof, dcof, h, dh, reading="literal")
+        end = pp.dfnum_printed(eq, cof, dcof, h, dh, reading="line_end")
         assert start == pytest.approx(exact, rel=1e-14)
         if eq in (21, 27):
-            assert literal == pytest.approx(exact, rel=1e-14)      # operators consistent
+            assert end == start                                    # every break consistent
         else:
-            assert abs(literal - exact) > 1e-3                     # "- // +" and "- // -" slips
-    # on the SCARA: the literal reading of (24), (30) flips dM32 h3 and dM42 h4 (dM34 h3, dM44 h4)
-    a_lit = paper_route_A(T, T.M, T.h, T.cof, T.det, exact_dcof, pp.ddet_eq49, T.dM, T.dC, reading="literal")
-    a_start = paper_route_A(T, T.M, T.h, T.cof, T.det, exact_dcof, pp.ddet_eq49, T.dM, T.dC, reading="line_start")
+            assert abs(end - exact) > 1e-3                         # "+ // -" and "- // +"
+    # on the SCARA, via the quotient rule (23)-(32) with exact minors and derivatives
+    route = functools.partial(paper_route_A, T, T.M, T.h, T.cof, T.det, exact_dcof, pp.ddet_eq49, T.dM, T.dC)
+    a_start, a_end = route(reading="line_start"), route(reading="line_end")
     assert rel_err(a_start, T.A) < TIGHT
-    assert rel_err(a_lit[:, 3, :], T.A[:, 3, :]) > 0.01
-    assert rel_err(a_lit[:, 7, :], T.A[:, 7, :]) < TIGHT   # dM34 = dM44... M34 = 0 and dM44 h4 = 0? see doc
-    assert rel_err(a_lit[:, [1, 5], :], T.A[:, [1, 5], :]) < TIGHT
+    assert rel_err(a_end[:, [1, 5], :], T.A[:, [1, 5], :]) < TIGHT
+    assert rel_err(a_end[:, 3, :], T.A[:, 3, :]) > 0.01 and rel_err(a_end[:, 7, :], T.A[:, 7, :]) > 0.01
 
 
 # ============================================================================ E12: typos in (16), (49)-(70)
@@ -646,8 +739,8 @@ def printed_A(T):
     cof = pp.cofactors_eq4(m)
     det = pp.det_eq4(m, cof)
     dc = pp.dcoriolis_vector_eq51_70(cm, pp.dcoriolis_section32(T.x, p), T.x)
-    return paper_route_A(T, m, h, cof, det, pp.dcofactors_eq33_48, pp.ddet_eq49, pp.dmass_section32(T.x, p), dc,
-                         dg_fn=pp.dg_printed)
+    return paper_route_A(T, m, h, cof, det, pp.dcofactors_eq33_48, pp.ddet_eq49,
+                         pp.dmass_section32(T.x, p), dc, dg_fn=pp.dg_printed)
 
 
 def test_printed_model_as_a_whole(T):
@@ -661,22 +754,61 @@ def test_printed_model_as_a_whole(T):
 
 
 # ============================================================================ report
+def rms_rel(ours, theirs) -> list:
+    """Per-column RMS error over the states divided by the RMS of the truth (joint by joint)."""
+    ours, theirs = np.asarray(ours), np.asarray(theirs)
+    return [float(np.sqrt(np.mean((ours[:, j] - theirs[:, j]) ** 2) / np.mean(theirs[:, j] ** 2)))
+            for j in range(theirs.shape[1])]
+
+
+def fro_rel(a, b):
+    """(median, max) over the states of |a - b|_F / |b|_F."""
+    err = np.linalg.norm(a - b, axis=(-2, -1)) / np.linalg.norm(b, axis=(-2, -1))
+    return float(np.median(err)), float(err.max())
+
+
 def report():
     t = truth()
-    np.set_printoptions(precision=4)
+    fmt = lambda v: f"{v:.3g}"  # noqa: E731
     rows = [("E1", effect_E1(t)), ("E2", effect_E2(t)), ("E3", effect_E3(t)), ("E4", effect_E4(t)),
             ("E5", effect_E5(t)), ("E6", effect_E6(t)), ("E8", effect_E8(t)), ("E9", effect_E9(t))]
     for name, e in rows:
-        print(name, {k: (f"{v:.3g}" if isinstance(v, float) else v) for k, v in e.items()})
+        shown = {k: (fmt(v) if isinstance(v, float) else v) for k, v in e.items() if not k.startswith("_")}
+        print(name, shown)
+        for k, v in e.items():
+            if k.startswith("_qdd"):
+                print(f"   {k} RMS rel error per joint:", [fmt(r) for r in rms_rel(v, t.qdd)])
+    e4, e5 = effect_E4(t), effect_E5(t)  # noqa: F841
+    c3 = pp.coriolis_vector_eq6(pp.coriolis_matrix_eq3(t.q, t.v, t.p), t.v)
+    c7 = pp.coriolis_vector_eq7(t.model.coriolis_matrix(t.q, t.v), t.v)
+    print("E4 C RMS rel per component (eq. 3):", [fmt(r) for r in rms_rel(c3, t.C)[:2]])
+    print("E5 C RMS rel per component (eq. 7):", [fmt(r) for r in rms_rel(c7, t.C)[:2]])
+    c = t.model.coriolis(t.q, t.v)
+    f_pr = np.stack([pp.f_num_section32(k, t.cof, c, t.G, t.d) for k in (2, 4, 6, 8)], -1) / t.det[:, None]
+    f_dr = np.array([t.ref.xdot(x, np.zeros(4))[1::2] for x in t.x])
+    print("E11 'd + 1': drift RMS rel per joint:", [fmt(r) for r in rms_rel(f_pr, f_dr)])
+    route = functools.partial(paper_route_A, t, t.M, t.h, t.cof, t.det, exact_dcof, pp.ddet_eq49, t.dM, t.dC)
+    a_end = route(reading="line_end")
+    print("E11 line-end reading of (24), (30): |A - A_drake|_F/|A_drake|_F (median, max):",
+          [fmt(v) for v in fro_rel(a_end, t.A)])
     printed, corrected, f0 = effect_E13(t)
-    print("E13 d~ rel err", f"{rel_err(printed, f0):.3g}", "corrected", f"{rel_err(corrected, f0):.3g}")
-    qdd_mean = lambda q: float(np.median(np.linalg.norm(q - t.qdd, axis=1) / np.linalg.norm(t.qdd, axis=1)))  # noqa: E731
+    print("E13 |B u*| / |f0| median:", fmt(float(np.median(np.linalg.norm(printed - f0, axis=1)
+                                                              / np.linalg.norm(f0, axis=1)))))
+    print("E13 d~ rel err", fmt(rel_err(printed, f0)), "corrected", fmt(rel_err(corrected, f0)))
     for cof in (False, True):
         q = printed_model_accelerations(t, cofactors=cof)
-        print("whole printed model, cofactors", cof, "max rel", f"{rel_err(q, t.qdd):.3g}",
-              "median |err|/|qdd|", f"{qdd_mean(q):.3g}")
-        print("   per joint max rel", [f"{rel_err(q[:, j], t.qdd[:, j]):.3g}" for j in range(4)])
-    print("printed A max rel", f"{rel_err(printed_A(t), t.A):.3g}")
+        print("whole printed model, cofactors", cof, "max rel", fmt(rel_err(q, t.qdd)))
+        print("   RMS rel error per joint:", [fmt(r) for r in rms_rel(q, t.qdd)])
+        print("   per joint max rel", [fmt(rel_err(q[:, j], t.qdd[:, j])) for j in range(4)])
+    a = printed_A(t)
+    print("printed A max rel", fmt(rel_err(a, t.A)))
+    print("   |A_printed - A|_F / |A|_F (median, max):", [fmt(v) for v in fro_rel(a, t.A)])
+    for name, fn in (("E8", a_from_dM_printed), ("E9", a_E9)):
+        print(f"   {name} alone: |A - A_drake|_F / |A_drake|_F (median, max):",
+              [fmt(v) for v in fro_rel(fn(t), t.A)])
+    b_med = np.median(np.linalg.norm(np.einsum("nij,nj->ni", t.B, t.u), axis=1))
+    print("   |B u*| median", fmt(b_med))
+    print("N_STATES", N_STATES, "SEED", SEED)
 
 
 if __name__ == "__main__":

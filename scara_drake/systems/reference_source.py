@@ -13,15 +13,20 @@ class ReferenceSource(LeafSystem):
         super().__init__()
         self.set_name("reference")
         self.trajectory = trajectory
+        self._last = (None, None)  # both ports and every logger ask for the same instant
         self.DeclareVectorOutputPort("x_ref", BasicVector(8), self._calc_x_ref,
                                      prerequisites_of_calc={self.time_ticket()})
         self.DeclareVectorOutputPort("a_ref", BasicVector(4), self._calc_a_ref,
                                      prerequisites_of_calc={self.time_ticket()})
 
+    def _evaluate(self, t):
+        if self._last[0] != t:
+            self._last = (t, self.trajectory.evaluate(t))
+        return self._last[1]
+
     def _calc_x_ref(self, context, output):
-        q, qd, _ = self.trajectory.evaluate(context.get_time())
+        q, qd, _ = self._evaluate(context.get_time())
         output.SetFromVector(join(q, qd))
 
     def _calc_a_ref(self, context, output):
-        _, _, qdd = self.trajectory.evaluate(context.get_time())
-        output.SetFromVector(qdd)
+        output.SetFromVector(self._evaluate(context.get_time())[2])

@@ -1,0 +1,152 @@
+"""Run one closed-loop simulation and write its results.
+
+``simulate(...)`` is what ``scara-drake simulate`` calls; scripts use it directly.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from scara_drake.closed_loop import build_closed_loop
+from scara_drake.io import atomic_savez, atomic_write_json, atomic_write_text, ensure_writable_dir
+from scara_drake.metrics import compute_metrics
+from scara_drake.state import paper_from_drake
+
+
+@dataclass
+class SimulationResult:
+    """Samples at t_k = k Ts, k = 0..N-1, all in the paper's state order.
+
+    ``x``, ``x_hat`` and ``x_ref`` are the values at t_k (the estimate the controller
+    used at t_k); ``u[k]`` is the torque held on [t_k, t_k+1) and ``V[k]`` the Lyapunov
+    function computed with it.
+    """
+
+    t: np.ndarray
+    x: np.ndarray
+    x_hat: np.ndarray
+    x_ref: np.ndarray
+    u: np.ndarray
+    V: np.ndarray
+    counters: dict = field(default_factory=dict)
+    config: dict = field(default_factory=dict)
+    wall_time_s: float = 0.0
+
+    def metrics(self) -> dict:
+        m = compute_metrics(self.t, self.x, self.x_hat, self.x_ref, self.u)
+        m["counters"] = dict(self.counters)
+        m["wall_time_s"] = self.wall_time_s
+        duration = float(self.t[-1] - self.t[0] + (self.t[1] - self.t[0])) if len(self.t) > 1 else 0.0
+        m["realtime_factor"] = duration / self.wall_time_s if self.wall_time_s > 0 else None
+        m["finite"] = bool(all(np.all(np.isfinite(a)) for a in (self.x, self.x_hat, self.u, self.V)))
+        m["config"] = dict(self.config)
+        return m
+
+    def save(self, out_dir, figures: bool = True) -> dict:
+        """Write result.npz, metrics.json and (optionally) the figures; returns the paths."""
+        out_dir = ensure_writable_dir(out_dir)
+        paths = {
+            "result": atomic_savez(out_dir / "result.npz", t=self.t, x=self.x, x_hat=self.x_hat,
+                                   x_ref=self.x_ref, u=self.u, V=self.V),
+            "metrics": atomic_write_json(out_dir / "metrics.json", self.metrics()),
+        }
+        if figures:
+            from scara_drake.plots import plot_result
+
+            paths["figures"] = plot_result(self, out_dir)
+        return paths
+
+
+def _config(**kwargs):
+    out = {}
+    for k, v in kwargs.items():
+        if isinstance(v, np.ndarray):
+            v = v.tolist()
+        elif isinstance(v, Path):
+            v = str(v)
+        elif not isinstance(v, (int, float, str, bool, type(None), list, dict, tuple)):
+            v = getattr(v, "name", repr(v))
+        out[k] = v
+    return out
+
+
+def simulate(*, controller: str = "hinf", reference="setpoint1", duration: float | None = None,
+             seed: int = 0, noise_std: float = 0.0, m2_change: float = 0.0, Ts: float = 1e-3,
+             controller_options: dict | None = None, kf_options: dict | None = None,
+             urdf=None, true_params=None, x0=None, meshcat=None, out=None, figures: bool = True,
+             progress=None, integrator: str = "runge_kutta3:fixed") -> SimulationResult:
+    """Simulate the closed loop built by :func:`build_closed_loop` and collect the samples.
+
+    Args:
+        duration: seconds (default: the reference's own duration, or 10 s).
+        meshcat: a ``pydrake.geometry.Meshcat``; the run is recorded and, with ``out``,
+            written as a self-contained ``replay.html``.
+        out: folder for result.npz, metrics.json, figures (and replay.html).
+        progress: optional callable ``progress(t, duration)`` called about every 0.5 s
+            of simulated time.
+    """
+    loop = build_closed_loop(controller=controller, reference=reference, urdf=urdf,
+                             true_params=true_params, m2_change=m2_change, noise_std=noise_std,
+                             seed=seed, Ts=Ts, controller_options=controller_options,
+                             kf_options=kf_options, x0=x0, meshcat=meshcat, integrator=integrator)
+    if duration is None:
+        duration = loop.trajectory.duration or 10.0
+    if not (np.isfinite(duration) and duration > 0):
+        raise ValueError(f"duration = {duration!r}: must be > 0")
+    if Ts > duration:
+        raise ValueError(f"Ts = {Ts} s is longer than the duration {duration} s")
+    if out is not None:
+        ensure_writable_dir(out)  # fail before simulating, not after
+    loop.controller.check_feasible(loop.x0)
+    if hasattr(loop.estimator, "check_theta"):
+        loop.estimator.check_theta(loop.x0)
+
+    simulator = loop.create_simulator()
+    context = simulator.get_mutable_context()
+    n = int(round(duration / Ts))
+    if meshcat is not None:
+        loop.visualizer.StartRecording()
+    start = time.perf_counter()
+    chunk = 0.5
+    t = 0.0
+    while t < n * Ts - 1e-12:
+        t = min(t + chunk, n * Ts)
+        simulator.AdvanceTo(t)
+        if progress is not None:
+            progress(t, n * Ts)
+    wall = time.perf_counter() - start
+    if meshcat is not None:
+        loop.visualizer.StopRecording()
+        loop.visualizer.PublishRecording()
+
+    def log(name):
+        data = loop.loggers[name].FindLog(context)
+        return data.sample_times(), data.data().T
+
+    times, x = log("x")
+    if len(times) < n + 1:
+        raise RuntimeError(f"expected {n + 1} logged samples, got {len(times)}")
+    _, x_hat = log("x_hat")
+    _, x_ref = log("x_ref")
+    _, u = log("u")
+    _, V = log("V")
+    counters = {f"controller_{k}": v for k, v in
+                loop.controller.counters(loop.controller.GetMyContextFromRoot(context)).items()}
+    counters.update({f"kf_{k}": v for k, v in
+                     loop.estimator.counters(loop.estimator.GetMyContextFromRoot(context)).items()})
+    result = SimulationResult(
+        t=times[:n], x=paper_from_drake(x[:n]), x_hat=x_hat[:n], x_ref=x_ref[:n],
+        u=u[1:n + 1], V=V[1:n + 1, 0], counters=counters, wall_time_s=wall,
+        config=_config(controller=controller, reference=loop.trajectory.name, duration=n * Ts,
+                       seed=seed, noise_std=noise_std, m2_change=m2_change, Ts=Ts,
+                       controller_options=controller_options or {}, kf_options=kf_options or {},
+                       urdf=urdf, integrator=integrator))
+    if out is not None:
+        result.save(out, figures=figures)
+        if meshcat is not None:
+            atomic_write_text(Path(out) / "replay.html", meshcat.StaticHtml())
+    return result

@@ -1,0 +1,134 @@
+"""HinfKalmanFilter as a LeafSystem on its own (issue #3, items 3 and 9)."""
+
+import numpy as np
+import pytest
+
+from scara_drake import ScaraModel
+from scara_drake.systems.hinf_kalman_filter import (
+    C_POSITIONS,
+    KF_COUNTERS,
+    HinfKalmanFilter,
+    ThetaTooLargeError,
+    discretize,
+    rk4_step,
+)
+
+X0 = np.array([0.3, 0.2, 0.5, -0.1, 0.1, 0.05, 0.2, 0.3])
+U = np.array([2.0, 1.0, 25.0, 0.01])
+
+
+@pytest.fixture(scope="module")
+def model():
+    return ScaraModel()
+
+
+def _context(kf, y, u=U, steps=0):
+    context = kf.CreateDefaultContext()
+    kf.GetInputPort("y").FixValue(context, y)
+    kf.GetInputPort("u").FixValue(context, u)
+    if steps:
+        context.SetDiscreteState(2, [steps, 0, 0])
+    return context
+
+
+def test_ports(model):
+    kf = HinfKalmanFilter(model, x0=X0)
+    assert [kf.get_input_port(i).get_name() for i in range(2)] == ["y", "u"]
+    assert kf.GetOutputPort("x_hat").size() == 8
+    # x_hat at t_k uses y(t_k) and the torque held over the last period
+    assert kf.HasDirectFeedthrough(kf.GetInputPort("y").get_index(), kf.GetOutputPort("x_hat").get_index())
+    assert not kf.HasDirectFeedthrough(kf.GetInputPort("y").get_index(),
+                                       kf.GetOutputPort("x_hat_latched").get_index())
+
+
+def _by_hand(model, kf, x, P, y, u, theta, propagate=True):
+    if propagate:
+        A, _ = model.jacobians(x, u)
+        Phi = discretize(A, kf.Ts)
+        x = rk4_step(model, x, u, kf.Ts)
+        P = Phi @ P @ Phi.T + kf.Qn
+    C, Rinv = C_POSITIONS, np.linalg.inv(kf.Rn)
+    D = np.linalg.inv(np.eye(8) - theta * kf.W @ P + C.T @ Rinv @ C @ P)  # eq. (103)
+    K = P @ D @ C.T @ Rinv
+    return x + K @ (y - C @ x), P @ D
+
+
+@pytest.mark.parametrize("theta", [0.0, 0.05])
+def test_one_update_by_hand(model, theta):
+    kf = HinfKalmanFilter(model, x0=X0, theta=theta, R=1e-6)
+    y = X0[[0, 2, 4, 6]] + np.array([1e-3, -2e-3, 5e-4, 1e-3])
+    context = _context(kf, y, steps=5)  # not the first sample: the time update runs
+    state = kf.EvalUniquePeriodicDiscreteUpdate(context)
+    x_expected, P_expected = _by_hand(model, kf, X0, kf.P0, y, U, theta)
+    np.testing.assert_allclose(state.get_vector(0).get_value(), x_expected, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(state.get_vector(1).get_value().reshape(8, 8), P_expected, rtol=1e-9, atol=1e-18)
+    np.testing.assert_allclose(kf.GetOutputPort("x_hat").Eval(context), x_expected, rtol=1e-12, atol=1e-14)
+    assert dict(zip(KF_COUNTERS, state.get_vector(2).get_value()))["updates"] == 6
+
+
+def test_first_sample_is_measurement_update_only(model):
+    kf = HinfKalmanFilter(model, x0=X0, theta=0.0, R=1e-6)
+    y = X0[[0, 2, 4, 6]] + 1e-3
+    x_expected, _ = _by_hand(model, kf, X0, kf.P0, y, U, 0.0, propagate=False)
+    np.testing.assert_allclose(kf.GetOutputPort("x_hat").Eval(_context(kf, y)), x_expected, rtol=1e-12)
+
+
+def test_theta_zero_is_the_standard_kalman_filter(model):
+    """With theta = 0, P(k) = (P^-^-1 + C^T R^-1 C)^-1: the standard information form."""
+    kf = HinfKalmanFilter(model, x0=X0, theta=0.0, R=1e-6)
+    y = X0[[0, 2, 4, 6]]
+    _, P = kf.measurement_update(X0, kf.P0, y)[:2]
+    info = np.linalg.inv(kf.P0) + C_POSITIONS.T @ np.linalg.inv(kf.Rn) @ C_POSITIONS
+    np.testing.assert_allclose(P, np.linalg.inv(info), rtol=1e-9)
+
+
+def test_theta_enlarges_the_covariance(model):
+    kf0 = HinfKalmanFilter(model, x0=X0, theta=0.0, R=1e-6)
+    kf1 = HinfKalmanFilter(model, x0=X0, theta=10.0, R=1e-6)
+    y = X0[[0, 2, 4, 6]]
+    P0 = kf0.measurement_update(X0, kf0.P0, y)[1]
+    P1 = kf1.measurement_update(X0, kf1.P0, y)[1]
+    assert np.linalg.eigvalsh(P1 - P0).min() > 0
+
+
+def test_too_large_theta_fails_clearly(model):
+    kf = HinfKalmanFilter(model, x0=X0, theta=1e6)
+    with pytest.raises(ThetaTooLargeError, match=r"theta = 1e\+06 is too large"):
+        kf.check_theta(X0, U)
+    HinfKalmanFilter(model, x0=X0, theta=0.01).check_theta(X0, U)  # the default passes
+
+
+def test_too_large_theta_at_run_time_falls_back_and_counts(model):
+    kf = HinfKalmanFilter(model, x0=X0, theta=1e6)
+    state = kf.EvalUniquePeriodicDiscreteUpdate(_context(kf, X0[[0, 2, 4, 6]], steps=3))
+    stats = dict(zip(KF_COUNTERS, state.get_vector(2).get_value()))
+    assert stats["theta_violations"] == 1
+    assert np.all(np.isfinite(state.get_vector(0).get_value()))
+
+
+def test_nonfinite_measurement_is_rejected(model):
+    kf = HinfKalmanFilter(model, x0=X0)
+    y = X0[[0, 2, 4, 6]].copy()
+    y[1] = np.nan
+    state = kf.EvalUniquePeriodicDiscreteUpdate(_context(kf, y, steps=2))
+    stats = dict(zip(KF_COUNTERS, state.get_vector(2).get_value()))
+    assert stats["rejected_measurements"] == 1
+    np.testing.assert_allclose(state.get_vector(0).get_value(), rk4_step(model, X0, U, kf.Ts), rtol=1e-12)
+
+
+def test_estimates_velocities_from_positions(model):
+    """Open loop, constant torque, noisy positions: the velocity estimate converges."""
+    rng = np.random.default_rng(0)
+    kf = HinfKalmanFilter(model, x0=np.where(np.arange(8) % 2, 0.0, X0), R=1e-10)
+    x_true, x, P = X0.copy(), np.where(np.arange(8) % 2, 0.0, X0), kf.P0.copy()
+    u = np.array([0.0, 0.0, 24.525, 0.0])
+    for k in range(300):
+        if k:
+            x, P = kf.time_update(x, P, u)
+            x_true = rk4_step(model, x_true, u, kf.Ts)
+        y = x_true[[0, 2, 4, 6]] + 1e-5 * rng.standard_normal(4)
+        x, P, _ = kf.measurement_update(x, P, y)
+    # measured after 0.3 s, from an initial velocity error of 0.3 rad/s: velocity errors
+    # 5.5e-4 (1.2e-3 after 10 ms), position errors 3.3e-6; bounds ~5x
+    assert np.abs(x - x_true)[1::2].max() < 3e-3
+    assert np.abs(x - x_true)[0::2].max() < 2e-5
