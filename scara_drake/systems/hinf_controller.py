@@ -63,6 +63,12 @@ class NonlinearHinfController(LeafSystem):
     accelerations, used by the feedforward law).
     Output ports: ``u`` (4), ``V`` (1, the Lyapunov function V = 1/2 e^T P e, eq. 85).
 
+    Under-actuation (the paper's claim (i)): ``actuated`` selects the inputs that exist;
+    B keeps only their columns, R is their weight, and the absent ones output 0.
+    ``tracked`` selects the states in the error e and the Riccati equation: a state whose
+    mode is uncontrollable (the wrist angle without its motor) must be left out, since
+    no stabilizing P exists otherwise (docs/ERRATA.md E23).
+
     Run-time safety: if the Riccati equation has no valid solution the last valid gain is
     kept and ``riccati_failures`` counted; a non-finite torque is replaced by the last
     finite one and counted; torques are clamped to ``u_limit`` (default: the URDF effort
@@ -72,7 +78,7 @@ class NonlinearHinfController(LeafSystem):
 
     def __init__(self, model, *, Q=None, R=None, rho=None, L=None, Ts: float = 1e-3,
                  law: str = "feedforward", riccati_method: str = "scipy", warm_start: bool = True,
-                 u_limit=None, u0=None):
+                 u_limit=None, u0=None, actuated=(True, True, True, True), tracked=(True,) * 8):
         super().__init__()
         self.set_name("hinf_controller")
         if not (np.isfinite(Ts) and Ts > 0):
@@ -80,10 +86,22 @@ class NonlinearHinfController(LeafSystem):
         if law not in ("paper", "feedforward"):
             raise ValueError(f"law = {law!r}: must be 'paper' or 'feedforward'")
         self.model = model
+        self.actuated = np.asarray(actuated, dtype=bool)
+        if self.actuated.shape != (4,) or not self.actuated.any():
+            raise ValueError(f"actuated = {actuated!r}: four booleans, at least one True")
+        m = int(self.actuated.sum())
+        self.tracked = np.asarray(tracked, dtype=bool)
+        if self.tracked.shape != (8,) or not self.tracked.any():
+            raise ValueError(f"tracked = {tracked!r}: eight booleans, at least one True")
+        n = int(self.tracked.sum())
         dQ, dR, drho = default_hinf_weights(model)
+        dR = dR[np.ix_(self.actuated, self.actuated)]
+        dQ = dQ[self.tracked]
+        if L is None:
+            L = np.eye(n)
         # Weights are validated once, here; the per-step solver warm-starts from the last P.
         self.solver = HinfRiccatiSolver(dQ if Q is None else Q, dR if R is None else R,
-                                        drho if rho is None else rho, L, fallback=riccati_method,
+                                        drho if rho is None else rho, L, n=n, m=m, fallback=riccati_method,
                                         warm_start=warm_start)
         self.Q, self.R, self.rho, self.L = self.solver.Q, self.solver.R, self.solver.rho, self.solver.L
         self.Ts = float(Ts)
@@ -98,8 +116,8 @@ class NonlinearHinfController(LeafSystem):
         u0 = np.zeros(4) if u0 is None else np.asarray(u0, dtype=float)
         self._u = self.DeclareDiscreteState(u0)
         self._V = self.DeclareDiscreteState(1)
-        self._K = self.DeclareDiscreteState(32)
-        self._P = self.DeclareDiscreteState(64)
+        self._K = self.DeclareDiscreteState(n * m)
+        self._P = self.DeclareDiscreteState(n * n)
         self._stats = self.DeclareDiscreteState(len(HINF_COUNTERS))
         self.DeclareStateOutputPort("u", self._u)
         self.DeclareStateOutputPort("V", self._V)
@@ -115,7 +133,7 @@ class NonlinearHinfController(LeafSystem):
         fastest pole magnitude [rad/s].
         """
         u = np.zeros(4) if u is None else u
-        A, B = self.model.jacobians(np.asarray(x, float), np.asarray(u, float))
+        A, B = self._reduced(*self.model.jacobians(np.asarray(x, float), np.asarray(u, float)))
         try:
             P = solve_hinf_riccati(A, B, self.Q, self.R, self.rho, self.L, method=self.riccati_method)
         except RiccatiError as err:
@@ -134,6 +152,11 @@ class NonlinearHinfController(LeafSystem):
                 "increase R (the input weight r), lower Q or shorten Ts")
         return fastest
 
+    def _reduced(self, A, B):
+        """A, B restricted to the tracked states and the existing actuators."""
+        t = self.tracked
+        return A[np.ix_(t, t)], B[np.ix_(t, self.actuated)]
+
     def counters(self, context) -> dict:
         """The run-time counters from this system's (sub)context."""
         values = context.get_discrete_state(self._stats).get_value()
@@ -151,10 +174,12 @@ class NonlinearHinfController(LeafSystem):
         u_prev = context.get_discrete_state(self._u).get_value()
         stats = context.get_discrete_state(self._stats).get_value().copy()
         stats[0] += 1
-        K = context.get_discrete_state(self._K).get_value().reshape(4, 8)
-        P = context.get_discrete_state(self._P).get_value().reshape(8, 8)
+        n = int(self.tracked.sum())
+        K = context.get_discrete_state(self._K).get_value().reshape(-1, n)
+        P = context.get_discrete_state(self._P).get_value().reshape(n, n)
         if np.all(np.isfinite(x_hat)):
-            A, B = self.model.jacobians(x_hat, u_prev)  # operating point (x(t), u(t - Ts))
+            # operating point (x(t), u(t - Ts)); an absent actuator is an absent column of B
+            A, B = self._reduced(*self.model.jacobians(x_hat, u_prev))
             try:
                 P = self.solver.solve(A, B, P if P.any() else None)
                 K = self.solver.gain(B, P)
@@ -162,10 +187,11 @@ class NonlinearHinfController(LeafSystem):
                 stats[1] += 1  # keep the last valid gain
         else:
             stats[1] += 1
-        e = x_hat - x_ref
-        u = -K @ e
+        e = (x_hat - x_ref)[self.tracked]
+        u = np.zeros(4)
+        u[self.actuated] = -K @ e
         if self.law == "feedforward":
-            u = u + self.feedforward(x_ref, self._a_ref.Eval(context))
+            u[self.actuated] += self.feedforward(x_ref, self._a_ref.Eval(context))[self.actuated]
         if not np.all(np.isfinite(u)):
             stats[2] += 1
             u = u_prev.copy() if np.all(np.isfinite(u_prev)) else np.zeros(4)
