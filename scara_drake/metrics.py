@@ -4,8 +4,9 @@
   ``rmse_second_half`` over the second half of the run only (after the initial transient).
 * Estimation RMSE: the same for x - x_hat (Tables III, VIII).
 * Convergence time of state i (Tables IV, IX): the last sampling instant at which
-  |e_i| exceeds the band max(BAND_FRACTION |e_i(0)|, floor_i), floor_i = 1e-3 rad or m for
-  positions and 1e-2 rad/s or m/s for velocities; 0 if it never does.
+  |e_i| exceeds the band max(BAND_FRACTION max_t |e_i|, floor_i): 5 % of the largest
+  error of the run (the initial transient), but at least floor_i = 1e-4 rad or m for
+  positions and 1e-3 rad/s or m/s for velocities; 0 if it never does.
 * Energy share of input i (Tables V, X): integral of u_i^2 dt over the sum of the four,
   in percent (by Parseval's theorem the actuators' energy is proportional to it).
 """
@@ -17,7 +18,7 @@ import numpy as np
 from scara_drake.state import INPUT_NAMES, STATE_NAMES
 
 BAND_FRACTION = 0.05
-BAND_FLOOR = np.tile([1e-3, 1e-2], 4)
+BAND_FLOOR = np.tile([1e-4, 1e-3], 4)
 
 
 def rmse(a, b) -> np.ndarray:
@@ -28,7 +29,7 @@ def convergence_times(t, error, fraction: float = BAND_FRACTION, floor=BAND_FLOO
     """Per column: the last time |error| is outside the band (see the module docstring)."""
     t = np.asarray(t)
     e = np.abs(np.asarray(error))
-    band = np.maximum(fraction * e[0], floor)
+    band = np.maximum(fraction * e.max(axis=0), floor)
     out = np.zeros(e.shape[1])
     for i in range(e.shape[1]):
         outside = np.nonzero(e[:, i] > band[i])[0]
@@ -58,7 +59,7 @@ def compute_metrics(t, x, x_hat, x_ref, u) -> dict:
         "energy_share_percent": keyed(INPUT_NAMES, energy_shares(t, u)),
         "max_abs_u": keyed(INPUT_NAMES, np.abs(u).max(axis=0)),
         "convergence_band": {
-            "fraction_of_initial_error": BAND_FRACTION,
+            "fraction_of_largest_error": BAND_FRACTION,
             "floor": keyed(STATE_NAMES, BAND_FLOOR),
         },
     }

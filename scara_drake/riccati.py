@@ -163,7 +163,7 @@ def solve_hinf_riccati(A, B, Q, R, rho: float, L=None, method: str = "scipy", va
     return P
 
 
-def min_feasible_rho(A, B, Q, R, L=None, lo: float = 1e-3, hi: float = 1e6, rtol: float = 1e-3,
+def min_feasible_rho(A, B, Q, R, L=None, lo: float = 1e-3, hi: float = 1e4, rtol: float = 1e-3,
                      method: str = "scipy") -> float:
     """The smallest rho (to relative accuracy ``rtol``) for which eq. (82) has a valid
     stabilizing solution, by bisection in log(rho). Raises RiccatiError if even ``hi`` fails."""

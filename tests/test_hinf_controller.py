@@ -49,7 +49,8 @@ def test_ports_and_sizes(model):
 @pytest.mark.parametrize("law", ["paper", "feedforward"])
 def test_one_update_by_hand(model, law):
     c = NonlinearHinfController(model, law=law, u0=[1.0, 0.5, 24.0, 0.0])
-    u, V, stats = _updated(c, _context(c))
+    context = _context(c)
+    u, V, stats = _updated(c, context)
     # by hand: linearize at (x_hat, u(t - Ts)), eq. (82), K = R^-1 B^T P, eq. (81)/(91)
     A, B = model.jacobians(X_HAT, np.array([1.0, 0.5, 24.0, 0.0]))
     P = solve_hinf_riccati(A, B, c.Q, c.R, c.rho, method="schur")
@@ -57,8 +58,10 @@ def test_one_update_by_hand(model, law):
     e = X_HAT - X_REF
     expected = -K @ e
     if law == "feedforward":
+        # first update: no previous a_ref, so the midpoint extrapolation uses a constant A_REF
         q_d, v_d = split(X_REF)
-        expected = expected + model.inverse_dynamics(q_d, v_d, A_REF)
+        h = 0.5e-3
+        expected = expected + model.inverse_dynamics(q_d + h * v_d + 0.5 * h * h * A_REF, v_d + h * A_REF, A_REF)
     np.testing.assert_allclose(u, expected, rtol=1e-7, atol=1e-9)
     assert V == pytest.approx(0.5 * e @ P @ e, rel=1e-7)
     assert stats["updates"] == 1 and stats["riccati_failures"] == 0
@@ -138,3 +141,24 @@ def test_bad_configuration(model):
         NonlinearHinfController(model, rho=-1)
     with pytest.raises(ValueError, match="Q must be positive semi-definite"):
         NonlinearHinfController(model, Q=-np.ones(8))
+
+
+def test_feedforward_is_evaluated_at_the_middle_of_the_hold_interval(model):
+    """Second update: a_ref(t_k + Ts/2) ~ a_ref + (a_ref - a_prev)/2 and positions,
+    velocities advanced by Taylor over Ts/2."""
+    c = NonlinearHinfController(model)
+    context = _context(c)
+    context.SetDiscreteState(c.EvalUniquePeriodicDiscreteUpdate(context))
+    a_prev = A_REF.copy()
+    a_now = A_REF + 0.01
+    c.GetInputPort("a_ref").FixValue(context, a_now)
+    state = c.EvalUniquePeriodicDiscreteUpdate(context)
+    u = state.get_vector(0).get_value()
+    q_d, v_d = split(X_REF)
+    h = 0.5e-3
+    u_ff = model.inverse_dynamics(q_d + h * v_d + 0.5 * h * h * a_now, v_d + h * a_now, a_now + 0.5 * (a_now - a_prev))
+    K = state.get_vector(2).get_value().reshape(4, 8)
+    np.testing.assert_allclose(u, u_ff - K @ (X_HAT - X_REF), rtol=1e-10)
+    c_plain = NonlinearHinfController(model, feedforward_midpoint=False)
+    u_plain, _, _ = _updated(c_plain, _context(c_plain))
+    assert np.abs(u_plain - u).max() > 1e-6  # the option changes the torque

@@ -30,7 +30,7 @@ def _random_problem(rng, n=6, m=3):
 def test_large_rho_is_lqr_with_half_weight():
     """rho -> infinity leaves A^T P + P A + Q - 2 P B R^-1 B^T P = 0: LQR with R/2.
     (rho = 1e4: the L L^T / rho^2 = 1e-8 term moves P by ~1e-8 relative; scipy calls the
-    stacked weight singular beyond rho ~ 1e7.)"""
+    stacked weight singular beyond rho ~ 1e5.)"""
     rng = np.random.default_rng(0)
     for _ in range(10):
         A, B, Q, R = _random_problem(rng)

@@ -55,8 +55,10 @@ class NonlinearHinfController(LeafSystem):
     Control laws (``law``):
         * ``"paper"``: u = -K e, eq. (81)/(91) exactly as printed;
         * ``"feedforward"`` (default): u = u_ref - K e with u_ref = M(q_d) q_d'' + C + G + d~
-          along the reference. The paper's derivation (eq. 72-76) assumes the reference is
-          produced by an input u* (x_d' = A x_d + B u* + d2); without it the feedback alone
+          along the reference, evaluated at the middle of the hold interval
+          (``feedforward_midpoint``, see :meth:`feedforward`). The paper's derivation
+          (eq. 72-76) assumes the reference is produced by an input u*
+          (x_d' = A x_d + B u* + d2); without it the feedback alone
           must hold the quill against gravity and it sags by ~p4 g / K (docs/ERRATA.md E20).
 
     Input ports: ``x_hat`` (8, paper order), ``x_ref`` (8), ``a_ref`` (4, reference joint
@@ -78,7 +80,8 @@ class NonlinearHinfController(LeafSystem):
 
     def __init__(self, model, *, Q=None, R=None, rho=None, L=None, Ts: float = 1e-3,
                  law: str = "feedforward", riccati_method: str = "scipy", warm_start: bool = True,
-                 u_limit=None, u0=None, actuated=(True, True, True, True), tracked=(True,) * 8):
+                 u_limit=None, u0=None, actuated=(True, True, True, True), tracked=(True,) * 8,
+                 feedforward_midpoint: bool = True):
         super().__init__()
         self.set_name("hinf_controller")
         if not (np.isfinite(Ts) and Ts > 0):
@@ -119,6 +122,8 @@ class NonlinearHinfController(LeafSystem):
         self._K = self.DeclareDiscreteState(n * m)
         self._P = self.DeclareDiscreteState(n * n)
         self._stats = self.DeclareDiscreteState(len(HINF_COUNTERS))
+        self.feedforward_midpoint = bool(feedforward_midpoint)
+        self._a_prev = self.DeclareDiscreteState(4)  # a_ref of the previous update
         self.DeclareStateOutputPort("u", self._u)
         self.DeclareStateOutputPort("V", self._V)
         self.DeclarePeriodicDiscreteUpdateEvent(period_sec=self.Ts, offset_sec=0.0, update=self._update)
@@ -141,7 +146,7 @@ class NonlinearHinfController(LeafSystem):
                 rho_min = min_feasible_rho(A, B, self.Q, self.R, self.L)
                 hint = f"; the smallest feasible rho at the initial state is {rho_min:.4g}"
             except RiccatiError:
-                hint = "; no rho up to 1e6 is feasible"
+                hint = "; no rho up to 1e4 is feasible"
             raise RiccatiError(f"{err}{hint}") from err
         K = hinf_gain(B, self.R, P)
         fastest = float(np.abs(np.linalg.eigvals(A - B @ K)).max())
@@ -162,10 +167,21 @@ class NonlinearHinfController(LeafSystem):
         values = context.get_discrete_state(self._stats).get_value()
         return {name: int(v) for name, v in zip(HINF_COUNTERS, values)}
 
-    def feedforward(self, x_ref, a_ref):
-        """u_ref = M(q_d) q_d'' + C(q_d, q_d') + G + d~(q_d') along the reference."""
+    def feedforward(self, x_ref, a_ref, a_prev=None):
+        """u_ref = M(q_d) q_d'' + C(q_d, q_d') + G + d~(q_d') along the reference.
+
+        With ``a_prev`` (the reference acceleration one period earlier) the reference is
+        extrapolated to the middle of the hold interval, t_k + Ts/2: the torque computed
+        at t_k is applied over [t_k, t_k + Ts), and evaluating it at t_k would lag the
+        reference by half a sample (measured on setpoint3 without noise: 2nd-half RMSE
+        7e-5 rad at t_k, 7e-7 rad at the midpoint).
+        """
         q_d, v_d = split(x_ref)
-        return self.model.inverse_dynamics(q_d, v_d, a_ref)
+        if a_prev is None:
+            return self.model.inverse_dynamics(q_d, v_d, a_ref)
+        h = 0.5 * self.Ts
+        a_mid = a_ref + 0.5 * (a_ref - a_prev)
+        return self.model.inverse_dynamics(q_d + h * v_d + 0.5 * h * h * a_ref, v_d + h * a_ref, a_mid)
 
     # ---------------------------------------------------------------- the update
     def _update(self, context, discrete_state):
@@ -190,8 +206,13 @@ class NonlinearHinfController(LeafSystem):
         e = (x_hat - x_ref)[self.tracked]
         u = np.zeros(4)
         u[self.actuated] = -K @ e
+        a_ref = self._a_ref.Eval(context)
         if self.law == "feedforward":
-            u[self.actuated] += self.feedforward(x_ref, self._a_ref.Eval(context))[self.actuated]
+            a_prev = None
+            if self.feedforward_midpoint:
+                # the first update has no previous sample: take a constant acceleration
+                a_prev = context.get_discrete_state(self._a_prev).get_value() if stats[0] > 1 else a_ref
+            u[self.actuated] += self.feedforward(x_ref, a_ref, a_prev)[self.actuated]
         if not np.all(np.isfinite(u)):
             stats[2] += 1
             u = u_prev.copy() if np.all(np.isfinite(u_prev)) else np.zeros(4)
@@ -204,3 +225,4 @@ class NonlinearHinfController(LeafSystem):
         discrete_state.get_mutable_vector(self._K).SetFromVector(K.ravel())
         discrete_state.get_mutable_vector(self._P).SetFromVector(P.ravel())
         discrete_state.get_mutable_vector(self._stats).SetFromVector(stats)
+        discrete_state.get_mutable_vector(self._a_prev).SetFromVector(a_ref)

@@ -1,0 +1,165 @@
+"""The closed loop: plant + sensor + H-inf KF + H-inf controller on the 8 setpoint tests,
+simulate() outputs, reproducibility and the CLI (issue #3, items 6-9).
+
+Bounds come from measured runs (noise 1e-5, seed 0, 10 s, feedforward law); the worst
+measured value over the 8 tests is quoted beside each bound.
+"""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from scara_drake.closed_loop import build_closed_loop
+from scara_drake.reference import setpoint_names
+from scara_drake.simulate import simulate
+
+POS, VEL = [0, 2, 4, 6], [1, 3, 5, 7]
+
+
+@pytest.fixture(scope="module")
+def runs():
+    return {name: simulate(reference=name, noise_std=1e-5, seed=0) for name in setpoint_names()}
+
+
+@pytest.mark.parametrize("name", setpoint_names())
+def test_tracking_converges_on_every_setpoint(runs, name):
+    r = runs[name]
+    m = r.metrics()
+    assert m["finite"]
+    e = np.abs(r.x - r.x_ref)
+    assert e[0].max() > 0.05  # each test starts off its reference
+    half = len(r.t) // 2
+    # 2nd-half RMSE: measured max 4.9e-6 (positions), 1.5e-4 (velocities), in setpoint6
+    assert np.sqrt(np.mean(e[half:, POS] ** 2, axis=0)).max() < 2e-5
+    assert np.sqrt(np.mean(e[half:, VEL] ** 2, axis=0)).max() < 5e-4
+    # the largest error of the last second: measured < 3e-5 rad
+    assert e[-1000:, POS].max() < 1e-4
+    # convergence time (metrics.py definition): measured 0.36 - 1.37 s
+    assert max(m["convergence_time_s"].values()) < 3.0
+    counters = m["counters"]
+    assert counters["controller_riccati_failures"] == 0
+    assert counters["controller_saturated_updates"] == 0
+    assert counters["controller_updates"] == len(r.t)
+
+
+@pytest.mark.parametrize("name", setpoint_names())
+def test_filter_estimates_are_accurate(runs, name):
+    m = runs[name].metrics()
+    est = np.array(list(m["estimation_rmse"].values()))
+    # measured 4.3e-6 (positions; the noise is 1e-5) and 4.7e-4 (velocities)
+    assert est[POS].max() < 1e-5
+    assert est[VEL].max() < 1e-3
+    assert m["counters"]["kf_rejected_measurements"] == 0
+
+
+def test_lyapunov_function_decays(runs):
+    V = runs["setpoint1"].V
+    assert V[0] > 1e3 * V[-1] and V[-1] < 1e-6  # measured V(0) ~ 1e1, V(10 s) ~ 1e-9
+
+
+def test_energy_shares_sum_to_100_and_quill_dominates(runs):
+    for r in runs.values():
+        shares = r.metrics()["energy_share_percent"]
+        assert sum(shares.values()) == pytest.approx(100.0)
+        assert max(shares, key=shares.get) == "u3"  # holding the quill against gravity
+
+
+def test_same_seed_same_result_and_seed_matters():
+    a = simulate(reference="setpoint2", duration=0.5, noise_std=1e-4, seed=7)
+    b = simulate(reference="setpoint2", duration=0.5, noise_std=1e-4, seed=7)
+    c = simulate(reference="setpoint2", duration=0.5, noise_std=1e-4, seed=8)
+    for field in ("x", "x_hat", "u", "V"):
+        assert np.array_equal(getattr(a, field), getattr(b, field))
+    assert not np.array_equal(a.x_hat, c.x_hat)
+
+
+def test_m2_change_robustness():
+    """The real m2 is 60 % heavier than the model: the loop stays stable and tracks, but a
+    proportional H-inf loop with a nominal feedforward and filter model is not immune to it
+    (measured 2nd-half position RMSE on setpoint3: 1.2e-2 rad against 1.05e-6 nominal; the
+    paper's Table II reports almost no change)."""
+    r = simulate(reference="setpoint3", duration=10.0, noise_std=1e-5, m2_change=0.6)
+    nominal = simulate(reference="setpoint3", duration=10.0, noise_std=1e-5)
+    half = len(r.t) // 2
+    rmse = np.sqrt(np.mean((r.x - r.x_ref)[half:, POS] ** 2, axis=0)).max()
+    rmse_nominal = np.sqrt(np.mean((nominal.x - nominal.x_ref)[half:, POS] ** 2, axis=0)).max()
+    assert rmse < 3e-2
+    assert rmse > 100 * rmse_nominal  # the model error is visible
+    assert r.metrics()["counters"]["controller_riccati_failures"] == 0
+
+
+def test_diagram_has_named_subsystems_and_no_algebraic_loop():
+    loop = build_closed_loop(reference="setpoint1")
+    names = {s.get_name() for s in loop.diagram.GetSystems()}
+    assert {"scara_plant", "sensor", "hinf_kalman_filter", "hinf_controller", "reference"} <= names
+    loop.create_simulator().AdvanceTo(0.01)  # an algebraic loop would throw here
+
+
+def test_simulate_writes_results(tmp_path):
+    r = simulate(reference="setpoint4", duration=0.2, out=tmp_path)
+    with np.load(tmp_path / "result.npz") as data:
+        assert set(data.files) == {"t", "x", "x_hat", "x_ref", "u", "V"}
+        assert data["t"].shape == (200,)
+        assert data["x"].shape == data["x_hat"].shape == data["x_ref"].shape == (200, 8)
+        assert data["u"].shape == (200, 4) and data["V"].shape == (200,)
+        np.testing.assert_array_equal(data["x"], r.x)
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    for key in ("rmse", "estimation_rmse", "convergence_time_s"):
+        assert list(metrics[key]) == [f"x{i}" for i in range(1, 9)]
+    for key in ("energy_share_percent", "max_abs_u"):
+        assert list(metrics[key]) == [f"u{i}" for i in range(1, 5)]
+    assert "controller_riccati_failures" in metrics["counters"]
+    for figure in ("states_x1_x3_x5_x7.png", "states_x2_x4_x6_x8.png", "inputs.png", "errors.png", "lyapunov.png"):
+        assert (tmp_path / figure).stat().st_size > 10_000
+    assert not [p for p in os.listdir(tmp_path) if p.endswith(".tmp")]  # atomic writes left nothing
+
+
+def test_meshcat_replay_is_self_contained(tmp_path):
+    from scara_drake.meshcat_utils import start_meshcat
+
+    meshcat = start_meshcat()
+    assert meshcat.web_url().startswith("http://localhost:")
+    simulate(reference="setpoint1", duration=0.3, meshcat=meshcat, out=tmp_path, figures=False)
+    html = (tmp_path / "replay.html").read_text()
+    assert len(html) > 1_000_000  # measured 2.4 MB: meshcat's JavaScript is inlined
+    assert "<script" in html and "http://localhost" not in html.split("<body")[0][:2000]
+
+
+def _cli(*args, timeout=300):
+    return subprocess.run([sys.executable, "-m", "scara_drake.cli", *args], capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def test_cli_simulate(tmp_path):
+    out = tmp_path / "run"
+    proc = _cli("simulate", "--controller", "hinf", "--reference", "setpoint3", "--duration", "0.3",
+                "--out", str(out), "--seed", "3", "--noise", "1e-5", "--m2-change", "0.2")
+    assert proc.returncode == 0, proc.stderr
+    assert "tracking RMSE" in proc.stdout
+    assert (out / "result.npz").is_file() and (out / "metrics.json").is_file()
+
+
+@pytest.mark.parametrize("args,message", [
+    (["--reference", "setpoint9"], "unknown reference 'setpoint9'"),
+    (["--duration", "-1"], "-1.0 must be finite and > 0"),
+    (["--noise", "-0.1"], "must be finite and >= 0"),
+    (["--m2-change", "-1.5"], "m2_change = -1.5"),
+    (["--reference", "missing.csv"], "reference file not found"),
+    (["--ts", "20"], "longer than the duration"),
+])
+def test_cli_bad_input_exits_2_without_traceback(tmp_path, args, message):
+    proc = _cli("simulate", "--out", str(tmp_path / "o"), "--duration", "1", *args)
+    assert proc.returncode == 2
+    assert message in proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def test_cli_unwritable_output_dir(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory")
+    proc = _cli("simulate", "--out", str(blocker / "sub"), "--duration", "0.1")
+    assert proc.returncode == 2 and "cannot be created" in proc.stderr

@@ -1,0 +1,165 @@
+"""Errata E20-E26: sections 4-5 (H-infinity control, the H-infinity Kalman filter) and the
+printed tables. Each test evaluates the printed form and shows that it fails where the
+corrected form works; docs/ERRATA.md quotes the numbers measured here."""
+
+import csv
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from scara_drake import ScaraModel
+from scara_drake.crosscheck import DrakeReference
+from scara_drake.riccati import RiccatiError, min_feasible_rho, solve_hinf_riccati
+from scara_drake.simulate import simulate
+from scara_drake.systems.hinf_controller import NonlinearHinfController, default_hinf_weights
+from scara_drake.systems.hinf_kalman_filter import discretize, rk4_step
+
+REFERENCE = Path(__file__).resolve().parents[2] / "shared" / "reference"
+
+
+@pytest.fixture(scope="module")
+def model():
+    return ScaraModel()
+
+
+@pytest.fixture(scope="module")
+def hold_runs():
+    """setpoint1 (a constant hold), 4 s, no noise: the printed law and the feedforward law."""
+    return {law: simulate(reference="setpoint1", duration=4.0, noise_std=0.0,
+                          controller_options={"law": law}) for law in ("paper", "feedforward")}
+
+
+def test_E20_printed_law_cannot_hold_the_quill(model, hold_runs):
+    """u = -K e (eq. 81/91) leaves the gravity force p4 g to the feedback: the quill settles
+    where -K_p e_p = G, i.e. e_p = -K_p^-1 G. Measured: quill error -0.1954 m (below its
+    whole 0.21 m stroke) against the prediction -0.1954 m; the feedforward law u = u_ref - K e
+    holds it to < 1e-6 m."""
+    paper, ff = hold_runs["paper"], hold_runs["feedforward"]
+    x_end = paper.x[-1]
+    controller = NonlinearHinfController(model)
+    A, B = model.jacobians(x_end, paper.u[-1])
+    P = solve_hinf_riccati(A, B, controller.Q, controller.R, controller.rho)
+    K = np.linalg.solve(controller.R, B.T @ P)
+    e_p = -np.linalg.solve(K[:, [0, 2, 4, 6]], model.gravity(x_end[[0, 2, 4, 6]]))
+    quill_error = x_end[4] - paper.x_ref[-1, 4]
+    assert quill_error == pytest.approx(e_p[2], rel=0.02)
+    assert quill_error < -0.15  # more than 0.15 m of sag
+    # the revolute joints, free of gravity, converge under either law
+    assert np.abs(paper.x[-1, [0, 2, 6]] - paper.x_ref[-1, [0, 2, 6]]).max() < 1e-4
+    assert np.abs(ff.x[-1] - ff.x_ref[-1]).max() < 1e-5
+    assert abs(ff.x[-1, 4] - ff.x_ref[-1, 4]) < 1e-6
+
+
+def test_E21_small_rho_is_infeasible_not_more_robust(model):
+    """Section 5.1 concludes global stability "by selecting rho sufficiently small"
+    (rho^2 < |e|_Q^2 / |d|^2); but eq. (82) has no stabilizing solution below a rho_min set
+    by Q and L. Measured with L = I, Q = q I, r = 0.01: rho_min = 1.03, 3.17, 10.0, 31.6 for
+    q = 1, 10, 100, 1000 (~sqrt(q)); for q >= 100 within 3 % for any r in [1e-4, 1]; with
+    the project's default weights (Q = diag(100, 1, ...), full R) rho_min = 1.75."""
+    x = np.array([0.3, 0.1, 0.5, -0.2, 0.1, 0.0, 0.2, 0.1])
+    A, B = model.jacobians(x, np.array([1.0, 1.0, 24.5, 0.0]))
+    for q in [100.0, 1000.0]:
+        rho_min = min_feasible_rho(A, B, q * np.eye(8), 0.01)
+        assert rho_min == pytest.approx(np.sqrt(q), rel=0.05)
+        for r in [1e-4, 1.0]:  # nearly independent of the input weight
+            assert min_feasible_rho(A, B, q * np.eye(8), r) == pytest.approx(rho_min, rel=0.05)
+        with pytest.raises(RiccatiError):
+            solve_hinf_riccati(A, B, q * np.eye(8), 0.01, 0.5 * rho_min)
+    Q, R, _ = default_hinf_weights(model)
+    assert min_feasible_rho(A, B, Q, R) == pytest.approx(1.75, rel=0.02)
+
+
+def test_E22_printed_kf_time_update_is_biased(model):
+    """eq. (104) x^-(k+1) = A(k) x(k) + B(k) u(k) with the discretized Jacobians drops the
+    affine term f(x*) + g(x*) u* - A x* - B u* of the linearization (eq. 19) (and writes the
+    true state x(k) where the estimate is meant). Measured one-step prediction error against
+    Drake's plant over Ts = 1 ms: printed 9.8e-3 (quill speed), the nonlinear RK4
+    propagation used by HinfKalmanFilter < 1e-9."""
+    ref = DrakeReference()
+    Ts = 1e-3
+    x = np.array([0.3, 0.5, 0.8, -0.4, 0.1, 0.05, 0.2, 1.0])
+    u = np.array([2.0, 1.0, 24.0, 0.01])
+    from pydrake.systems.analysis import Simulator
+
+    plant, context = ref.plant, ref.context
+    ref._set(x, u)
+    sim = Simulator(plant, context.Clone())
+    sim.get_mutable_integrator().set_target_accuracy(1e-13)
+    sim.AdvanceTo(Ts)
+    from scara_drake.state import paper_from_drake
+
+    x_true = paper_from_drake(plant.GetPositionsAndVelocities(sim.get_context()))
+    A, B = model.jacobians(x, u)
+    Phi = discretize(A, Ts)
+    Gamma = Ts * (np.eye(8) + 0.5 * A * Ts) @ B  # discretized B for a held u
+    printed = Phi @ x + Gamma @ u
+    nonlinear = rk4_step(model, x, u, Ts)
+    assert np.abs(printed - x_true).max() > 5e-3
+    assert np.abs(nonlinear - x_true).max() < 1e-9
+
+
+def test_E23_without_the_wrist_motor_the_wrist_angle_is_uncontrollable(model):
+    """Claim (i): "applicable when the number of control inputs is not equal to the robot's
+    number of DOFs". With the wrist actuator removed, nothing depends on theta4 and
+    theta4'' = theta1'' + theta2'' - (b4/p5) theta4': the mode of x7 (eigenvalue 0) is
+    uncontrollable (PBH rank 7 < 8), so eq. (82) has no stabilizing solution with x7 in the
+    error; without x7 it has one."""
+    x = np.array([0.3, 0.0, 0.5, 0.0, 0.1, 0.0, 0.2, 0.0])
+    A, B = model.jacobians(x, np.array([0.0, 0.0, 24.525, 0.0]))
+    B3 = B[:, :3]
+    assert np.linalg.matrix_rank(np.hstack([A, B3]), tol=1e-9) == 7  # PBH test at lambda = 0
+    assert np.linalg.matrix_rank(np.hstack([A, B]), tol=1e-9) == 8
+    Q, R, rho = default_hinf_weights(model)
+    with pytest.raises(RiccatiError):
+        solve_hinf_riccati(A, B3, Q, R[:3, :3], rho)
+    keep = np.array([True] * 6 + [False, True])
+    P = solve_hinf_riccati(A[np.ix_(keep, keep)], B3[keep], Q[keep], R[:3, :3], rho)
+    assert np.linalg.eigvalsh(P).min() > 0
+
+
+def test_E24_lemma_eq96_misses_P_and_a_transpose():
+    """eq. (96) prints 1/2 e^T L d + 1/2 d L^T P e - ...; eq. (98) (the one used) has
+    1/2 e^T P L d + 1/2 d^T L^T P e. The corrected left side minus the right side is
+    -1/2 |P e / rho - rho d|^2 <= 0; the printed one adds 1/2 e^T (I - P) d, which is positive
+    near d = P e / rho^2 when P < I (measured: up to +0.72 at rho = 2)."""
+    rng = np.random.default_rng(0)
+    n, rho = 8, 2.0
+    P = np.diag(rng.uniform(0.1, 0.5, n))
+    L = np.eye(n)
+    worst_printed = worst_corrected = -np.inf
+    for _ in range(2000):
+        e = rng.standard_normal(n)
+        d = P @ e / rho**2 + 0.01 * rng.standard_normal(n)
+        common = -(1 / (2 * rho**2)) * e @ P @ L @ L.T @ P @ e - 0.5 * rho**2 * d @ d
+        printed = 0.5 * e @ L @ d + 0.5 * d @ L.T @ P @ e + common
+        corrected = 0.5 * e @ P @ L @ d + 0.5 * d @ L.T @ P @ e + common
+        worst_printed = max(worst_printed, printed)
+        worst_corrected = max(worst_corrected, corrected)
+    assert worst_corrected <= 1e-9  # (98): always <= 0 (a completed square)
+    assert worst_printed > 0  # the printed left side is not bounded by 1/2 rho^2 |d|^2
+
+
+def _table(name):
+    with open(REFERENCE / name) as fh:
+        rows = [r for r in csv.reader(fh) if r and not r[0].startswith("#")]
+    return rows[0], {r[0]: np.array([float(v) for v in r[1:]]) for r in rows[1:]}
+
+
+@pytest.mark.skipif(not REFERENCE.is_dir(), reason="../shared/reference is not beside the repository")
+def test_E25_printed_tables_disagree_with_themselves():
+    """Table II's 0 % row should be Table I's test 3 (same run, no change of m2), and Table
+    VII's 0 % row Table VI's test 3. Printed: x5 0.0617 vs 0.0547 (H-inf); x4 0.2354 vs
+    0.2554, x5 0.1898 vs 0.1896, x7 0.2381 vs 0.2781 (flatness). Table II's x1 column is also
+    not monotonic at 50 % (0.0295 between 0.0286 and 0.0284)."""
+    header, t1 = _table("paper_table01_hinf_rmse_nominal.csv")
+    _, t2 = _table("paper_table02_hinf_rmse_m2_change.csv")
+    _, t6 = _table("paper_table06_flat_rmse_nominal.csv")
+    _, t7 = _table("paper_table07_flat_rmse_m2_change.csv")
+    states = header[1:]
+    hinf_diff = [s for s, a, b in zip(states, t1["3"], t2["0"]) if a != b]
+    flat_diff = [s for s, a, b in zip(states, t6["3"], t7["0"]) if a != b]
+    assert hinf_diff == ["x3", "x5"]
+    assert flat_diff == ["x4", "x5", "x7"]
+    x1 = [t2[k][0] for k in ["40", "50", "60"]]
+    assert x1[1] > x1[0] > x1[2]
