@@ -17,7 +17,8 @@ $(STAMP): pyproject.toml | $(BIN)/python
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/scara-drake check-model
+	$(BIN)/scara-drake check-model --states 50
+	$(BIN)/scara-drake simulate --controller hinf --reference setpoint3 --out out/demo
 
 test: $(STAMP)
 	MPLBACKEND=Agg $(BIN)/python -m pytest -q
