@@ -11,6 +11,8 @@ with Drake's MultibodyPlant and the corrected form agreeing.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from scara_drake.parameters import ScaraParameters
@@ -36,6 +38,8 @@ class ScaraModel:
         self._p = self.params.p
         self._b = np.asarray(self.params.b, dtype=float)
         self._g = float(self.params.g)
+        self._p_floats = tuple(float(v) for v in self._p)
+        self._b_floats = tuple(float(v) for v in self._b)
 
     # ------------------------------------------------------------------ eq. (2)-(4)
     def mass_matrix(self, q) -> np.ndarray:
@@ -131,7 +135,25 @@ class ScaraModel:
 
     def inverse_dynamics(self, q, v, a) -> np.ndarray:
         """tau = M theta'' + C + G + d~ (eq. 1 solved for the torque)."""
-        return np.einsum("...ij,...j->...i", self.mass_matrix(q), _vec(a, 4, "a")) + self.bias(q, v)
+        q, v, a = _vec(q, 4, "q"), _vec(v, 4, "v"), _vec(a, 4, "a")
+        if q.ndim == v.ndim == a.ndim == 1:
+            return self._inverse_dynamics_one(q, v, a)
+        return np.einsum("...ij,...j->...i", self.mass_matrix(q), a) + self.bias(q, v)
+
+    def _inverse_dynamics_one(self, q, v, a):
+        """:meth:`inverse_dynamics` for one state in scalar arithmetic (the feedforward)."""
+        p1, p2, p3, p4, p5 = self._p_floats
+        b1, b2, b3, b4 = self._b_floats
+        s2, c2 = math.sin(q[1]), math.cos(q[1])
+        v1, v2, v3, v4 = float(v[0]), float(v[1]), float(v[2]), float(v[3])
+        a1, a2, a3, a4 = float(a[0]), float(a[1]), float(a[2]), float(a[3])
+        m12 = p3 + 0.5 * p2 * c2
+        return np.array([
+            (p1 + p2 * c2) * a1 + m12 * a2 - p5 * a4 - p2 * s2 * (v1 * v2 + 0.5 * v2 * v2) + b1 * v1,
+            m12 * a1 + p3 * a2 - p5 * a4 + 0.5 * p2 * s2 * v1 * v1 + b2 * v2,
+            p4 * a3 + p4 * self._g + b3 * v3,
+            -p5 * a1 - p5 * a2 + p5 * a4 + b4 * v4,
+        ])
 
     def f(self, x) -> np.ndarray:
         """Drift f(x) of eq. (12)-(13): f_odd = velocities, f_even = -M^-1 (C + G + d~)."""
@@ -148,8 +170,39 @@ class ScaraModel:
 
     def xdot(self, x, u) -> np.ndarray:
         """x' = f(x) + g(x) u, eq. (13)."""
-        q, v = split(_vec(x, 8, "x"))
+        x = _vec(x, 8, "x")
+        u = _vec(u, 4, "u")
+        if x.ndim == 1 and u.ndim == 1:
+            out = np.empty(8)
+            out[0::2] = x[1::2]
+            out[1::2] = self._accelerations_one(x, u)
+            return out
+        q, v = split(x)
         return join(v, self.accelerations(q, v, u))
+
+    def _accelerations_one(self, x, u):
+        """theta'' = M^-1 (u - h) for one state in scalar arithmetic (the filter's RK4)."""
+        p1, p2, p3, p4, p5 = self._p_floats
+        b1, b2, b3, b4 = self._b_floats
+        v1, v2, v3, v4 = float(x[1]), float(x[3]), float(x[5]), float(x[7])
+        s2, c2 = math.sin(x[2]), math.cos(x[2])
+        a = p1 + p2 * c2
+        b = p3 + 0.5 * p2 * c2
+        co11 = p3 * p5 - p5 * p5
+        co12 = -(b * p5 - p5 * p5)
+        co13 = -b * p5 + p3 * p5
+        inv_det = 1.0 / (a * co11 + b * co12 - p5 * co13)
+        co22 = a * p5 - p5 * p5
+        co23 = a * p5 - b * p5
+        co33 = a * p3 - b * b
+        r1 = float(u[0]) + p2 * s2 * (v1 * v2 + 0.5 * v2 * v2) - b1 * v1
+        r2 = float(u[1]) - 0.5 * p2 * s2 * v1 * v1 - b2 * v2
+        r3 = float(u[2]) - p4 * self._g - b3 * v3
+        r4 = float(u[3]) - b4 * v4
+        return ((co11 * r1 + co12 * r2 + co13 * r4) * inv_det,
+                (co12 * r1 + co22 * r2 + co23 * r4) * inv_det,
+                r3 / p4,
+                (co13 * r1 + co23 * r2 + co33 * r4) * inv_det)
 
     # ------------------------------------------------------------------ eq. (16)-(70)
     def jacobians(self, x, u):
@@ -169,8 +222,11 @@ class ScaraModel:
         Returns:
             (A, B) of shapes (..., 8, 8) and (..., 8, 4).
         """
-        q, v = split(_vec(x, 8, "x"))
+        x = _vec(x, 8, "x")
         u = _vec(u, 4, "u")
+        if x.ndim == 1 and u.ndim == 1:
+            return self._jacobians_one(x, u)
+        q, v = split(x)
         p2 = self._p[1]
         s2, c2 = np.sin(q[..., 1]), np.cos(q[..., 1])
         v1, v2 = v[..., 0], v[..., 1]
@@ -196,3 +252,54 @@ class ScaraModel:
         b = np.zeros(shape + (8, 4))
         b[..., VELOCITY_INDICES, :] = minv
         return a, b
+
+    def _jacobians_one(self, x, u):
+        """:meth:`jacobians` for one state, in scalar arithmetic: the same closed form,
+        without the per-call overhead of small numpy arrays (the controller's hot path;
+        tests/test_model.py checks it against the vectorized path)."""
+        p1, p2, p3, p4, p5 = self._p_floats
+        b1, b2, b3, b4 = self._b_floats
+        # the quill's rows are constant (theta3'' = (u3 - p4 g - b3 v3) / p4): no v3, u3 needed
+        v1, v2, v4 = float(x[1]), float(x[3]), float(x[7])
+        u1, u2, u4 = float(u[0]), float(u[1]), float(u[3])
+        s2, c2 = math.sin(x[2]), math.cos(x[2])
+        # M^-1 by cofactors of the (theta1, theta2, theta4) block, eq. (4); quill: 1/p4
+        a = p1 + p2 * c2
+        b = p3 + 0.5 * p2 * c2
+        co11 = p3 * p5 - p5 * p5
+        co12 = -(b * p5 - p5 * p5)
+        co13 = -b * p5 + p3 * p5
+        co22 = a * p5 - p5 * p5
+        co23 = a * p5 - b * p5
+        co33 = a * p3 - b * b
+        inv_det = 1.0 / (a * co11 + b * co12 - p5 * co13)
+        i11, i12, i14 = co11 * inv_det, co12 * inv_det, co13 * inv_det
+        i22, i24, i44 = co22 * inv_det, co23 * inv_det, co33 * inv_det
+        i33 = 1.0 / p4
+        # theta'' = M^-1 (u - h)
+        cv = v1 * v2 + 0.5 * v2 * v2
+        r1 = u1 + p2 * s2 * cv - b1 * v1
+        r2 = u2 - 0.5 * p2 * s2 * v1 * v1 - b2 * v2
+        r4 = u4 - b4 * v4
+        a1 = i11 * r1 + i12 * r2 + i14 * r4
+        a2 = i12 * r1 + i22 * r2 + i24 * r4
+        # w = dM/dtheta2 theta'' + dh/dtheta2
+        w1 = -p2 * s2 * (a1 + 0.5 * a2) - p2 * c2 * cv
+        w2 = -0.5 * p2 * s2 * a1 + 0.5 * p2 * c2 * v1 * v1
+        # dh/dtheta' (rows 1, 2 of the Coriolis part plus the friction diagonal)
+        h11, h12 = -p2 * s2 * v2 + b1, -p2 * s2 * (v1 + v2)
+        h21, h22 = p2 * s2 * v1, b2
+        A = np.zeros((8, 8))
+        A[0, 1] = A[2, 3] = A[4, 5] = A[6, 7] = 1.0
+        for row, (mi1, mi2, mi4) in ((1, (i11, i12, i14)), (3, (i12, i22, i24)), (7, (i14, i24, i44))):
+            A[row, 2] = -(mi1 * w1 + mi2 * w2)
+            A[row, 1] = -(mi1 * h11 + mi2 * h21)
+            A[row, 3] = -(mi1 * h12 + mi2 * h22)
+            A[row, 7] = -mi4 * b4
+        A[5, 5] = -i33 * b3
+        B = np.zeros((8, 4))
+        B[1, 0], B[1, 1], B[1, 3] = i11, i12, i14
+        B[3, 0], B[3, 1], B[3, 3] = i12, i22, i24
+        B[5, 2] = i33
+        B[7, 0], B[7, 1], B[7, 3] = i14, i24, i44
+        return A, B

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -39,6 +40,11 @@ class JointProfile:
     def evaluate(self, t):  # pragma: no cover - interface
         raise NotImplementedError
 
+    def evaluate_scalar(self, t: float):
+        """(q, qd, qdd) at one instant as floats."""
+        q, qd, qdd = self.evaluate(np.array(t))
+        return float(q), float(qd), float(qdd)
+
 
 @dataclass
 class Constant(JointProfile):
@@ -47,6 +53,9 @@ class Constant(JointProfile):
     def evaluate(self, t):
         z = np.zeros_like(t, dtype=float)
         return z + self.value, z, z
+
+    def evaluate_scalar(self, t: float):
+        return float(self.value), 0.0, 0.0
 
 
 @dataclass
@@ -66,6 +75,20 @@ class Steps(JointProfile):
             raise ReferenceError(f"steps: transition = {self.transition} must be > 0")
         if np.any(np.diff(self.times) < self.transition):
             raise ReferenceError("steps: step times must be increasing and at least one transition apart")
+
+    def evaluate_scalar(self, t: float):
+        q, qd, qdd = float(self.initial), 0.0, 0.0
+        previous = self.initial
+        for t0, value in zip(self.times, self.values):
+            s = min(max((t - t0) / self.transition, 0.0), 1.0)
+            delta = value - previous
+            previous = value
+            if s == 0.0:
+                break  # later steps have not started either
+            q += delta * (10 * s**3 - 15 * s**4 + 6 * s**5)
+            qd += delta * (30 * s**2 - 60 * s**3 + 30 * s**4) / self.transition
+            qdd += delta * (60 * s - 180 * s**2 + 120 * s**3) / self.transition**2
+        return q, qd, qdd
 
     def evaluate(self, t):
         t = np.asarray(t, dtype=float)
@@ -91,6 +114,17 @@ class Sines(JointProfile):
     amplitudes: list
     frequencies: list
     phases: list = field(default_factory=list)
+
+    def evaluate_scalar(self, t: float):
+        phases = self.phases or [0.0] * len(self.amplitudes)
+        q, qd, qdd = float(self.offset), 0.0, 0.0
+        for a, f, p in zip(self.amplitudes, self.frequencies, phases):
+            w = 2 * math.pi * f
+            s, c = math.sin(w * t + p), math.cos(w * t + p)
+            q += a * s
+            qd += a * w * c
+            qdd -= a * w * w * s
+        return q, qd, qdd
 
     def evaluate(self, t):
         t = np.asarray(t, dtype=float)
@@ -149,6 +183,9 @@ class ProfileTrajectory(Trajectory):
         self.x0 = None if x0 is None else np.asarray(x0, dtype=float)
 
     def evaluate(self, t):
+        if np.ndim(t) == 0:  # the simulation's case: one instant, plain floats
+            cols = [p.evaluate_scalar(float(t)) for p in self.profiles]
+            return tuple(np.array([c[k] for c in cols]) for k in range(3))
         t = np.asarray(t, dtype=float)
         cols = [p.evaluate(t) for p in self.profiles]
         return tuple(np.stack([c[k] for c in cols], axis=-1) for k in range(3))

@@ -23,6 +23,8 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.linalg as sla
+from scipy.linalg.lapack import dgees as _dgees
+from scipy.linalg.lapack import dtrsyl as _dtrsyl
 
 
 class RiccatiError(ValueError):
@@ -185,20 +187,49 @@ def min_feasible_rho(A, B, Q, R, L=None, lo: float = 1e-3, hi: float = 1e4, rtol
     return hi
 
 
+def _no_sort(wr, wi):  # dgees needs a callable even when it does not sort
+    return False
+
+
+def lyapunov(F, C):
+    """X with F^T X + X F = C: Bartels-Stewart with LAPACK ``dgees`` + ``dtrsyl`` called
+    directly (no argument checking; 8x8 in ~11 us against ~35 us for
+    ``scipy.linalg.solve_continuous_lyapunov``). Raises LinAlgError on failure."""
+    T, _, _, _, Z, _, info = _dgees(_no_sort, F, compute_v=1, sort_t=0, overwrite_a=0)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"dgees failed (info {info})")
+    Y, scale, info = _dtrsyl(T, T, Z.T @ C @ Z, trana="T", tranb="N", isgn=1)
+    if info < 0 or scale == 0:
+        raise np.linalg.LinAlgError(f"dtrsyl failed (info {info})")
+    return Z @ (Y / scale) @ Z.T
+
+
 class HinfRiccatiSolver:
     """Eq. (82) for fixed weights (Q, R, rho, L) and changing (A, B): the controller's
     per-step solver.
 
     Weights are validated once. :meth:`solve` warm-starts Newton-Kleinman iterations
-    from the previous solution (each a Lyapunov equation
-    (A - S P_k)^T P_{k+1} + P_{k+1} (A - S P_k) = -Q - P_k S P_k), validates the result
-    exactly like :func:`validate_hinf_solution` and falls back to the reference solver
-    (``fallback``, default scipy) when Newton does not converge or the result is invalid.
-    ``stats`` counts which path produced each solution.
+    from the previous solution P_k (each a Lyapunov equation
+    (A - S P_k)^T P_{k+1} + P_{k+1} (A - S P_k) = -Q - P_k S P_k) and accepts the result
+    only with a certificate:
+
+    * the Riccati residual is below ``newton_tol`` relative to the size of its terms;
+    * P = P^T > 0 (Cholesky);
+    * A - B K and A - 2 B K are Hurwitz, certified by Lyapunov's theorem: with P > 0,
+      W = -((A - B K)^T P + P (A - B K)) > 0 (Cholesky); for A - 2 B K the matrix W grows by
+      2 P B R^-1 B^T P >= 0. From eq. (82), W = Q + P L L^T P / rho^2 up to the residual, so
+      this holds whenever the residual is small and Q + P L L^T P / rho^2 > 0 (always for
+      L = I);
+    * P moved less than 10 % from the warm start, so Newton stayed on the same (stabilizing)
+      solution branch; otherwise the full :func:`validate_hinf_solution` (eigenvalues of
+      A - B K and A - S P) decides.
+
+    Anything else goes to the reference solver (``fallback``, default scipy, fully
+    validated). ``stats`` counts which path produced each solution.
     """
 
     def __init__(self, Q, R, rho, L=None, n: int = 8, m: int = 4, fallback: str = "scipy",
-                 newton_tol: float = 1e-10, max_newton: int = 6, warm_start: bool = True):
+                 newton_tol: float = 1e-6, max_newton: int = 6, warm_start: bool = True):
         self.Q = as_weight_matrix(Q, n, "Q", allow_semidefinite=True)
         self.R = as_weight_matrix(R, m, "R (the input weight r)")
         if not (np.isfinite(rho) and rho > 0):
@@ -212,6 +243,7 @@ class HinfRiccatiSolver:
         self.fallback = fallback
         self.Rinv = np.linalg.inv(self.R)
         self.LLt_rho2 = self.L @ self.L.T / self.rho**2
+        self._Q_size = float(np.abs(self.Q).max())
         self.newton_tol = newton_tol
         self.max_newton = max_newton
         self.warm_start = warm_start
@@ -222,47 +254,54 @@ class HinfRiccatiSolver:
 
     def gain(self, B, P):
         """K = R^-1 B^T P."""
-        return self.Rinv @ B.T @ P
-
-    def _valid(self, A, B, S, P):
-        if not np.all(np.isfinite(P)):
-            return False
-        residual = A.T @ P + P @ A + self.Q - P @ S @ P
-        size = 2 * np.abs(A.T @ P).max() + np.abs(self.Q).max() + np.abs(P @ S @ P).max()
-        if np.abs(residual).max() > 1e-7 * size:
-            return False
-        try:
-            np.linalg.cholesky(P)
-        except np.linalg.LinAlgError:
-            return False
-        K = self.gain(B, P)
-        return (np.linalg.eigvals(A - B @ K).real.max() < 0
-                and np.linalg.eigvals(A - S @ P).real.max() < 0)
+        return self.Rinv @ (B.T @ P)
 
     def _newton(self, A, S, P):
-        for k in range(self.max_newton):
+        """Newton-Kleinman from P (at least one step: the warm start is the last period's
+        solution, never this one's); returns (P, converged)."""
+        PSP = P @ S @ P
+        for _ in range(self.max_newton):
+            P = lyapunov(A - S @ P, -self.Q - PSP)
+            P = 0.5 * (P + P.T)
+            self.stats["newton_iterations"] += 1
             PSP = P @ S @ P
             AtP = A.T @ P
             residual = AtP + AtP.T + self.Q - PSP
-            size = 2 * np.abs(AtP).max() + np.abs(self.Q).max() + np.abs(PSP).max()
+            size = 2 * np.abs(AtP).max() + self._Q_size + np.abs(PSP).max()
             if np.abs(residual).max() <= self.newton_tol * size:
-                return P, k  # quadratic convergence: usually 1 step from the last period's P
-            P = sla.solve_continuous_lyapunov((A - S @ P).T, -self.Q - PSP)
-            P = 0.5 * (P + P.T)
-            self.stats["newton_iterations"] += 1
-        return P, None
+                return P, True  # quadratic convergence: usually 1 step from the last period's P
+        return P, False
+
+    def _certified(self, A, B, P):
+        """P > 0 and W = -((A - B K)^T P + P (A - B K)) > 0, by Cholesky. Then A - B K is
+        Hurwitz (Lyapunov), and so is A - 2 B K, whose W is larger by 2 P B R^-1 B^T P >= 0."""
+        try:
+            np.linalg.cholesky(P)
+            AclP = (A - B @ self.gain(B, P)).T @ P
+            np.linalg.cholesky(-(AclP + AclP.T))
+        except np.linalg.LinAlgError:
+            return False
+        return True
 
     def solve(self, A, B, P_guess=None):
         """The stabilizing P at (A, B); raises :class:`RiccatiError` if there is none."""
-        S = self.quadratic_term(B)
         if self.warm_start and P_guess is not None and np.all(np.isfinite(P_guess)):
+            S = self.quadratic_term(B)
             try:
-                P, iterations = self._newton(A, S, P_guess)
+                P, converged = self._newton(A, S, P_guess)
             except (np.linalg.LinAlgError, ValueError):
-                iterations = None
-            if iterations is not None and self._valid(A, B, S, P):
-                self.stats["newton"] += 1
-                return P
+                converged = False
+            if converged and np.all(np.isfinite(P)) and self._certified(A, B, P):
+                near = np.abs(P - P_guess).max() <= 0.1 * np.abs(P).max()
+                if not near:
+                    try:
+                        validate_hinf_solution(A, B, self.Q, self.R, self.rho, self.L, P)
+                        near = True
+                    except RiccatiError:
+                        near = False
+                if near:
+                    self.stats["newton"] += 1
+                    return P
         P = solve_hinf_riccati(A, B, self.Q, self.R, self.rho, self.L, method=self.fallback)
         self.stats["fallback"] += 1
         return P

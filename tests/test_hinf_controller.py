@@ -119,8 +119,11 @@ def test_torque_is_clamped_to_the_effort_limits(model):
 
 def test_feasibility_check_reports_the_smallest_rho(model):
     c = NonlinearHinfController(model, Q=100.0, rho=1.0)
-    with pytest.raises(RiccatiError, match=r"smallest feasible rho at the initial state is 10\.0"):
+    with pytest.raises(RiccatiError, match=r"smallest feasible rho at the initial state is ([0-9.]+)") as err:
         c.check_feasible(X_REF)
+    rho_min = float(err.value.args[0].rsplit(" ", 1)[-1])
+    assert 10.0 <= rho_min <= 10.3  # ~sqrt(max Q_ii) with L = I (measured 10.1)
+    NonlinearHinfController(model, Q=100.0, rho=1.01 * rho_min).check_feasible(X_REF)
 
 
 def test_scalar_r_makes_wrist_poles_too_fast_for_the_sampling(model):

@@ -85,11 +85,29 @@ def test_f_plus_g_u_equals_drake_time_derivatives(model, ref, samples):
         assert _rel(o, ref.xdot(x, u)) <= 1e-12
 
 
+def test_single_state_xdot_equals_the_vectorized_path(model, samples):
+    xs, us = samples
+    batch = model.xdot(xs, us)
+    for k in range(len(xs)):
+        assert np.abs(model.xdot(xs[k], us[k]) - batch[k]).max() <= 1e-13 * np.abs(batch[k]).max()
+
+
+def test_single_state_inverse_dynamics_equals_the_vectorized_path(model, samples):
+    xs, us = samples
+    q, v = split(xs)
+    a = model.accelerations(q, v, us)
+    batch = model.inverse_dynamics(q, v, a)
+    for k in range(len(xs)):
+        assert np.abs(model.inverse_dynamics(q[k], v[k], a[k]) - batch[k]).max() <= 1e-12 * np.abs(batch[k]).max()
+
+
 def test_inverse_dynamics_inverts_forward_dynamics(model, samples):
     xs, us = samples
     q, v = split(xs)
     a = model.accelerations(q, v, us)
     assert np.abs(model.inverse_dynamics(q, v, a) - us).max() <= 1e-12 * np.abs(us).max()
+    for k in range(20):  # the scalar path too
+        assert np.abs(model.inverse_dynamics(q[k], v[k], a[k]) - us[k]).max() <= 1e-11 * np.abs(us).max()
 
 
 @pytest.mark.parametrize("method", ["taylor", "autodiff"])
@@ -114,12 +132,15 @@ def test_jacobians_equal_central_differences(model, samples):
         assert _rel(bi, fb) <= 1e-6
 
 
-def test_jacobian_batch_equals_single_calls(model, samples):
+def test_single_state_fast_path_equals_the_vectorized_path(model, samples):
+    """One state takes the scalar code path (the controller's); a batch the numpy one.
+    Measured max relative difference over 200 states: 4e-15."""
     xs, us = samples
-    a, b = model.jacobians(xs[:5], us[:5])
-    for k in range(5):
+    a, b = model.jacobians(xs, us)
+    for k in range(len(xs)):
         ak, bk = model.jacobians(xs[k], us[k])
-        assert np.array_equal(a[k], ak) and np.array_equal(b[k], bk)
+        assert np.abs(ak - a[k]).max() <= 1e-13 * np.abs(a[k]).max()
+        assert np.abs(bk - b[k]).max() <= 1e-13 * np.abs(b[k]).max()
 
 
 def test_a_detects_a_wrong_model():

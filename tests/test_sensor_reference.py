@@ -56,6 +56,18 @@ def test_setpoints_are_inside_limits_start_off_reference_and_are_consistent(name
     np.testing.assert_allclose((qd[2:] - qd[:-2]) / (2 * h), qdd[1:-1], atol=2e-2 * max(1, np.abs(qdd).max()))
 
 
+@pytest.mark.parametrize("name", setpoint_names())
+def test_scalar_and_vector_evaluation_agree(name):
+    traj = setpoint(name)
+    t = np.linspace(0.0, traj.duration, 301)
+    q, qd, qdd = traj.evaluate(t)
+    for k in range(0, 301, 7):
+        qs, qds, qdds = traj.evaluate(float(t[k]))
+        np.testing.assert_allclose(qs, q[k], rtol=1e-13, atol=1e-15)
+        np.testing.assert_allclose(qds, qd[k], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(qdds, qdd[k], rtol=1e-12, atol=1e-10)
+
+
 def test_eight_distinct_setpoints():
     names = setpoint_names()
     assert names == [f"setpoint{k}" for k in range(1, 9)]

@@ -122,6 +122,7 @@ class NonlinearHinfController(LeafSystem):
         self._K = self.DeclareDiscreteState(n * m)
         self._P = self.DeclareDiscreteState(n * n)
         self._stats = self.DeclareDiscreteState(len(HINF_COUNTERS))
+        self._full = bool(self.tracked.all() and self.actuated.all())
         self.feedforward_midpoint = bool(feedforward_midpoint)
         self._a_prev = self.DeclareDiscreteState(4)  # a_ref of the previous update
         self.DeclareStateOutputPort("u", self._u)
@@ -159,6 +160,8 @@ class NonlinearHinfController(LeafSystem):
 
     def _reduced(self, A, B):
         """A, B restricted to the tracked states and the existing actuators."""
+        if self._full:
+            return A, B
         t = self.tracked
         return A[np.ix_(t, t)], B[np.ix_(t, self.actuated)]
 
