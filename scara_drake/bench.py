@@ -1,0 +1,240 @@
+"""Benchmarks (issue #6): every figure and every ratio is measured in the same run.
+
+``scara-drake bench [--json FILE] [--quick]`` prints three tables:
+
+1. the controller update (Jacobian + Riccati + gain) along a recorded closed-loop
+   trajectory: the project's fast path against the reference path (same analytic Jacobian,
+   scipy's Riccati solver, full validation), the naive Drake path
+   (``FirstOrderTaylorApproximation`` + ``scipy.linalg.solve_continuous_are``), Drake autodiff
+   for the Jacobian alone, and python-control/slycot ``care`` when installed;
+2. closed-loop speed: simulated seconds per wall second of 10 s runs at 1 kHz;
+3. sweep scaling: wall time of ``reproduce --quick`` with 1 and 2 workers, when that
+   command exists.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import time
+
+import numpy as np
+
+TARGETS = {"update_median_us": 60.0, "update_p99_us": 200.0, "loop_realtime_factor": 10.0,
+           "speedup_vs_naive": 15.0}
+
+
+def _timed(fn, items, repeat=1):
+    times = []
+    out = None
+    for item in items:
+        for _ in range(repeat):
+            t0 = time.perf_counter()
+            out = fn(*item)
+            times.append(time.perf_counter() - t0)
+    t = np.array(times) * 1e6
+    return {"median_us": float(np.median(t)), "p99_us": float(np.percentile(t, 99)),
+            "mean_us": float(t.mean()), "n": int(t.size)}, out
+
+
+def recorded_trajectory(duration: float = 2.5, reference: str = "setpoint5"):
+    """(x_hat, u) pairs of a real closed-loop run: what the controller linearizes at."""
+    from scara_drake.simulate import simulate
+
+    r = simulate(reference=reference, duration=duration, noise_std=1e-5, figures=False)
+    return r.x_hat, np.vstack([np.zeros((1, 4)), r.u[:-1]])  # u(t - Ts) at each update
+
+
+def bench_controller_update(n_updates: int = 2000, naive_updates: int = 300):
+    from pydrake.systems.framework import OutputPortSelection
+    from pydrake.systems.primitives import FirstOrderTaylorApproximation
+
+    from scara_drake.crosscheck import DrakeReference
+    from scara_drake.model import ScaraModel
+    from scara_drake.riccati import HinfRiccatiSolver, as_weight_matrix, hinf_gain, solve_hinf_riccati
+    from scara_drake.state import drake_from_paper, paper_matrix_from_drake
+    from scara_drake.systems.hinf_controller import default_hinf_weights
+
+    model = ScaraModel()
+    Q, R, rho = default_hinf_weights(model)
+    Q = as_weight_matrix(Q, 8, "Q", allow_semidefinite=True)
+    x_hat, u_prev = recorded_trajectory(duration=max(n_updates, naive_updates) / 1000.0 + 0.01)
+    items = list(zip(x_hat[:n_updates], u_prev[:n_updates]))
+    rows = {}
+
+    solver = HinfRiccatiSolver(Q, R, rho)
+    state = {"P": None}
+
+    def fast(x, u):
+        A, B = model.jacobians(x, u)
+        state["P"] = solver.solve(A, B, state["P"])
+        return solver.gain(B, state["P"])
+
+    fast(*items[0])  # the very first solve has no warm start: not a per-step cost
+    rows["fast: analytic Jacobian + warm Newton-Kleinman + certificate"], _ = _timed(fast, items)
+    rows["fast: analytic Jacobian + warm Newton-Kleinman + certificate"]["newton_share"] = (
+        solver.stats["newton"] / max(1, solver.stats["newton"] + solver.stats["fallback"]))
+
+    def reference(x, u):
+        A, B = model.jacobians(x, u)
+        return hinf_gain(B, R, solve_hinf_riccati(A, B, Q, R, rho))
+
+    rows["reference: analytic Jacobian + scipy CARE (validated)"], _ = _timed(reference, items[:naive_updates])
+
+    ref = DrakeReference()
+    port = ref.plant.get_actuation_input_port()
+    import scipy.linalg as sla
+
+    def naive(x, u):
+        ref.plant.SetPositionsAndVelocities(ref.context, drake_from_paper(x))
+        port.FixValue(ref.context, u)
+        lin = FirstOrderTaylorApproximation(ref.plant, ref.context, input_port_index=port.get_index(),
+                                            output_port_index=OutputPortSelection.kNoOutput)
+        A = paper_matrix_from_drake(lin.A())
+        B = paper_matrix_from_drake(lin.B(), columns=False)
+        P = sla.solve_continuous_are(A, np.hstack([B, np.eye(8)]), Q,
+                                     sla.block_diag(R / 2, -(rho**2) * np.eye(8)))
+        return np.linalg.solve(R, B.T @ P)
+
+    rows["naive Drake: FirstOrderTaylorApproximation + scipy CARE"], _ = _timed(naive, items[:naive_updates])
+    rows["Jacobian only: analytic"], _ = _timed(lambda x, u: model.jacobians(x, u), items)
+    rows["Jacobian only: Drake autodiff"], _ = _timed(ref.autodiff, items[:naive_updates])
+    try:
+        import control
+
+        def slycot_care(x, u):
+            A, B = model.jacobians(x, u)
+            P, _, _ = control.care(A, np.hstack([B, np.eye(8)]), Q,
+                                   sla.block_diag(R / 2, -(rho**2) * np.eye(8)))
+            return np.linalg.solve(R, B.T @ P)
+
+        rows["python-control/slycot care + analytic Jacobian"], _ = _timed(slycot_care, items[:naive_updates])
+    except ImportError:
+        rows["python-control/slycot care + analytic Jacobian"] = {"skipped": "python-control/slycot not installed"}
+    except Exception as err:  # slycot refuses the indefinite weight on some versions
+        rows["python-control/slycot care + analytic Jacobian"] = {"skipped": f"failed: {err}"}
+
+    # accuracy of the fast path in this run
+    solver2 = HinfRiccatiSolver(Q, R, rho)
+    P = None
+    worst = 0.0
+    for k, (x, u) in enumerate(items[:n_updates]):
+        A, B = model.jacobians(x, u)
+        P = solver2.solve(A, B, P)
+        if k % 50 == 0:
+            K_ref = hinf_gain(B, R, solve_hinf_riccati(A, B, Q, R, rho))
+            worst = max(worst, float(np.abs(solver2.gain(B, P) - K_ref).max() / np.abs(K_ref).max()))
+    return rows, worst
+
+
+def bench_closed_loop(duration: float = 10.0):
+    from scara_drake.closed_loop import CONTROLLERS
+    from scara_drake.simulate import simulate
+
+    rows = {}
+    for name, controller in (("H-inf + KF", "hinf"), ("flatness + KF", "flatness"),
+                             ("computed torque + KF", "computed-torque")):
+        if controller not in CONTROLLERS:
+            rows[name] = {"skipped": f"controller {controller!r} not available"}
+            continue
+        r = simulate(controller=controller, reference="setpoint3", duration=duration, noise_std=1e-5,
+                     figures=False)
+        rows[name] = {"simulated_s": duration, "wall_s": r.wall_time_s, "realtime_factor": duration / r.wall_time_s}
+    return rows
+
+
+def bench_sweep():
+    try:
+        from scara_drake import reproduce  # noqa: F401
+    except ImportError:
+        return {"skipped": "scara-drake reproduce is not implemented yet (issue #5)"}
+    rows = {}
+    for jobs in (1, 2):
+        t0 = time.perf_counter()
+        reproduce.run_reproduce(out=None, quick=True, jobs=jobs, use_cache=False)
+        rows[f"{jobs} worker(s)"] = {"wall_s": time.perf_counter() - t0}
+    if all("wall_s" in v for v in rows.values()):
+        rows["speedup"] = rows["1 worker(s)"]["wall_s"] / rows["2 worker(s)"]["wall_s"]
+    return rows
+
+
+def run(quick: bool = False) -> dict:
+    n = 400 if quick else 2000
+    update, worst = bench_controller_update(n_updates=n, naive_updates=100 if quick else 300)
+    fast = update["fast: analytic Jacobian + warm Newton-Kleinman + certificate"]
+    naive = update["naive Drake: FirstOrderTaylorApproximation + scipy CARE"]
+    loop = bench_closed_loop(duration=2.0 if quick else 10.0)
+    sweep = {"skipped": "not run with --quick"} if quick else bench_sweep()
+    hinf = loop.get("H-inf + KF", {})
+    results = {
+        "machine": {"python": platform.python_version(), "processor": platform.processor() or platform.machine()},
+        "controller_update": update,
+        "fast_path_max_relative_gain_error": worst,
+        "closed_loop": loop,
+        "sweep": sweep,
+        "ratios": {
+            "speedup_vs_naive": naive["median_us"] / fast["median_us"],
+            "speedup_vs_reference": update["reference: analytic Jacobian + scipy CARE (validated)"]["median_us"]
+            / fast["median_us"],
+            "jacobian_autodiff_over_analytic": update["Jacobian only: Drake autodiff"]["median_us"]
+            / update["Jacobian only: analytic"]["median_us"],
+        },
+        "targets": TARGETS,
+    }
+    results["targets_met"] = {
+        "update_median_us": fast["median_us"] <= TARGETS["update_median_us"],
+        "update_p99_us": fast["p99_us"] <= TARGETS["update_p99_us"],
+        "loop_realtime_factor": hinf.get("realtime_factor", 0.0) >= TARGETS["loop_realtime_factor"],
+        "speedup_vs_naive": results["ratios"]["speedup_vs_naive"] >= TARGETS["speedup_vs_naive"],
+    }
+    return results
+
+
+def format_table(results: dict) -> str:
+    lines = ["controller update (Jacobian + Riccati + gain), along a recorded setpoint5 run",
+             f"{'path':<64}{'median us':>11}{'p99 us':>10}{'n':>7}{'x fast':>9}"]
+    fast = results["controller_update"]["fast: analytic Jacobian + warm Newton-Kleinman + certificate"]
+    for name, row in results["controller_update"].items():
+        if "skipped" in row:
+            lines.append(f"{name:<64}  ({row['skipped']})")
+            continue
+        ratio = row["median_us"] / fast["median_us"]
+        lines.append(f"{name:<64}{row['median_us']:>11.1f}{row['p99_us']:>10.1f}{row['n']:>7}{ratio:>8.1f}x")
+    worst = results["fast_path_max_relative_gain_error"]
+    lines.append(f"fast path: max relative gain error vs the reference path {worst:.1e}")
+    lines.append("")
+    lines.append("closed loop, setpoint3 at 1 kHz, noise 1e-5")
+    lines.append(f"{'loop':<30}{'simulated s':>12}{'wall s':>10}{'x real time':>13}")
+    for name, row in results["closed_loop"].items():
+        if "skipped" in row:
+            lines.append(f"{name:<30}  ({row['skipped']})")
+        else:
+            lines.append(f"{name:<30}{row['simulated_s']:>12.1f}{row['wall_s']:>10.2f}{row['realtime_factor']:>12.1f}x")
+    lines.append("")
+    sweep = results["sweep"]
+    if "skipped" in sweep:
+        lines.append(f"sweep scaling: {sweep['skipped']}")
+    else:
+        for name, row in sweep.items():
+            lines.append(f"reproduce --quick, {name}: {row['wall_s']:.1f} s" if isinstance(row, dict)
+                         else f"reproduce --quick speedup 1 -> 2 workers: {row:.2f}x")
+    lines.append("")
+    r, t, met = results["ratios"], results["targets"], results["targets_met"]
+
+    def verdict(key):
+        return "met" if met[key] else "NOT met"
+
+    lines.append("targets: " + "; ".join([
+        f"update median {fast['median_us']:.1f} us (<= {t['update_median_us']:.0f}: {verdict('update_median_us')})",
+        f"p99 {fast['p99_us']:.1f} us (<= {t['update_p99_us']:.0f}: {verdict('update_p99_us')})",
+        f"{r['speedup_vs_naive']:.1f}x the naive path (>= {t['speedup_vs_naive']:.0f}: "
+        f"{'met' if met['speedup_vs_naive'] else 'NOT met'})",
+        f"H-inf loop {results['closed_loop'].get('H-inf + KF', {}).get('realtime_factor', 0):.1f}x real time "
+        f"(>= {t['loop_realtime_factor']:.0f}: {'met' if met['loop_realtime_factor'] else 'NOT met'})"]))
+    return "\n".join(lines)
+
+
+def write_json(results: dict, path) -> None:
+    from scara_drake.io import atomic_write_json
+
+    atomic_write_json(path, json.loads(json.dumps(results, default=float)))

@@ -1,0 +1,76 @@
+"""The fast control step is the reference one, to stated tolerances (issue #6, item 3).
+
+Speed itself is measured by ``scara-drake bench``, not asserted here: these tests check
+that the fast path computes the same thing, and that the bench produces its figures.
+"""
+
+import json
+
+import numpy as np
+import pytest
+
+from scara_drake import ScaraModel
+from scara_drake.bench import format_table, recorded_trajectory
+from scara_drake.riccati import HinfRiccatiSolver, hinf_gain, lyapunov, solve_hinf_riccati
+from scara_drake.simulate import simulate
+from scara_drake.systems.hinf_controller import default_hinf_weights
+
+
+def test_lapack_lyapunov_solves_the_equation():
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        F = rng.standard_normal((8, 8)) - 4 * np.eye(8)
+        C = rng.standard_normal((8, 8))
+        C = C + C.T
+        X = lyapunov(F, C)
+        assert np.abs(F.T @ X + X @ F - C).max() < 1e-12 * max(1, np.abs(X).max())
+
+
+def test_fast_riccati_step_equals_the_reference_along_a_real_run():
+    """Along a recorded setpoint5 run (x_hat, u(t - Ts)) the warm-started, certified Newton
+    step gives the gain of scipy's validated solution to 5e-7 relative (measured), bound 5e-6;
+    every step took the fast path."""
+    model = ScaraModel()
+    Q, R, rho = default_hinf_weights(model)
+    solver = HinfRiccatiSolver(Q, R, rho)
+    x_hat, u_prev = recorded_trajectory(duration=1.0)
+    P = None
+    worst = 0.0
+    for k, (x, u) in enumerate(zip(x_hat, u_prev)):
+        A, B = model.jacobians(x, u)
+        P = solver.solve(A, B, P)
+        if k % 20 == 0:
+            P_ref = solve_hinf_riccati(A, B, Q, R, rho)
+            K_ref = hinf_gain(B, solver.R, P_ref)
+            worst = max(worst, np.abs(solver.gain(B, P) - K_ref).max() / np.abs(K_ref).max())
+    assert worst < 5e-6
+    assert solver.stats["fallback"] == 1  # only the first solve, which has no warm start
+
+
+def test_closed_loop_is_unchanged_by_the_fast_path():
+    """setpoint3, 3 s: the fast path against scipy's solver at every step. Measured: states
+    within 9e-7, torques within 5e-6 N m (of 27); bounds 1e-5 and 1e-4."""
+    fast = simulate(reference="setpoint3", duration=3.0, noise_std=1e-5)
+    slow = simulate(reference="setpoint3", duration=3.0, noise_std=1e-5, controller_options={"warm_start": False})
+    assert np.abs(fast.x - slow.x).max() < 1e-5
+    assert np.abs(fast.u - slow.u).max() < 1e-4
+
+
+def test_bench_quick_reports_figures_and_ratios_of_the_same_run(tmp_path):
+    import subprocess
+    import sys
+
+    out = tmp_path / "bench.json"
+    proc = subprocess.run([sys.executable, "-m", "scara_drake.cli", "bench", "--quick", "--json", str(out)],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    results = json.loads(out.read_text())
+    update = results["controller_update"]
+    fast = update["fast: analytic Jacobian + warm Newton-Kleinman + certificate"]
+    naive = update["naive Drake: FirstOrderTaylorApproximation + scipy CARE"]
+    assert fast["n"] >= 400 and fast["median_us"] > 0
+    assert results["ratios"]["speedup_vs_naive"] == pytest.approx(naive["median_us"] / fast["median_us"])
+    assert results["closed_loop"]["H-inf + KF"]["realtime_factor"] > 0
+    assert set(results["targets_met"]) == set(results["targets"])
+    assert "targets:" in proc.stdout and "x fast" in proc.stdout
+    assert format_table(results).splitlines()[0] == proc.stdout.splitlines()[0]
