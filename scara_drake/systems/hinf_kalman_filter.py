@@ -84,6 +84,7 @@ class HinfKalmanFilter(LeafSystem):
         self.Rinv = np.linalg.inv(self.Rn)
         self.C = C_POSITIONS
         self.CtRinvC = self.C.T @ self.Rinv @ self.C
+        self.CtRinv = self.C.T @ self.Rinv
         x0 = np.zeros(8) if x0 is None else np.asarray(x0, dtype=float)
         self.P0 = as_weight_matrix(np.tile([1e-4, 1e-2], 4) if P0 is None else P0, 8, "P0")
         self._cache_key = None
@@ -102,31 +103,34 @@ class HinfKalmanFilter(LeafSystem):
 
     # ---------------------------------------------------------------- the recursion
     def time_update(self, x, P, u):
-        """eq. (104), with the nonlinear propagation of the estimate (E22)."""
+        """eq. (104), with the nonlinear propagation of the estimate (E22): RK4 over Ts.
+        (A one-evaluation Taylor step with the Jacobian was tried: 1e-3 off RK4 at large
+        torques on the light wrist, so RK4 stays.)"""
         A, _ = self.model.jacobians(x, u)
         Phi = discretize(A, self.Ts)
         return rk4_step(self.model, x, u, self.Ts), Phi @ P @ Phi.T + self.Qn
 
     def measurement_update(self, x_prior, P_prior, y, theta=None):
-        """eq. (103). Returns (x, P, theta_ok)."""
-        theta = self.theta if theta is None else theta
-        n = 8
-        ok = True
-        if theta > 0 and not self._theta_ok(P_prior, theta):
-            theta, ok = 0.0, False
-        D = np.linalg.inv(np.eye(n) - theta * self.W @ P_prior + self.CtRinvC @ P_prior)
-        K = P_prior @ D @ self.C.T @ self.Rinv
-        x = x_prior + K @ (y - self.C @ x_prior)
-        P = P_prior @ D
-        return x, 0.5 * (P + P.T), ok
+        """eq. (103). Returns (x, P, theta_ok).
 
-    def _theta_ok(self, P_prior, theta):
-        M = np.linalg.inv(P_prior) - theta * self.W + self.CtRinvC
-        try:
-            np.linalg.cholesky(0.5 * (M + M.T))
-            return True
-        except np.linalg.LinAlgError:
-            return False
+        Computed in the equivalent information form: with
+        M = P^-^-1 - theta W + C^T R^-1 C, D = [I - theta W P^- + C^T R^-1 C P^-]^-1 = (M P^-)^-1,
+        so P^- D = M^-1 and K = P^- D C^T R^-1 = M^-1 C^T R^-1. The Cholesky factorization
+        of M is the positivity check of section 5.2; if it fails the step uses theta = 0.
+        """
+        theta = self.theta if theta is None else theta
+        info = np.linalg.inv(P_prior) + self.CtRinvC
+        M, ok = info, True
+        if theta > 0:
+            try:
+                np.linalg.cholesky(info - theta * self.W)
+                M = info - theta * self.W
+            except np.linalg.LinAlgError:
+                ok = False
+        P = np.linalg.inv(M)
+        P = 0.5 * (P + P.T)
+        x = x_prior + (P @ self.CtRinv) @ (y - x_prior[POSITION_INDICES])
+        return x, P, ok
 
     def check_theta(self, x, u=None, steps: int = 2000):
         """Raise :class:`ThetaTooLargeError` if theta violates the positivity condition of
