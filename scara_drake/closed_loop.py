@@ -28,7 +28,7 @@ from scara_drake.systems.hinf_kalman_filter import HinfKalmanFilter
 from scara_drake.systems.reference_source import ReferenceSource
 from scara_drake.systems.sensor import PositionSensor
 
-CONTROLLERS = ("hinf",)
+CONTROLLERS = ("hinf", "flatness", "computed-torque", "lqr", "pd")
 
 
 def make_controller(name: str, model: ScaraModel, Ts: float, options: dict | None = None):
@@ -38,6 +38,16 @@ def make_controller(name: str, model: ScaraModel, Ts: float, options: dict | Non
         from scara_drake.systems.hinf_controller import NonlinearHinfController
 
         return NonlinearHinfController(model, Ts=Ts, **options)
+    if name == "flatness":
+        from scara_drake.systems.flatness_controller import FlatnessController
+
+        return FlatnessController(model, Ts=Ts, **options)
+    if name in ("computed-torque", "lqr", "pd"):
+        from scara_drake.systems import baselines
+
+        cls = {"computed-torque": baselines.ComputedTorqueController, "lqr": baselines.LqrController,
+               "pd": baselines.PdGravityController}[name]
+        return cls(model, Ts=Ts, **options)
     raise ValueError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")
 
 
@@ -63,6 +73,20 @@ class ClosedLoop:
     integrator: str = "runge_kutta3:fixed"
     integrator_step: float | None = None
     integrator_accuracy: float = 1e-6
+    faults: list = field(default_factory=list)
+    actuators: object = None
+    joint_limits: object = None
+
+    def counters(self, context) -> dict:
+        """Every run-time counter of the diagram's systems, from a root context."""
+        out = {}
+        for prefix, system in (("controller", self.controller), ("kf", self.estimator),
+                               ("", self.actuators), ("", self.joint_limits)):
+            if system is None or not hasattr(system, "counters"):
+                continue
+            values = system.counters(system.GetMyContextFromRoot(context))
+            out.update({f"{prefix}_{k}" if prefix else k: v for k, v in values.items()})
+        return out
 
     def create_context(self, x0=None, x_hat0=None):
         """A root context with the true robot's parameters and the initial state set."""
@@ -102,7 +126,8 @@ def build_closed_loop(*, controller: str = "hinf", reference="setpoint1", urdf=N
                       controller_options: dict | None = None, kf_options: dict | None = None,
                       x0=None, meshcat=None, log: bool = True, integrator: str = "runge_kutta3:fixed",
                       integrator_step: float | None = None, integrator_accuracy: float = 1e-6,
-                      plant_time_step: float = 0.0) -> ClosedLoop:
+                      plant_time_step: float = 0.0, reference_source=None, faults=(),
+                      joint_limits: bool = True) -> ClosedLoop:
     """Build plant (MultibodyPlant + SceneGraph from the URDF) -> sensor -> H-inf KF ->
     controller -> plant, with the reference source, loggers and, if ``meshcat`` is given,
     a MeshcatVisualizer.
@@ -122,6 +147,15 @@ def build_closed_loop(*, controller: str = "hinf", reference="setpoint1", urdf=N
         integrator: Drake integration scheme for a continuous plant, ``:fixed`` for fixed
             steps of ``integrator_step`` (default Ts/2).
         plant_time_step: > 0 makes the plant a discrete MultibodyPlant (SAP) instead.
+        faults: injected faults (strings or :class:`~scara_drake.faults.Fault`), see
+            :mod:`scara_drake.faults`; torque limits add an ``actuators`` stage.
+        joint_limits: enforce the URDF joint limits on the continuous plant with
+            :class:`~scara_drake.systems.joint_limits.JointLimitForces` (a discrete plant
+            enforces them itself).
+        reference_source: a System with output ports ``x_ref`` (8) and ``a_ref`` (4) to use
+            instead of a ReferenceSource playing ``reference`` (e.g. the live
+            :class:`~scara_drake.teleop.TeleopReference`); ``reference`` then only gives
+            the default ``x0`` and ``ClosedLoop.trajectory``.
     """
     if not (np.isfinite(Ts) and Ts > 0):
         raise ValueError(f"Ts = {Ts!r}: the sampling period must be > 0")
@@ -138,14 +172,17 @@ def build_closed_loop(*, controller: str = "hinf", reference="setpoint1", urdf=N
         x0 = trajectory.x0 if getattr(trajectory, "x0", None) is not None else trajectory.state(0.0)
     x0 = np.asarray(x0, dtype=float)
 
+    from scara_drake.faults import parse_faults
+
+    faults = parse_faults(faults)
     builder = DiagramBuilder()
     plant, scene_graph = add_scara_plant(builder, urdf, time_step=plant_time_step)
-    sensor = builder.AddSystem(PositionSensor(noise_std=noise_std, seed=seed, Ts=Ts))
+    sensor = builder.AddSystem(PositionSensor(noise_std=noise_std, seed=seed, Ts=Ts, faults=faults))
     kf_opts = {"R": max(float(np.max(noise_std)) ** 2, 1e-10)}
     kf_opts.update(kf_options or {})
     estimator = builder.AddSystem(HinfKalmanFilter(model, Ts=Ts, x0=x0, **kf_opts))
     ctrl = builder.AddSystem(make_controller(controller, model, Ts, controller_options))
-    source = builder.AddSystem(ReferenceSource(trajectory))
+    source = builder.AddSystem(reference_source if reference_source is not None else ReferenceSource(trajectory))
 
     builder.Connect(plant.get_state_output_port(), sensor.get_input_port(0))
     builder.Connect(sensor.GetOutputPort("y"), estimator.GetInputPort("y"))
@@ -153,7 +190,22 @@ def build_closed_loop(*, controller: str = "hinf", reference="setpoint1", urdf=N
     builder.Connect(estimator.GetOutputPort("x_hat"), ctrl.GetInputPort("x_hat"))
     builder.Connect(source.GetOutputPort("x_ref"), ctrl.GetInputPort("x_ref"))
     builder.Connect(source.GetOutputPort("a_ref"), ctrl.GetInputPort("a_ref"))
-    builder.Connect(ctrl.GetOutputPort("u"), plant.get_actuation_input_port())
+    actuators = None
+    if any(f.kind == "torque-limit" for f in faults):
+        from scara_drake.systems.actuator import ActuatorLimiter
+
+        actuators = builder.AddSystem(ActuatorLimiter(nominal.effort_limit, faults, Ts))
+        builder.Connect(ctrl.GetOutputPort("u"), actuators.GetInputPort("u_cmd"))
+        builder.Connect(actuators.GetOutputPort("u"), plant.get_actuation_input_port())
+    else:
+        builder.Connect(ctrl.GetOutputPort("u"), plant.get_actuation_input_port())
+    limits = None
+    if joint_limits and plant_time_step == 0:
+        from scara_drake.systems.joint_limits import JointLimitForces
+
+        limits = builder.AddSystem(JointLimitForces(model, Ts=Ts))
+        builder.Connect(plant.get_state_output_port(), limits.GetInputPort("plant_state"))
+        builder.Connect(limits.GetOutputPort("generalized_force"), plant.get_applied_generalized_force_input_port())
 
     loggers = {}
     if log:
@@ -178,4 +230,5 @@ def build_closed_loop(*, controller: str = "hinf", reference="setpoint1", urdf=N
                       trajectory=trajectory, model=model, true_params=true_params, Ts=Ts, x0=x0,
                       loggers=loggers, meshcat=meshcat, visualizer=visualizer,
                       integrator=integrator, integrator_step=integrator_step,
-                      integrator_accuracy=integrator_accuracy)
+                      integrator_accuracy=integrator_accuracy, faults=faults, actuators=actuators,
+                      joint_limits=limits)

@@ -39,6 +39,10 @@ class SimulationResult:
     def metrics(self) -> dict:
         m = compute_metrics(self.t, self.x, self.x_hat, self.x_ref, self.u)
         m["counters"] = dict(self.counters)
+        Ts = float(self.config.get("Ts", 1e-3))
+        m["saturation_time_s"] = self.counters.get("controller_saturated_updates", 0) * Ts
+        m["time_at_joint_limits_s"] = {f"q{j}": self.counters.get(f"joint{j}_at_limit_updates", 0) * Ts
+                                       for j in range(1, 5)}
         m["wall_time_s"] = self.wall_time_s
         duration = float(self.t[-1] - self.t[0] + (self.t[1] - self.t[0])) if len(self.t) > 1 else 0.0
         m["realtime_factor"] = duration / self.wall_time_s if self.wall_time_s > 0 else None
@@ -78,7 +82,7 @@ def simulate(*, controller: str = "hinf", reference="setpoint1", duration: float
              seed: int = 0, noise_std: float = 0.0, m2_change: float = 0.0, Ts: float = 1e-3,
              controller_options: dict | None = None, kf_options: dict | None = None,
              urdf=None, true_params=None, x0=None, meshcat=None, out=None, figures: bool = True,
-             progress=None, integrator: str = "runge_kutta3:fixed") -> SimulationResult:
+             progress=None, integrator: str = "runge_kutta3:fixed", faults=()) -> SimulationResult:
     """Simulate the closed loop built by :func:`build_closed_loop` and collect the samples.
 
     Args:
@@ -88,11 +92,13 @@ def simulate(*, controller: str = "hinf", reference="setpoint1", duration: float
         out: folder for result.npz, metrics.json, figures (and replay.html).
         progress: optional callable ``progress(t, duration)`` called about every 0.5 s
             of simulated time.
+        faults: injected faults, e.g. ``["sensor-nan:joint=2:t=3.0"]`` (:mod:`scara_drake.faults`).
     """
     loop = build_closed_loop(controller=controller, reference=reference, urdf=urdf,
                              true_params=true_params, m2_change=m2_change, noise_std=noise_std,
                              seed=seed, Ts=Ts, controller_options=controller_options,
-                             kf_options=kf_options, x0=x0, meshcat=meshcat, integrator=integrator)
+                             kf_options=kf_options, x0=x0, meshcat=meshcat, integrator=integrator,
+                             faults=faults)
     if duration is None:
         duration = loop.trajectory.duration or 10.0
     if not (np.isfinite(duration) and duration > 0):
@@ -134,17 +140,14 @@ def simulate(*, controller: str = "hinf", reference="setpoint1", duration: float
     _, x_ref = log("x_ref")
     _, u = log("u")
     _, V = log("V")
-    counters = {f"controller_{k}": v for k, v in
-                loop.controller.counters(loop.controller.GetMyContextFromRoot(context)).items()}
-    counters.update({f"kf_{k}": v for k, v in
-                     loop.estimator.counters(loop.estimator.GetMyContextFromRoot(context)).items()})
+    counters = loop.counters(context)
     result = SimulationResult(
         t=times[:n], x=paper_from_drake(x[:n]), x_hat=x_hat[:n], x_ref=x_ref[:n],
         u=u[1:n + 1], V=V[1:n + 1, 0], counters=counters, wall_time_s=wall,
         config=_config(controller=controller, reference=loop.trajectory.name, duration=n * Ts,
                        seed=seed, noise_std=noise_std, m2_change=m2_change, Ts=Ts,
                        controller_options=controller_options or {}, kf_options=kf_options or {},
-                       urdf=urdf, integrator=integrator))
+                       urdf=urdf, integrator=integrator, faults=[f.describe() for f in loop.faults]))
     if out is not None:
         result.save(out, figures=figures)
         if meshcat is not None:

@@ -25,16 +25,21 @@ def model():
 
 @pytest.fixture(scope="module")
 def hold_runs():
-    """setpoint1 (a constant hold), 4 s, no noise: the printed law and the feedforward law."""
-    return {law: simulate(reference="setpoint1", duration=4.0, noise_std=0.0,
+    """A constant hold with the quill high in its stroke (0.205 m, so that the sag stays above
+    the lower stop), 4 s, no noise: the printed law and the feedforward law."""
+    from scara_drake.reference import Constant, ProfileTrajectory
+
+    hold = ProfileTrajectory("quill_high_hold", [Constant(0.5), Constant(0.8), Constant(0.205), Constant(0.6)],
+                             duration=4.0, x0=[0.2, 0, 0.5, 0, 0.15, 0, 0.3, 0])
+    return {law: simulate(reference=hold, duration=4.0, noise_std=0.0,
                           controller_options={"law": law}) for law in ("paper", "feedforward")}
 
 
 def test_E20_printed_law_cannot_hold_the_quill(model, hold_runs):
     """u = -K e (eq. 81/91) leaves the gravity force p4 g to the feedback: the quill settles
-    where -K_p e_p = G, i.e. e_p = -K_p^-1 G. Measured: quill error -0.1954 m (below its
-    whole 0.21 m stroke) against the prediction -0.1954 m; the feedforward law u = u_ref - K e
-    holds it to < 1e-6 m."""
+    where -K_p e_p = G, i.e. e_p = -K_p^-1 G. Measured: quill error -0.1954 m (from 0.205 m down
+    to 0.0096 m, nearly the whole 0.21 m stroke) against the prediction -0.1954 m; the
+    feedforward law u = u_ref - K e holds it to < 1e-6 m."""
     paper, ff = hold_runs["paper"], hold_runs["feedforward"]
     x_end = paper.x[-1]
     controller = NonlinearHinfController(model)
@@ -45,6 +50,7 @@ def test_E20_printed_law_cannot_hold_the_quill(model, hold_runs):
     quill_error = x_end[4] - paper.x_ref[-1, 4]
     assert quill_error == pytest.approx(e_p[2], rel=0.02)
     assert quill_error < -0.15  # more than 0.15 m of sag
+    assert x_end[4] > 0  # it settles above the lower stop (the transient touches it for 14 ms)
     # the revolute joints, free of gravity, converge under either law
     assert np.abs(paper.x[-1, [0, 2, 6]] - paper.x_ref[-1, [0, 2, 6]]).max() < 1e-4
     assert np.abs(ff.x[-1] - ff.x_ref[-1]).max() < 1e-5

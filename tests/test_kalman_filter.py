@@ -27,7 +27,7 @@ def _context(kf, y, u=U, steps=0):
     kf.GetInputPort("y").FixValue(context, y)
     kf.GetInputPort("u").FixValue(context, u)
     if steps:
-        context.SetDiscreteState(2, [steps, 0, 0])
+        context.SetDiscreteState(2, [steps] + [0] * (len(KF_COUNTERS) - 1))
     return context
 
 
@@ -106,14 +106,57 @@ def test_too_large_theta_at_run_time_falls_back_and_counts(model):
     assert np.all(np.isfinite(state.get_vector(0).get_value()))
 
 
-def test_nonfinite_measurement_is_rejected(model):
-    kf = HinfKalmanFilter(model, x0=X0)
-    y = X0[[0, 2, 4, 6]].copy()
+def _stats(state):
+    return dict(zip(KF_COUNTERS, state.get_vector(2).get_value()))
+
+
+def test_nonfinite_channel_is_rejected_and_the_others_used(model):
+    kf = HinfKalmanFilter(model, x0=X0, R=1e-6)
+    y = X0[[0, 2, 4, 6]] + 1e-3
     y[1] = np.nan
     state = kf.EvalUniquePeriodicDiscreteUpdate(_context(kf, y, steps=2))
-    stats = dict(zip(KF_COUNTERS, state.get_vector(2).get_value()))
-    assert stats["rejected_measurements"] == 1
+    assert _stats(state)["rejected_measurements"] == 1 and _stats(state)["dropouts"] == 0
+    # by hand: eq. (103) with C and R restricted to the three finite channels
+    x_prior, P_prior = kf.time_update(X0, kf.P0, U)
+    keep = [0, 2, 3]
+    C, Rinv = C_POSITIONS[keep], np.linalg.inv(kf.Rn[np.ix_(keep, keep)])
+    D = np.linalg.inv(np.eye(8) - kf.theta * kf.W @ P_prior + C.T @ Rinv @ C @ P_prior)
+    x_expected = x_prior + P_prior @ D @ C.T @ Rinv @ (y[keep] - C @ x_prior)
+    np.testing.assert_allclose(state.get_vector(0).get_value(), x_expected, rtol=1e-10)
+
+
+def test_dropout_is_predict_only(model):
+    kf = HinfKalmanFilter(model, x0=X0)
+    state = kf.EvalUniquePeriodicDiscreteUpdate(_context(kf, np.full(4, np.nan), steps=2))
+    assert _stats(state)["dropouts"] == 1
     np.testing.assert_allclose(state.get_vector(0).get_value(), rk4_step(model, X0, U, kf.Ts), rtol=1e-12)
+    P_prior = kf.time_update(X0, kf.P0, U)[1]
+    np.testing.assert_allclose(state.get_vector(1).get_value().reshape(8, 8), P_prior, rtol=1e-12)
+
+
+def test_spike_is_gated(model):
+    """A 0.05 m jump on the quill is ~10^3 standard deviations of the innovation: gated."""
+    kf = HinfKalmanFilter(model, x0=X0, R=1e-10, P0=np.tile([1e-10, 1e-6], 4))
+    x_prior = kf.time_update(X0, kf.P0, U)[0]
+    y = x_prior[[0, 2, 4, 6]].copy()
+    y[2] += 0.05
+    state = kf.EvalUniquePeriodicDiscreteUpdate(_context(kf, y, steps=2))
+    assert _stats(state)["gated_measurements"] == 1
+    assert abs(state.get_vector(0).get_value()[4] - x_prior[4]) < 1e-9  # the spike did not move the quill
+    assert state.get_vector(3).get_value()[2] == 1  # one gated sample in a row on channel 3
+
+
+def test_gated_channel_resyncs_after_a_run_of_rejections(model):
+    kf = HinfKalmanFilter(model, x0=X0, R=1e-10, P0=np.tile([1e-10, 1e-6], 4), resync_after=3)
+    x_prior = kf.time_update(X0, kf.P0, U)[0]
+    y = x_prior[[0, 2, 4, 6]].copy()
+    y[2] += 0.05
+    context = _context(kf, y, steps=2)
+    context.SetDiscreteState(3, [0, 0, 3, 0])  # channel 3 already gated 3 times in a row
+    state = kf.EvalUniquePeriodicDiscreteUpdate(context)
+    assert _stats(state)["gate_resyncs"] == 1 and _stats(state)["gated_measurements"] == 0
+    # accepted: with prior and noise variances equal (1e-10) the estimate moves half of the 0.05 jump
+    assert state.get_vector(0).get_value()[4] - x_prior[4] > 0.02
 
 
 def test_estimates_velocities_from_positions(model):

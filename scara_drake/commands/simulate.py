@@ -27,6 +27,14 @@ def add_parser(sub):
                    help="visualize in Meshcat and write a self-contained replay.html")
     p.add_argument("--meshcat-host", default="localhost",
                    help="interface Meshcat listens on (default localhost; others warn)")
+    p.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                   help="inject a fault, e.g. sensor-nan:joint=2:t=3.0, dropout:t=2..2.5, "
+                        "torque-limit:joint=1:value=5 (repeatable; see scara_drake/faults.py)")
+    p.add_argument("--urdf", default=None, help="robot URDF (default: the packaged one)")
+    p.add_argument("--rho", type=float, default=None, help="H-inf attenuation level rho (default 20)")
+    p.add_argument("--r", type=float, default=None,
+                   help="H-inf scalar input weight r (R = r I, the paper's form; default: the per-joint R)")
+    p.add_argument("--kf-theta", type=float, default=None, help="H-inf Kalman filter theta (default 0.01)")
     p.set_defaults(func=run)
 
 
@@ -59,9 +67,21 @@ def run(args) -> int:
     def progress(t, total):
         print(f"\r  simulated {t:6.2f} / {total:.2f} s", end="", file=sys.stderr, flush=True)
 
+    options = None
+    if args.controller == "hinf":
+        options = {"law": args.law}
+        if args.rho is not None:
+            options["rho"] = args.rho
+        if args.r is not None:
+            if not args.r > 0:
+                raise ValueError(f"r = {args.r}: the input weight must be > 0")
+            options["R"] = args.r
+    elif args.rho is not None or args.r is not None:
+        raise ValueError(f"--rho and --r are H-inf weights; controller {args.controller!r} has none")
+    kf_options = None if args.kf_theta is None else {"theta": args.kf_theta}
     result = simulate(controller=args.controller, reference=args.reference, duration=args.duration,
                       seed=args.seed, noise_std=args.noise, m2_change=args.m2_change, Ts=args.ts,
-                      controller_options={"law": args.law} if args.controller == "hinf" else None,
+                      controller_options=options, kf_options=kf_options, urdf=args.urdf, faults=args.fault,
                       meshcat=meshcat, out=out, progress=progress if sys.stderr.isatty() else None)
     if sys.stderr.isatty():
         print(file=sys.stderr)

@@ -222,7 +222,8 @@ class NonlinearHinfController(LeafSystem):
         clipped = np.clip(u, -self.u_limit, self.u_limit)
         if np.any(clipped != u):
             stats[3] += 1
-        V = 0.5 * e @ P @ e
+        with np.errstate(all="ignore"):  # a diverged estimate gives inf here; it is replaced below
+            V = 0.5 * e @ P @ e
         discrete_state.get_mutable_vector(self._u).SetFromVector(clipped)
         discrete_state.get_mutable_vector(self._V).SetFromVector([V if np.isfinite(V) else 0.0])
         discrete_state.get_mutable_vector(self._K).SetFromVector(K.ravel())

@@ -9,7 +9,8 @@ from scara_drake.riccati import as_weight_matrix
 from scara_drake.state import POSITION_INDICES
 
 #: Counters kept in the filter's discrete state (reported in metrics.json).
-KF_COUNTERS = ("updates", "rejected_measurements", "theta_violations")
+KF_COUNTERS = ("updates", "rejected_measurements", "theta_violations", "gated_measurements", "dropouts",
+               "gate_resyncs", "resets")
 
 #: C of eq. (79): the sensor measures theta1..theta4 = x1, x3, x5, x7.
 C_POSITIONS = np.eye(8)[POSITION_INDICES]
@@ -59,14 +60,24 @@ class HinfKalmanFilter(LeafSystem):
     x(k) at the sampling instant t_k (direct feedthrough from ``y`` and ``u``; the
     controller's ``u`` is a held state, so there is no algebraic loop).
 
-    Measurements that are not finite are rejected (predict-only step) and counted.
+    Bad measurements never enter the estimate: a channel that is NaN or Inf is rejected
+    (``rejected_measurements``), a sample with no finite channel is a dropout (predict-only,
+    ``dropouts``), and innovation gating rejects a finite channel whose innovation exceeds
+    ``gate`` standard deviations of S = C P^- C^T + R (a spike, ``gated_measurements``). The
+    measurement update then uses the remaining channels only. A channel gated ``resync_after``
+    samples in a row is accepted again (``gate_resyncs``): a spike lasts a sample or two, a
+    run of large innovations means the estimate has drifted, and a filter must not lock
+    itself out of its sensor. If the recursion breaks down numerically (a singular or
+    non-finite covariance, e.g. after a long unmodelled torque fault), the filter restarts
+    from the measured positions with P0 (``resets``) instead of emitting garbage.
+
     theta must keep P^-(k)^-1 - theta W + C^T R^-1 C positive definite; a step where it
     does not falls back to theta = 0 and is counted (``theta_violations``);
     :meth:`check_theta` refuses such a theta at configuration time.
     """
 
     def __init__(self, model, *, Ts: float = 1e-3, theta: float = 0.01, W=None, Q=None, R=None,
-                 x0=None, P0=None):
+                 x0=None, P0=None, gate: float = 10.0, resync_after: int = 5):
         super().__init__()
         self.set_name("hinf_kalman_filter")
         if not (np.isfinite(Ts) and Ts > 0):
@@ -87,6 +98,10 @@ class HinfKalmanFilter(LeafSystem):
         self.CtRinv = self.C.T @ self.Rinv
         x0 = np.zeros(8) if x0 is None else np.asarray(x0, dtype=float)
         self.P0 = as_weight_matrix(np.tile([1e-4, 1e-2], 4) if P0 is None else P0, 8, "P0")
+        if not gate > 0:
+            raise ValueError(f"gate = {gate!r}: the innovation gate (in standard deviations) must be > 0")
+        self.gate = float(gate)
+        self.resync_after = int(resync_after)
         self._cache_key = None
         self._cache_value = None
 
@@ -95,6 +110,7 @@ class HinfKalmanFilter(LeafSystem):
         self._x = self.DeclareDiscreteState(x0)
         self._P = self.DeclareDiscreteState(self.P0.ravel())
         self._stats = self.DeclareDiscreteState(len(KF_COUNTERS))
+        self._gated_run = self.DeclareDiscreteState(4)  # consecutive gated samples per channel
         self.DeclareVectorOutputPort(
             "x_hat", BasicVector(8), self._calc_x_hat,
             prerequisites_of_calc={self.xd_ticket(), self._y.ticket(), self._u.ticket()})
@@ -110,8 +126,9 @@ class HinfKalmanFilter(LeafSystem):
         Phi = discretize(A, self.Ts)
         return rk4_step(self.model, x, u, self.Ts), Phi @ P @ Phi.T + self.Qn
 
-    def measurement_update(self, x_prior, P_prior, y, theta=None):
-        """eq. (103). Returns (x, P, theta_ok).
+    def measurement_update(self, x_prior, P_prior, y, theta=None, channels=None):
+        """eq. (103), with the measured channels ``channels`` (default all). Returns
+        (x, P, theta_ok).
 
         Computed in the equivalent information form: with
         M = P^-^-1 - theta W + C^T R^-1 C, D = [I - theta W P^- + C^T R^-1 C P^-]^-1 = (M P^-)^-1,
@@ -119,7 +136,15 @@ class HinfKalmanFilter(LeafSystem):
         of M is the positivity check of section 5.2; if it fails the step uses theta = 0.
         """
         theta = self.theta if theta is None else theta
-        info = np.linalg.inv(P_prior) + self.CtRinvC
+        if channels is None or np.all(channels):
+            CtRinvC, CtRinv, innovation = self.CtRinvC, self.CtRinv, y - x_prior[POSITION_INDICES]
+        else:
+            C = self.C[channels]
+            Rinv = np.linalg.inv(self.Rn[np.ix_(channels, channels)])
+            CtRinv = C.T @ Rinv
+            CtRinvC = CtRinv @ C
+            innovation = y[channels] - x_prior[POSITION_INDICES][channels]
+        info = np.linalg.inv(P_prior) + CtRinvC
         M, ok = info, True
         if theta > 0:
             try:
@@ -129,8 +154,19 @@ class HinfKalmanFilter(LeafSystem):
                 ok = False
         P = np.linalg.inv(M)
         P = 0.5 * (P + P.T)
-        x = x_prior + (P @ self.CtRinv) @ (y - x_prior[POSITION_INDICES])
+        x = x_prior + (P @ CtRinv) @ innovation
         return x, P, ok
+
+    def screen(self, x_prior, P_prior, y, gated_run):
+        """Which channels to use: finite, and inside the innovation gate unless the channel
+        has been gated ``resync_after`` times in a row. Returns (use, nonfinite, gated, resync)."""
+        finite = np.isfinite(y)
+        S = P_prior[POSITION_INDICES, POSITION_INDICES] + np.diag(self.Rn)
+        with np.errstate(invalid="ignore"):
+            outside = finite & (np.abs(y - x_prior[POSITION_INDICES]) > self.gate * np.sqrt(S))
+        resync = outside & (gated_run >= self.resync_after)
+        gated = outside & ~resync
+        return finite & ~gated, ~finite, gated, resync
 
     def check_theta(self, x, u=None, steps: int = 2000):
         """Raise :class:`ThetaTooLargeError` if theta violates the positivity condition of
@@ -160,31 +196,46 @@ class HinfKalmanFilter(LeafSystem):
         x = state.get_vector(self._x).get_value()
         P = state.get_vector(self._P).get_value().reshape(8, 8)
         steps = state.get_vector(self._stats).get_value()[0]
+        gated_run = state.get_vector(self._gated_run).get_value()
         y = self._y.Eval(context)
         u = self._u.Eval(context)
-        key = (context.get_time(), x.tobytes(), P.tobytes(), y.tobytes(), u.tobytes(), steps)
+        key = (context.get_time(), x.tobytes(), P.tobytes(), y.tobytes(), u.tobytes(), steps, gated_run.tobytes())
         if key == self._cache_key:
             return self._cache_value
         if steps > 0:  # the first sample has no previous period to propagate over
-            x, P = self.time_update(x, P, u)
-        rejected = not np.all(np.isfinite(y))
-        theta_ok = True
-        if not rejected:
-            x, P, theta_ok = self.measurement_update(x, P, y)
+            with np.errstate(all="ignore"):  # a diverged estimate is caught below, not warned about
+                x, P = self.time_update(x, P, u)
+        x_last = state.get_vector(self._x).get_value()
+        use, nonfinite, gated, resync = self.screen(x, P, y, gated_run)
+        theta_ok, reset = True, False
+        if use.any():
+            try:
+                x, P, theta_ok = self.measurement_update(x, P, y, channels=use)
+            except np.linalg.LinAlgError:
+                reset = True
+        if reset or not (np.all(np.isfinite(x)) and np.all(np.isfinite(P))):
+            reset = True
+            x = x_last.copy() if np.all(np.isfinite(x_last)) else np.zeros(8)
+            x[POSITION_INDICES] = np.where(np.isfinite(y), y, x[POSITION_INDICES])
+            P = self.P0.copy()
+        events = {"rejected": bool(nonfinite.any()), "dropout": bool(nonfinite.all()), "gated": bool(gated.any()),
+                  "resync": bool(resync.any()), "theta_ok": theta_ok, "reset": reset,
+                  "gated_run": np.where(gated, gated_run + 1, 0.0)}
         self._cache_key = key
-        self._cache_value = (x, P, rejected, theta_ok)
+        self._cache_value = (x, P, events)
         return self._cache_value
 
     def _calc_x_hat(self, context, output):
         output.SetFromVector(self._estimate(context)[0])
 
     def _update(self, context, discrete_state):
-        x, P, rejected, theta_ok = self._estimate(context)
+        x, P, ev = self._estimate(context)
         stats = context.get_discrete_state(self._stats).get_value().copy()
-        stats += [1, rejected, not theta_ok]
+        stats += [1, ev["rejected"], not ev["theta_ok"], ev["gated"], ev["dropout"], ev["resync"], ev["reset"]]
         discrete_state.get_mutable_vector(self._x).SetFromVector(x)
         discrete_state.get_mutable_vector(self._P).SetFromVector(P.ravel())
         discrete_state.get_mutable_vector(self._stats).SetFromVector(stats)
+        discrete_state.get_mutable_vector(self._gated_run).SetFromVector(ev["gated_run"])
 
     def counters(self, context) -> dict:
         values = context.get_discrete_state(self._stats).get_value()

@@ -3,6 +3,8 @@
 import numpy as np
 from pydrake.systems.framework import BasicVector, LeafSystem
 
+from scara_drake.faults import corrupt_measurement
+
 _BLOCK = 4096
 
 
@@ -11,12 +13,13 @@ class PositionSensor(LeafSystem):
 
     Input ``plant_state`` (8, Drake's [q; v] order); output ``y`` (4). The noise is
     white Gaussian with standard deviation ``noise_std`` (scalar or one per joint), held
-    over each sampling interval k = floor(t / Ts). Sample k is a pure function of
+    over each sampling interval k = floor(t / Ts), then corrupted by the injected sensor
+    faults (``faults``, :mod:`scara_drake.faults`). Sample k is a pure function of
     ``(seed, k)`` (drawn in blocks of 4096 from a generator seeded with (seed, block)), so
     results do not depend on how often or in which order the port is evaluated.
     """
 
-    def __init__(self, noise_std=0.0, seed: int = 0, Ts: float = 1e-3):
+    def __init__(self, noise_std=0.0, seed: int = 0, Ts: float = 1e-3, faults=()):
         super().__init__()
         self.set_name("sensor")
         std = np.broadcast_to(np.asarray(noise_std, dtype=float), (4,)).copy()
@@ -27,6 +30,7 @@ class PositionSensor(LeafSystem):
         self.noise_std = std
         self.seed = int(seed)
         self.Ts = float(Ts)
+        self.faults = [f for f in faults if f.kind != "torque-limit"]
         self._blocks = {}
         self._state = self.DeclareVectorInputPort("plant_state", 8)
         self.DeclareVectorOutputPort("y", BasicVector(4), self._calc_y,
@@ -50,4 +54,8 @@ class PositionSensor(LeafSystem):
 
     def _calc_y(self, context, output):
         q = self._state.Eval(context)[:4]
-        output.SetFromVector(q + self.noise(self.sample_index(context.get_time())))
+        k = self.sample_index(context.get_time())
+        y = q + self.noise(k)
+        if self.faults:
+            y = corrupt_measurement(y, k * self.Ts, self.faults)  # faults act per sample, too
+        output.SetFromVector(y)

@@ -1,0 +1,102 @@
+"""``scara-drake montecarlo``: robustness of a controller to a perturbed real robot.
+
+Each run draws a true robot around the URDF's nominal one (all four masses x U(0.4, 1.6),
+a payload of U(0, 2) kg on the tool, every friction coefficient x U(0.5, 1.5)) while the
+controller and the filter keep the nominal model, simulates one setpoint test, and counts
+whether it tracks within the stated bound: the worst second-half position RMSE (rad or m)
+below ``bound``. Draws are seeded per run (seed, run index), so a run's robot does not depend
+on how many runs there are; results are cached, so an interrupted study resumes.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from scara_drake.cache import ResultCache
+from scara_drake.executor import run_all
+from scara_drake.experiments import VARIANTS, RunSpec
+from scara_drake.io import atomic_write_json, atomic_write_text, ensure_writable_dir
+
+MASS_RANGE = (0.4, 1.6)
+PAYLOAD_RANGE = (0.0, 2.0)
+FRICTION_RANGE = (0.5, 1.5)
+
+
+def draw_robot(seed: int, index: int) -> dict:
+    """The perturbation of run ``index``: ScaraParameters.scaled keys plus ``payload`` [kg]."""
+    rng = np.random.default_rng([seed, index])
+    masses = rng.uniform(*MASS_RANGE, 4)
+    friction = rng.uniform(*FRICTION_RANGE, 4)
+    changes = {f"m{i + 1}": float(masses[i]) for i in range(4)}
+    changes.update({f"b{i + 1}": float(friction[i]) for i in range(4)})
+    changes["payload"] = float(rng.uniform(*PAYLOAD_RANGE))
+    return changes
+
+
+def plan(runs: int, seed: int = 0, variant: str = "hinf-ff", reference: str = "setpoint3",
+         duration: float = 5.0, noise_std: float = 1e-5):
+    if runs < 1:
+        raise ValueError(f"runs = {runs}: must be >= 1")
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown controller {variant!r}; choose one of {', '.join(VARIANTS)}")
+    return [RunSpec(variant, reference, duration, 0.0, noise_std, seed + i, true_params=draw_robot(seed, i),
+                    decimate=50) for i in range(runs)]
+
+
+def summarize(results, bound: float) -> dict:
+    rows = []
+    for r in results:
+        m = r["metrics"]
+        worst = max(m["rmse_second_half"][k] for k in ("x1", "x3", "x5", "x7"))
+        rows.append({"seed": r["spec"]["seed"], "robot": r["spec"]["true_params"], "worst_position_rmse": worst,
+                     "finite": m["finite"], "saturation_time_s": m.get("saturation_time_s", 0.0),
+                     "riccati_failures": m["counters"].get("controller_riccati_failures", 0)})
+    within = [row for row in rows if row["finite"] and row["worst_position_rmse"] <= bound]
+    ordered = sorted(rows, key=lambda row: -row["worst_position_rmse"] if row["finite"] else -np.inf)
+    return {
+        "runs": len(rows),
+        "bound_rad_or_m": bound,
+        "fraction_within_bound": len(within) / len(rows) if rows else 0.0,
+        "median_worst_position_rmse": float(np.median([r["worst_position_rmse"] for r in rows])) if rows else None,
+        "worst_cases": ordered[:5],
+        "all": rows,
+    }
+
+
+def progress_bar(done: int, total: int, width: int = 30) -> str:
+    filled = int(round(width * done / max(total, 1)))
+    return f"[{'#' * filled}{'.' * (width - filled)}] {done}/{total}"
+
+
+def run_montecarlo(out, runs: int, jobs: int = 1, scheduler=None, seed: int = 0, variant: str = "hinf-ff",
+                   reference: str = "setpoint3", duration: float = 5.0, bound: float = 1e-2, progress=print):
+    out = ensure_writable_dir(out)
+    specs = plan(runs, seed, variant, reference, duration)
+    state = {"done": 0}
+
+    def on_progress(line):
+        if line.startswith("["):
+            state["done"] += 1
+            progress(progress_bar(state["done"], runs) + "  " + line.split("] ", 1)[1])
+        else:
+            state["done"] = int(line.split("/")[0])
+            progress(line)
+
+    results = run_all(specs, cache=ResultCache(out / "cache"), jobs=jobs, scheduler=scheduler,
+                      progress=on_progress)
+    summary = summarize(results, bound)
+    summary.update({"variant": variant, "reference": reference, "duration_s": duration, "seed": seed,
+                    "perturbation": {"masses": MASS_RANGE, "payload_kg": PAYLOAD_RANGE, "friction": FRICTION_RANGE}})
+    atomic_write_json(out / "montecarlo.json", summary)
+    lines = [f"# Monte Carlo: {variant} on {reference}, {runs} perturbed robots", "",
+             f"Masses x U{MASS_RANGE}, payload U{PAYLOAD_RANGE} kg, friction x U{FRICTION_RANGE}; "
+             f"bound: worst 2nd-half position RMSE <= {bound:g} rad or m.", "",
+             f"* fraction within the bound: {summary['fraction_within_bound']:.1%}",
+             f"* median worst RMSE: {summary['median_worst_position_rmse']:.3g}", "", "Worst cases:", "",
+             "| seed | worst RMSE | m1..m4 factors | payload kg |", "|---|---|---|---|"]
+    for row in summary["worst_cases"]:
+        robot = row["robot"]
+        lines.append(f"| {row['seed']} | {row['worst_position_rmse']:.3g} | "
+                     + ", ".join(f"{robot[f'm{i}']:.2f}" for i in range(1, 5)) + f" | {robot['payload']:.2f} |")
+    atomic_write_text(out / "montecarlo.md", "\n".join(lines) + "\n")
+    return summary

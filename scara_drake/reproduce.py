@@ -1,0 +1,299 @@
+"""``scara-drake reproduce``: the paper's Tables I-X and figures, beside the printed values.
+
+Runs tests 1-8 for the H-infinity controller (the printed law, eq. 81) and the flatness
+controller (both with the H-infinity KF), the m2 sweep of Tables II/VII, and the same for the
+baselines and the H-infinity controller with feedforward; writes CSV and Markdown tables,
+figures and REPRODUCTION.md. Independent runs go through :mod:`scara_drake.executor`
+(``--jobs`` local processes, or ``--scheduler`` for Dask) and are cached by configuration hash.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from scara_drake.cache import ResultCache
+from scara_drake.executor import run_all
+from scara_drake.experiments import VARIANTS, RunSpec, series_to_result
+from scara_drake.io import atomic_write_text, ensure_writable_dir
+from scara_drake.reference import setpoint_names
+
+#: the paper's tables: number -> (file, variant, kind, printed unit scale, caption)
+PAPER_TABLES = {
+    1: ("paper_table01_hinf_rmse_nominal.csv", "hinf", "rmse", 1e-3,
+        "H-inf tracking RMSE x 1e-3, disturbance-free"),
+    2: ("paper_table02_hinf_rmse_m2_change.csv", "hinf", "rmse_m2", 1e-3,
+        "H-inf tracking RMSE x 1e-3, m2 changed"),
+    3: ("paper_table03_hinf_kf_rmse.csv", "hinf", "estimation_rmse", 1e-5,
+        "H-inf: H-inf KF estimation RMSE x 1e-5"),
+    4: ("paper_table04_hinf_convergence_time.csv", "hinf", "convergence_time_s", 1.0, "H-inf convergence time [s]"),
+    5: ("paper_table05_hinf_power_distribution.csv", "hinf", "energy_share_percent", 1.0,
+        "H-inf distribution of actuator energy [%]"),
+    6: ("paper_table06_flat_rmse_nominal.csv", "flatness", "rmse", 1e-3,
+        "flatness tracking RMSE x 1e-3, disturbance-free"),
+    7: ("paper_table07_flat_rmse_m2_change.csv", "flatness", "rmse_m2", 1e-3,
+        "flatness tracking RMSE x 1e-3, m2 changed"),
+    8: ("paper_table08_flat_kf_rmse.csv", "flatness", "estimation_rmse", 1e-5,
+        "flatness: H-inf KF estimation RMSE x 1e-5"),
+    9: ("paper_table09_flat_convergence_time.csv", "flatness", "convergence_time_s", 1.0,
+        "flatness convergence time [s]"),
+    10: ("paper_table10_flat_power_distribution.csv", "flatness", "energy_share_percent", 1.0,
+         "flatness distribution of actuator energy [%]"),
+}
+ROMAN = {1: "I", 2: "II", 3: "III", 4: "IV", 5: "V", 6: "VI", 7: "VII", 8: "VIII", 9: "IX", 10: "X"}
+M2_TEST = "setpoint3"  # the paper's Table II 0 % row is Table I's test 3 (up to E25)
+
+
+@dataclass
+class Plan:
+    variants: list
+    tests: list
+    m2_changes: list
+    duration: float
+    noise_std: float = 1e-5
+    seed: int = 0
+
+    def specs(self):
+        out = []
+        for variant in self.variants:
+            for test in self.tests:
+                out.append(RunSpec(variant, test, self.duration, 0.0, self.noise_std, self.seed))
+            for change in self.m2_changes:
+                if change != 0.0:
+                    out.append(RunSpec(variant, M2_TEST, self.duration, change, self.noise_std, self.seed))
+        return out
+
+
+def make_plan(quick: bool = False, variants=None) -> Plan:
+    from scara_drake.closed_loop import CONTROLLERS
+
+    available = [v for v, (controller, _) in VARIANTS.items() if controller in CONTROLLERS]
+    chosen = [v for v in (variants or available) if v in available]
+    unknown = [v for v in (variants or []) if v not in VARIANTS]
+    if unknown:
+        raise ValueError(f"unknown variant(s) {unknown}; choose from {', '.join(VARIANTS)}")
+    if quick:
+        return Plan(chosen, setpoint_names(), [0.0, 0.3, 0.6], duration=3.0)
+    return Plan(chosen, setpoint_names(), [round(0.1 * k, 1) for k in range(7)], duration=10.0)
+
+
+def _read_paper(reference_dir: Path, name: str):
+    path = reference_dir / name
+    if not path.is_file():
+        return None
+    with open(path) as fh:
+        rows = [r for r in csv.reader(fh) if r and not r[0].startswith("#")]
+    header = rows[0]
+    return {r[0]: dict(zip(header[1:], (float(v) for v in r[1:]))) for r in rows[1:]}
+
+
+def default_reference_dir() -> Path:
+    """../shared/reference next to the repository (where the printed tables are kept)."""
+    env = os.environ.get("SCARA_DRAKE_PAPER_TABLES")
+    if env:
+        return Path(env)
+    return Path(__file__).resolve().parents[2] / "shared" / "reference"
+
+
+def _lookup(results, variant, reference, m2=0.0):
+    for r in results:
+        s = r["spec"]
+        if s["variant"] == variant and s["reference"] == reference and abs(s["m2_change"] - m2) < 1e-12:
+            return r
+    return None
+
+
+def table_rows(results, plan: Plan, variant: str, kind: str, scale: float):
+    """{row label: {column: value in the table's printed unit}} for one variant."""
+    rows = {}
+    if kind == "rmse_m2":
+        for change in plan.m2_changes:
+            r = _lookup(results, variant, M2_TEST, change)
+            if r:
+                rows[str(int(round(change * 100)))] = {k: v / scale for k, v in r["metrics"]["rmse"].items()}
+        return rows
+    for i, test in enumerate(plan.tests, start=1):
+        r = _lookup(results, variant, test)
+        if r:
+            rows[str(i)] = {k: v / scale for k, v in r["metrics"][kind].items()}
+    return rows
+
+
+def _fmt(v):
+    if v is None or (isinstance(v, float) and not np.isfinite(v)):
+        return "-"
+    if v == 0:
+        return "0"
+    return f"{v:.4g}" if 1e-3 <= abs(v) < 1e5 else f"{v:.2e}"
+
+
+def write_table(out_dir: Path, stem: str, caption: str, rows: dict, paper: dict | None, row_title: str):
+    """CSV (long form: row, column, ours, paper, ratio) and Markdown (ours / paper (ratio))."""
+    columns = list(next(iter(rows.values())).keys()) if rows else []
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow([row_title, "column", "ours", "paper", "ratio_ours_over_paper"])
+    lines = [f"**{caption}**", "", f"| {row_title} | " + " | ".join(columns) + " |",
+             "|---" * (len(columns) + 1) + "|"]
+    for label, values in rows.items():
+        cells = []
+        for c in columns:
+            ours = values[c]
+            printed = paper.get(label, {}).get(c) if paper else None
+            ratio = ours / printed if printed else None
+            w.writerow([label, c, f"{ours:.6g}", "" if printed is None else f"{printed:g}",
+                        "" if ratio is None else f"{ratio:.4g}"])
+            cells.append(_fmt(ours) if printed is None else f"{_fmt(ours)} / {_fmt(printed)} ({_fmt(ratio)}x)")
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    atomic_write_text(out_dir / f"{stem}.csv", buf.getvalue())
+    md = "\n".join(lines) + "\n"
+    atomic_write_text(out_dir / f"{stem}.md", md)
+    return md
+
+
+def write_tables(results, plan: Plan, out_dir: Path, reference_dir: Path):
+    tables_dir = ensure_writable_dir(out_dir / "tables")
+    markdown = {}
+    for number, (fname, variant, kind, scale, caption) in PAPER_TABLES.items():
+        if variant not in plan.variants:
+            continue
+        rows = table_rows(results, plan, variant, kind, scale)
+        paper = _read_paper(reference_dir, fname)
+        title = f"Table {ROMAN[number]}: {caption} (ours / paper (ratio))"
+        row_title = "m2 change %" if kind == "rmse_m2" else "test"
+        markdown[number] = write_table(tables_dir, Path(fname).stem.replace("paper_", ""), title, rows, paper,
+                                       row_title)
+        if kind == "rmse":  # the printed values look like post-transient errors: show that reading too
+            rows2 = table_rows(results, plan, variant, "rmse_second_half", scale)
+            markdown[number + 0.5] = write_table(
+                tables_dir, Path(fname).stem.replace("paper_", "") + "_second_half",
+                f"Table {ROMAN[number]}, our RMSE over the second half of each run (ours / paper (ratio))",
+                rows2, paper, row_title)
+    extra = {}
+    kinds = [("rmse", 1e-3, "tracking RMSE x 1e-3"), ("rmse_m2", 1e-3, "RMSE x 1e-3, m2 changed (setpoint3)"),
+             ("estimation_rmse", 1e-5, "KF estimation RMSE x 1e-5"),
+             ("convergence_time_s", 1.0, "convergence time [s]"),
+             ("energy_share_percent", 1.0, "actuator energy [%]")]
+    for variant in plan.variants:
+        if variant in ("hinf", "flatness"):
+            continue
+        for kind, scale, caption in kinds:
+            rows = table_rows(results, plan, variant, kind, scale)
+            if rows:
+                row_title = "m2 change %" if kind == "rmse_m2" else "test"
+                extra[(variant, kind)] = write_table(tables_dir, f"{variant}_{kind}", f"{variant}: {caption}",
+                                                     rows, None, row_title)
+    return markdown, extra
+
+
+def comparison_rows(results, plan: Plan):
+    """Per variant: the mean over the 8 tests of the position RMSE (whole run and second
+    half), worst KF velocity RMSE, and max |u|."""
+    out = {}
+    for variant in plan.variants:
+        runs = [_lookup(results, variant, t) for t in plan.tests]
+        runs = [r for r in runs if r]
+        if not runs:
+            continue
+        pos = ["x1", "x3", "x5", "x7"]
+        out[variant] = {
+            "position RMSE, whole run (mean of tests)": float(np.mean([[r["metrics"]["rmse"][k] for k in pos]
+                                                                     for r in runs])),
+            "position RMSE, 2nd half (mean of tests)": float(np.mean([[r["metrics"]["rmse_second_half"][k]
+                                                                     for k in pos] for r in runs])),
+            "quill RMSE, 2nd half (max of tests)": float(max(r["metrics"]["rmse_second_half"]["x5"] for r in runs)),
+            "max convergence time [s]": float(max(max(r["metrics"]["convergence_time_s"].values()) for r in runs)),
+            "max |u1| [N m]": float(max(r["metrics"]["max_abs_u"]["u1"] for r in runs)),
+            "saturated updates (sum)": int(sum(r["metrics"]["counters"].get("controller_saturated_updates", 0)
+                                               for r in runs)),
+        }
+    return out
+
+
+def write_figures(results, plan: Plan, out_dir: Path, per_run_variants=("hinf", "flatness", "hinf-ff")):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from scara_drake.plots import plot_result
+
+    fig_dir = ensure_writable_dir(out_dir / "figures")
+    written = []
+    for variant in plan.variants:
+        vdir = ensure_writable_dir(fig_dir / variant)
+        fig, axes = plt.subplots(2, 4, figsize=(14, 5.5))
+        for ax, (i, test) in zip(axes.ravel(), enumerate(plan.tests, start=1)):
+            r = _lookup(results, variant, test)
+            if not r:
+                continue
+            t, V = np.asarray(r["series"]["t"]), np.asarray(r["series"]["V"])
+            ax.plot(t, V, "b", lw=1)
+            ax.set_yscale("symlog", linthresh=1e-8)
+            ax.set_title(f"Lyapunov function, setpoint {i}", fontsize=9)
+            ax.set_xlabel("t [s]", fontsize=8)
+            ax.grid(alpha=0.3)
+            if variant in per_run_variants:
+                written += plot_result(series_to_result(r), ensure_writable_dir(vdir / test),
+                                       label=f"{variant} / {test}")
+        fig.suptitle(f"{variant}: Lyapunov functions (cf. the paper's Figs. 19-20, 37-38)")
+        fig.tight_layout()
+        path = vdir / "lyapunov_all_tests.png"
+        fig.savefig(path, dpi=90)
+        plt.close(fig)
+        written.append(path)
+    # comparison across controllers: 2nd-half position RMSE per test
+    fig, ax = plt.subplots(figsize=(11, 4))
+    width = 0.8 / max(1, len(plan.variants))
+    for j, variant in enumerate(plan.variants):
+        values = []
+        for test in plan.tests:
+            r = _lookup(results, variant, test)
+            values.append(max(r["metrics"]["rmse_second_half"][k] for k in ("x1", "x3", "x5", "x7")) if r else np.nan)
+        ax.bar(np.arange(len(plan.tests)) + j * width, values, width, label=variant)
+    ax.set_yscale("log")
+    ax.set_xticks(np.arange(len(plan.tests)) + 0.4 - width / 2)
+    ax.set_xticklabels([f"test {i}" for i in range(1, len(plan.tests) + 1)])
+    ax.set_ylabel("worst position RMSE, 2nd half [rad or m]")
+    ax.legend(fontsize=8, ncol=3)
+    ax.grid(alpha=0.3, axis="y")
+    ax.set_title("Controllers compared: tracking after the initial transient")
+    fig.tight_layout()
+    path = fig_dir / "comparison_rmse_second_half.png"
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    written.append(path)
+    return written
+
+
+def run_reproduce(out, quick: bool = False, jobs: int = 1, scheduler=None, variants=None, use_cache=True,
+                  reference_dir=None, doc=None, progress=print, figures: bool = True):
+    """Everything ``scara-drake reproduce`` does; returns a summary dictionary."""
+    plan = make_plan(quick=quick, variants=variants)
+    tmp_out = out is None
+    if tmp_out:
+        import tempfile
+
+        out = tempfile.mkdtemp(prefix="scara_reproduce_")
+    out = ensure_writable_dir(out)
+    cache = ResultCache(out / "cache") if use_cache else None
+    start = time.perf_counter()
+    results = run_all(plan.specs(), cache=cache, jobs=jobs, scheduler=scheduler, progress=progress)
+    wall = time.perf_counter() - start
+    reference_dir = Path(reference_dir) if reference_dir else default_reference_dir()
+    markdown, extra = write_tables(results, plan, out, reference_dir)
+    paths = write_figures(results, plan, out) if figures else []
+    comparison = comparison_rows(results, plan)
+    doc_path = Path(doc) if doc else out / "REPRODUCTION.md"
+    from scara_drake.reproduction_doc import render
+
+    atomic_write_text(doc_path, render(plan, markdown, extra, comparison, out, doc_path.parent, wall, quick,
+                                       reference_dir.is_dir()))
+    return {"out": out, "doc": doc_path, "runs": len(results), "wall_s": wall, "figures": len(paths),
+            "tables": sorted(markdown), "comparison": comparison}

@@ -1,0 +1,94 @@
+"""Flatness-based control in successive loops (paper section 6, eq. 107-122) as a Drake
+LeafSystem, with the corrections of docs/ERRATA.md E30-E37."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from scara_drake.state import POSITION_INDICES, VELOCITY_INDICES
+from scara_drake.systems.baselines import HeldTorqueController, _diagonal_gain
+
+#: z = x[Z_FROM_X] (eq. 107): z1..z4 = x1, x3, x5, x7 (positions), z5..z8 = x2, x4, x6, x8.
+Z_FROM_X = np.concatenate([POSITION_INDICES, VELOCITY_INDICES])
+
+
+def z_from_x(x) -> np.ndarray:
+    """The reordered state z of eq. (107) from the paper's x of eq. (11)."""
+    return np.asarray(x)[..., Z_FROM_X]
+
+
+class FlatnessController(HeldTorqueController):
+    """Two cascaded loops on the flat outputs y = z_{1,4} = (theta1, theta2, theta3, theta4).
+
+    Subsystem 1, z_{1,4}' = f_{1,4} + g_{1,4} z_{5,8} with f_{1,4} = 0, g_{1,4} = I (eq. 108,
+    110), driven by the virtual input (eq. 114, with the derivative the print drops, E31)
+
+        v1 = z_{5,8}^d = z_{1,4}^d' - K1 (z_{1,4} - z_{1,4}^d).
+
+    Subsystem 2, z_{5,8}' = f_{5,8} + g_{5,8} u (eq. 109, 111) with g_{5,8} = M^-1 (rows 2,
+    4, 6, 8 of g, E30) and f_{5,8} = -M^-1 (C + G + d~), driven by the real input (eq. 115,
+    again with the derivative, E32)
+
+        u = g_{5,8}^-1 [z_{5,8}^d' - f_{5,8} - K2 (z_{5,8} - z_{5,8}^d)]
+          = M (z_{5,8}^d' - K2 e_{5,8}) + C + G + d~      (inverse dynamics),
+
+    where z_{5,8}^d' = d/dt v1 = q_d'' - K1 (z_{5,8} - q_d') is computed analytically from
+    the reference acceleration ``a_ref`` and the velocity error; nothing is differentiated
+    numerically. With e_{1,4} = z_{1,4} - z_{1,4}^d and e_{5,8} = z_{5,8} - z_{5,8}^d the
+    model-matched closed loop is the cascade (eq. 116-119 with the coupling term the
+    print drops, E36)
+
+        e_{5,8}' = -K2 e_{5,8},    e_{1,4}' = -K1 e_{1,4} + e_{5,8}
+
+    so e_{1,4}' + K1 e_{1,4} = 0 once the inner loop has converged. The torque equals the
+    computed-torque law with Kp = K1 K2, Kd = K1 + K2 (see ComputedTorqueController).
+    Output ``V`` is eq. (120), V = 1/2 (e_{1,4}^T e_{1,4} + e_{5,8}^T e_{5,8}); along the
+    cascade V' = -e_{1,4}^T K1 e_{1,4} + e_{1,4}^T e_{5,8} - e_{5,8}^T K2 e_{5,8} < 0 for
+    (e_{1,4}, e_{5,8}) != 0 iff 4 k1_ii k2_ii > 1 (E36, E37), which the defaults satisfy.
+
+    Defaults K1 = 5, K2 = 20 rad/s (inner loop four times faster than the outer one;
+    Kp = 100, Kd = 25), measured on all eight setpoint tests.
+    Ports, zero-order hold, clamping and counters: :class:`HeldTorqueController`; from the
+    second update on, the law is evaluated at the middle of the hold interval (``midpoint``).
+    """
+
+    def __init__(self, model, *, K1=5.0, K2=20.0, **kwargs):
+        kwargs.setdefault("name", "flatness_controller")
+        super().__init__(model, **kwargs)
+        self.K1 = _diagonal_gain(K1, "K1")
+        self.K2 = _diagonal_gain(K2, "K2")
+
+    # ---------------------------------------------------------------- the two loops
+    def virtual_input(self, z14, z14_d, z14_d_dot):
+        """v1 = z_{5,8}^d = z_{1,4}^d' - K1 (z_{1,4} - z_{1,4}^d), eq. (114) with
+        g_{1,4} = I, f_{1,4} = 0 (eq. 108) and the derivative restored (E31)."""
+        return np.asarray(z14_d_dot) - self.K1 * (np.asarray(z14) - np.asarray(z14_d))
+
+    def virtual_input_rate(self, z58, z14_d_dot, z14_d_ddot):
+        """z_{5,8}^d' = d/dt v1 = z_{1,4}^d'' - K1 (z_{1,4}' - z_{1,4}^d'), with
+        z_{1,4}' = z_{5,8} (eq. 110): analytic, from the reference acceleration."""
+        return np.asarray(z14_d_ddot) - self.K1 * (np.asarray(z58) - np.asarray(z14_d_dot))
+
+    def real_input(self, z, z58_d, z58_d_dot):
+        """u = g_{5,8}^-1 [z_{5,8}^d' - f_{5,8} - K2 (z_{5,8} - z_{5,8}^d)], eq. (115) with
+        the derivative restored (E32); g_{5,8}^-1 = M and -g_{5,8}^-1 f_{5,8} = C + G + d~,
+        so this is ``inverse_dynamics(q, q', z_{5,8}^d' - K2 e_{5,8})``."""
+        z = np.asarray(z)
+        q, v = z[..., :4], z[..., 4:]
+        a = np.asarray(z58_d_dot) - self.K2 * (v - np.asarray(z58_d))
+        return self.model.inverse_dynamics(q, v, a)
+
+    def errors(self, x_hat, x_ref):
+        """(e_{1,4}, e_{5,8}) of eq. (118)-(120) at the estimate, with z_{5,8}^d = v1."""
+        z, z_d = z_from_x(x_hat), z_from_x(x_ref)
+        e14 = z[:4] - z_d[:4]
+        e58 = z[4:] - self.virtual_input(z[:4], z_d[:4], z_d[4:])
+        return e14, e58
+
+    def control(self, x_hat, x_ref, a_ref):
+        z, z_d = z_from_x(x_hat), z_from_x(x_ref)
+        z58_d = self.virtual_input(z[:4], z_d[:4], z_d[4:])
+        z58_d_dot = self.virtual_input_rate(z[4:], z_d[4:], a_ref)
+        u = self.real_input(z, z58_d, z58_d_dot)
+        e14, e58 = z[:4] - z_d[:4], z[4:] - z58_d
+        return u, 0.5 * float(e14 @ e14 + e58 @ e58)

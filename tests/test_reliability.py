@@ -1,0 +1,173 @@
+"""Reliability (issue #7): faults injected at run time, safe degradation, clear
+configuration errors, Meshcat bound to localhost."""
+
+import subprocess
+import sys
+import warnings
+
+import numpy as np
+import pytest
+
+from scara_drake.faults import FaultError, parse_fault
+from scara_drake.simulate import simulate
+
+
+@pytest.mark.parametrize("text,message", [
+    ("bogus:joint=1", "unknown kind 'bogus'"),
+    ("sensor-nan:t=1", "needs joint=1..4"),
+    ("sensor-nan:joint=5:t=1", "joint=5 must be 1..4"),
+    ("sensor-nan:joint=x:t=1", "joint='x' is not an integer"),
+    ("sensor-nan:joint=1", "needs t=T or t=T0..T1"),
+    ("dropout:t=3..2", "must satisfy 0 <= T0 <= T1"),
+    ("dropout:joint=1:t=2", "affects every joint"),
+    ("spike:joint=1:t=1", "needs value=V"),
+    ("torque-limit:joint=1:value=-3", "value=-3.0 must be finite and >= 0"),
+    ("torque-limit:joint=1:value=5:speed=2", "'speed=2' is not one of"),
+])
+def test_bad_fault_descriptions(text, message):
+    with pytest.raises(FaultError, match=message):
+        parse_fault(text)
+
+
+def test_fault_round_trip():
+    f = parse_fault("torque-limit:joint=4:value=0:t=2..10")
+    assert (f.kind, f.joint, f.t0, f.t1, f.value) == ("torque-limit", 3, 2.0, 10.0, 0.0)
+    assert parse_fault(f.describe()) == f
+
+
+def _run(faults, reference="setpoint2", duration=3.0, **kw):
+    r = simulate(reference=reference, duration=duration, noise_std=1e-5, faults=faults, **kw)
+    m = r.metrics()
+    assert m["finite"]  # never NaN or Inf: not in the states, the estimate or the torques
+    limits = np.array([105, 150, 0, 360]) * np.pi / 180
+    assert np.all(np.abs(r.x[:, [0, 2, 6]]) < limits[[0, 1, 3]] + 0.05)  # stays within the joint stops
+    assert np.all((r.x[:, 4] > -0.01) & (r.x[:, 4] < 0.22))
+    return r, m
+
+
+@pytest.mark.parametrize("fault,counter,expected", [
+    ("sensor-nan:joint=2:t=1.0", "kf_rejected_measurements", 1),
+    ("sensor-inf:joint=1:t=1..1.0105", "kf_rejected_measurements", 11),
+    ("dropout:t=1..1.5", "kf_dropouts", 501),
+    ("spike:joint=3:t=1.2:value=0.05", "kf_gated_measurements", 1),
+])
+def test_sensor_faults_are_rejected_counted_and_harmless(fault, counter, expected):
+    """Measured: the same 2nd-half tracking as without the fault (7e-4 rad worst, the tail
+    of the initial transient), and the counter equal to the faulty samples."""
+    r, m = _run([fault])
+    clean, _ = _run([])
+    assert m["counters"][counter] == expected
+    half = len(r.t) // 2
+    assert np.abs(r.x - r.x_ref)[half:, ::2].max() < 1.5 * np.abs(clean.x - clean.x_ref)[half:, ::2].max() + 1e-5
+
+
+def test_torque_limit_fault_keeps_the_robot_bounded():
+    """The shoulder delivers 5 N m instead of up to 150: it cannot track (measured error
+    1e-2 rad) but the run finishes, the robot stays within its stops, and the counters say
+    what happened (the actuator clipped, the filter re-synchronized)."""
+    _, m = _run(["torque-limit:joint=1:value=5"])
+    assert m["counters"]["actuator1_limited_updates"] > 100
+    assert m["counters"]["actuator2_limited_updates"] == 0
+    assert m["counters"]["kf_gate_resyncs"] > 0
+
+
+def test_wrist_actuator_failure():
+    _, m = _run(["torque-limit:joint=4:value=0:t=1..3"])
+    assert m["counters"]["actuator4_limited_updates"] == 2000  # every period from 1 s to 3 s
+
+
+def test_saturation_is_reported():
+    """An initial shoulder error of 1.8 rad asks for ~200 N m, above the 150 N m limit."""
+    x0 = np.array([-1.8, 0, 0.5, 0, 0.08, 0, 0, 0])
+    r, m = _run([], x0=x0, duration=2.0)
+    assert m["saturation_time_s"] > 0.01
+    assert np.abs(r.u[:, 0]).max() <= 150.0 + 1e-9
+
+
+def test_quill_on_its_lower_stop():
+    """The printed law u = -K e cannot hold the quill (ERRATA E20): it comes to rest on the
+    lower stop, which JointLimitForces holds within 5 mm (measured 3 mm), and the time at
+    the limit is reported."""
+    r, m = _run([], reference="setpoint1", controller_options={"law": "paper"})
+    assert m["time_at_joint_limits_s"]["q3"] > 1.0
+    assert r.x[:, 4].min() > -0.005
+
+
+def test_riccati_failure_mid_run_keeps_the_last_gain(monkeypatch):
+    from scara_drake.riccati import HinfRiccatiSolver, RiccatiError
+
+    real_solve = HinfRiccatiSolver.solve
+    calls = {"n": 0}
+
+    def flaky(self, A, B, P_guess=None):
+        calls["n"] += 1
+        if 500 <= calls["n"] < 800:  # 300 periods without a solution
+            raise RiccatiError("injected")
+        return real_solve(self, A, B, P_guess)
+
+    monkeypatch.setattr(HinfRiccatiSolver, "solve", flaky)
+    r, m = _run([], duration=2.0)
+    assert m["counters"]["controller_riccati_failures"] == 300
+    # measured: worst position error over the 2nd second 5.2e-3 rad (4.9e-3 without the
+    # failures: the tail of the initial transient), 1.5e-4 over the last 0.1 s in both
+    assert np.abs(r.x - r.x_ref)[1000:, ::2].max() < 1e-2
+    assert np.abs(r.x - r.x_ref)[-100:, ::2].max() < 5e-4
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "scara_drake.cli", *args], capture_output=True, text=True,
+                          timeout=300)
+
+
+@pytest.mark.parametrize("args,message", [
+    (["--fault", "sensor-nan:joint=9:t=1"], "joint=9 must be 1..4"),
+    (["--rho", "-1"], "rho = -1.0"),
+    (["--rho", "1"], "the smallest feasible rho at the initial state is"),
+    (["--r", "0"], "r = 0.0: the input weight must be > 0"),
+    (["--r", "0.01"], "fastest closed-loop pole"),
+    (["--kf-theta", "1e6"], "theta = 1e+06 is too large"),
+    (["--kf-theta", "-1"], "theta = -1.0"),
+    (["--urdf", "/nonexistent.urdf"], "URDF file not found"),
+    (["--controller", "nope"], "invalid choice: 'nope'"),
+    (["--ts", "0"], "0.0 must be finite and > 0"),
+])
+def test_cli_configuration_errors(tmp_path, args, message):
+    proc = _cli("simulate", "--out", str(tmp_path / "o"), "--duration", "0.5", *args)
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert message in proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def test_cli_malformed_urdf(tmp_path):
+    bad = tmp_path / "bad.urdf"
+    bad.write_text("<robot><link")
+    proc = _cli("simulate", "--out", str(tmp_path / "o"), "--duration", "0.5", "--urdf", str(bad))
+    assert proc.returncode == 2 and "could not be parsed" in proc.stderr
+
+
+def test_cli_fault_run(tmp_path):
+    proc = _cli("simulate", "--out", str(tmp_path / "o"), "--duration", "1.2", "--reference", "setpoint2",
+                "--fault", "dropout:t=0.5..0.7", "--fault", "spike:joint=1:t=1.0:value=0.1")
+    assert proc.returncode == 0, proc.stderr
+    assert "kf_dropouts = 201" in proc.stdout and "kf_gated_measurements = 1" in proc.stdout
+
+
+def test_meshcat_binds_localhost_and_warns_otherwise(monkeypatch):
+    import pydrake.geometry
+
+    from scara_drake.meshcat_utils import start_meshcat
+
+    seen = {}
+
+    class FakeMeshcat:
+        def __init__(self, params):
+            seen["host"] = params.host
+
+    monkeypatch.setattr(pydrake.geometry, "Meshcat", FakeMeshcat)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        start_meshcat()
+    assert seen["host"] == "localhost"
+    with pytest.warns(UserWarning, match="anyone who can reach this machine"):
+        start_meshcat(host="0.0.0.0")
+    assert seen["host"] == "0.0.0.0"

@@ -1,0 +1,110 @@
+"""scara-drake reproduce, quick path (issue #5, item 5): every table's shape, units and sanity,
+the cache and resuming."""
+
+import csv
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from scara_drake.closed_loop import CONTROLLERS
+from scara_drake.reproduce import PAPER_TABLES
+
+VARIANTS = ["hinf"] + (["flatness"] if "flatness" in CONTROLLERS else [])
+
+
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory):
+    out = tmp_path_factory.mktemp("reproduce")
+    proc = subprocess.run([sys.executable, "-m", "scara_drake.cli", "reproduce", "--out", str(out), "--quick",
+                           "--jobs", "2", "--variants", ",".join(VARIANTS)],
+                          capture_output=True, text=True, timeout=1800)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    return out, proc
+
+
+def _rows(path):
+    with open(path) as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_every_table_has_its_shape_units_and_sane_values(quick):
+    out, _ = quick
+    for fname, variant, kind, _, _ in PAPER_TABLES.values():
+        if variant not in VARIANTS:
+            continue
+        rows = _rows(out / "tables" / fname.replace("paper_", ""))
+        labels = sorted({r[next(iter(r))] for r in rows}, key=float)
+        columns = sorted({r["column"] for r in rows})
+        if kind == "rmse_m2":
+            assert labels == ["0", "30", "60"]  # --quick: three m2 changes
+        else:
+            assert labels == [str(i) for i in range(1, 9)]
+        expected = [f"u{i}" for i in range(1, 5)] if kind == "energy_share_percent" else [f"x{i}" for i in range(1, 9)]
+        assert columns == expected
+        ours = np.array([float(r["ours"]) for r in rows])
+        assert np.all(np.isfinite(ours)) and np.all(ours >= 0)
+        # the printed value is beside ours, in the same unit, with the ratio
+        paper = [r for r in rows if r["paper"]]
+        if paper:
+            for r in paper:
+                assert float(r["ratio_ours_over_paper"]) == pytest.approx(float(r["ours"]) / float(r["paper"]),
+                                                                          rel=1e-3)
+        if kind == "energy_share_percent":
+            for label in labels:
+                total = sum(float(r["ours"]) for r in rows if r[next(iter(r))] == label)
+                assert total == pytest.approx(100.0, abs=1e-3)  # 4 values printed to 6 significant digits
+        if kind == "convergence_time_s":
+            assert ours.max() <= 3.0  # a quick run lasts 3 s
+    # units: RMSE is printed x 1e-3. Under the printed law the quill rests on its lower stop,
+    # 0.05-0.18 m below the references: its RMSE must read 50-200 (measured median 119)
+    quill = [float(r["ours"]) for r in _rows(out / "tables" / "table01_hinf_rmse_nominal.csv") if r["column"] == "x5"]
+    assert 50 < np.median(quill) < 200
+
+
+def test_markdown_and_document(quick):
+    out, proc = quick
+    text = (out / "REPRODUCTION.md").read_text()
+    assert "Table I:" in text and "Why our numbers differ" in text
+    assert "T1, T2, T3, T4, T5" in proc.stdout
+    md = (out / "tables" / "table01_hinf_rmse_nominal.md").read_text()
+    assert md.count("\n| ") == 9  # header + 8 tests
+    assert (out / "figures" / "comparison_rmse_second_half.png").stat().st_size > 10_000
+    assert (out / "figures" / "hinf" / "lyapunov_all_tests.png").is_file()
+    assert (out / "figures" / "hinf" / "setpoint1" / "states_x1_x3_x5_x7.png").is_file()
+
+
+def test_rerun_uses_the_cache_and_progress_lines(quick):
+    out, proc = quick
+    n = proc.stdout.count("] ")
+    assert n >= 10 * len(VARIANTS)  # one progress line per finished run
+    again = subprocess.run([sys.executable, "-m", "scara_drake.cli", "reproduce", "--out", str(out), "--quick",
+                            "--jobs", "2", "--variants", ",".join(VARIANTS), "--no-figures"],
+                           capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0
+    assert f"{10 * len(VARIANTS)}/{10 * len(VARIANTS)} runs already in the cache, 0 to run" in again.stdout
+
+
+def test_interrupted_sweep_resumes(tmp_path):
+    """A cache entry is written as soon as a run finishes; a damaged or half-written entry
+    is recomputed, not trusted."""
+    from scara_drake.cache import ResultCache
+    from scara_drake.executor import run_all
+    from scara_drake.experiments import RunSpec
+
+    cache = ResultCache(tmp_path / "cache")
+    specs = [RunSpec("hinf-ff", "setpoint1", duration=0.2), RunSpec("hinf-ff", "setpoint2", duration=0.2)]
+    run_all(specs[:1], cache=cache)  # "interrupted" after the first run
+    (tmp_path / "cache" / f"{specs[1].key()}.npz").write_bytes(b"half a file")  # a torn write without its .json
+    lines = []
+    results = run_all(specs, cache=cache, progress=lines.append)
+    assert lines[0] == "1/2 runs already in the cache, 1 to run"
+    assert len(results) == 2 and results[1]["spec"]["reference"] == "setpoint2"
+    assert specs[1].key() in cache
+
+
+def test_bad_input(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "scara_drake.cli", "reproduce", "--out", str(tmp_path),
+                           "--variants", "hinf,nope"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "unknown variant(s) ['nope']" in proc.stderr
