@@ -12,7 +12,7 @@ import importlib
 import sys
 
 #: subcommand modules under scara_drake.commands, in the order ``--help`` lists them
-COMMANDS = ("check_model", "simulate", "bench", "reproduce", "montecarlo")
+COMMANDS = ("check_model", "simulate", "bench", "reproduce", "montecarlo", "diagrams", "meshcat")
 
 
 class CliError(Exception):

@@ -1,0 +1,126 @@
+"""Build the closed loop by hand: swap the controller, add your own LeafSystem and loggers.
+
+``scara_drake.closed_loop.build_closed_loop()`` wires the standard loop (plant -> sensor ->
+H-inf Kalman filter -> controller -> plant, reference -> controller). This script does the
+same wiring with Drake's DiagramBuilder, so that any part can be changed:
+
+* the controller is any name of ``closed_loop.CONTROLLERS`` (``--controller``), made by
+  ``closed_loop.make_controller``: every controller has the ports x_hat, x_ref, a_ref -> u, V;
+* ``ToolPoseSensor``, a LeafSystem defined here, turns a state into the tool pose
+  (x, y, z, yaw) with :mod:`scara_drake.kinematics`; one instance watches the robot, one
+  the reference;
+* ``LogVectorOutput`` loggers record both tool poses and the torques.
+
+It prints the tool point's tracking error. ``examples/test_my_leaf_system.py`` unit-tests
+``ToolPoseSensor`` against Drake's plant.
+
+Run: ``python examples/custom_diagram.py [--controller computed-torque] [--reference setpoint4] [--duration 2]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import numpy as np
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import BasicVector, DiagramBuilder, LeafSystem
+from pydrake.systems.primitives import LogVectorOutput
+
+from scara_drake.closed_loop import CONTROLLERS, make_controller
+from scara_drake.kinematics import ScaraKinematics
+from scara_drake.model import ScaraModel
+from scara_drake.parameters import ScaraParameters
+from scara_drake.plant import add_scara_plant
+from scara_drake.reference import resolve
+from scara_drake.state import POSITION_INDICES, drake_from_paper
+from scara_drake.systems import HinfKalmanFilter, PositionSensor, ReferenceSource
+
+
+class ToolPoseSensor(LeafSystem):
+    """Input ``state`` (8), output ``tool_pose`` (4: x, y, z [m], yaw [rad]) of the tool point.
+
+    ``order="drake"`` reads a plant state [q; v]; ``order="paper"`` the paper's
+    x = [q1, dq1, q2, ...] (what the reference and the filter output). Stateless, direct
+    feedthrough: the output is a function of the input only.
+    """
+
+    def __init__(self, kinematics: ScaraKinematics, order: str = "drake"):
+        super().__init__()
+        if order not in ("drake", "paper"):
+            raise ValueError(f"order = {order!r}: choose 'drake' or 'paper'")
+        self.kinematics = kinematics
+        self._q_index = np.arange(4) if order == "drake" else POSITION_INDICES
+        self._state = self.DeclareVectorInputPort("state", 8)
+        self.DeclareVectorOutputPort("tool_pose", BasicVector(4), self._calc)
+
+    def _calc(self, context, output):
+        p, yaw = self.kinematics.forward(self._state.Eval(context)[self._q_index])
+        output.SetFromVector([p[0], p[1], p[2], float(yaw)])
+
+
+def build(controller: str = "computed-torque", reference="setpoint4", Ts: float = 1e-3, noise_std: float = 1e-5):
+    """The closed loop with ``controller``, two ToolPoseSensors and three loggers."""
+    builder = DiagramBuilder()
+    plant, _ = add_scara_plant(builder)
+    model = ScaraModel(ScaraParameters.from_plant(plant))
+    kinematics = ScaraKinematics.from_plant(plant)
+    trajectory = resolve(reference)
+
+    sensor = builder.AddSystem(PositionSensor(noise_std=noise_std, Ts=Ts))
+    estimator = builder.AddSystem(HinfKalmanFilter(model, Ts=Ts, x0=trajectory.x0, R=max(noise_std**2, 1e-10)))
+    ctrl = builder.AddSystem(make_controller(controller, model, Ts))  # <- swap the controller here
+    source = builder.AddSystem(ReferenceSource(trajectory))
+    builder.Connect(plant.get_state_output_port(), sensor.GetInputPort("plant_state"))
+    builder.Connect(sensor.GetOutputPort("y"), estimator.GetInputPort("y"))
+    builder.Connect(ctrl.GetOutputPort("u"), estimator.GetInputPort("u"))
+    builder.Connect(estimator.GetOutputPort("x_hat"), ctrl.GetInputPort("x_hat"))
+    builder.Connect(source.GetOutputPort("x_ref"), ctrl.GetInputPort("x_ref"))
+    builder.Connect(source.GetOutputPort("a_ref"), ctrl.GetInputPort("a_ref"))
+    builder.Connect(ctrl.GetOutputPort("u"), plant.get_actuation_input_port())
+
+    # your own systems and loggers
+    tool = builder.AddNamedSystem("tool_pose", ToolPoseSensor(kinematics, order="drake"))
+    tool_ref = builder.AddNamedSystem("tool_pose_ref", ToolPoseSensor(kinematics, order="paper"))
+    builder.Connect(plant.get_state_output_port(), tool.GetInputPort("state"))
+    builder.Connect(source.GetOutputPort("x_ref"), tool_ref.GetInputPort("state"))
+    loggers = {"tool": LogVectorOutput(tool.GetOutputPort("tool_pose"), builder, Ts),
+               "tool_ref": LogVectorOutput(tool_ref.GetOutputPort("tool_pose"), builder, Ts),
+               "u": LogVectorOutput(ctrl.GetOutputPort("u"), builder, Ts)}
+    diagram = builder.Build()
+    diagram.set_name(f"custom_{controller}")
+    return diagram, plant, trajectory, loggers
+
+
+def run(controller="computed-torque", reference="setpoint4", duration=2.0, noise_std=1e-5) -> dict:
+    """Simulate and return the tool point's tracking errors [m] and the largest torques."""
+    diagram, plant, trajectory, loggers = build(controller, reference, noise_std=noise_std)
+    context = diagram.CreateDefaultContext()
+    plant.SetPositionsAndVelocities(plant.GetMyMutableContextFromRoot(context), drake_from_paper(trajectory.x0))
+    simulator = Simulator(diagram, context)
+    simulator.AdvanceTo(duration)
+    tool = loggers["tool"].FindLog(context).data().T
+    tool_ref = loggers["tool_ref"].FindLog(context).data().T
+    err = np.linalg.norm(tool[:, :3] - tool_ref[:, :3], axis=1)
+    half = len(err) // 2
+    return {"max_error_m": float(err.max()), "rms_error_2nd_half_m": float(np.sqrt(np.mean(err[half:] ** 2))),
+            "max_abs_u": np.abs(loggers["u"].FindLog(context).data()).max(axis=1), "samples": len(err)}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--controller", default="computed-torque", choices=CONTROLLERS)
+    parser.add_argument("--reference", default="setpoint4", help="setpoint1..setpoint8 or a CSV file")
+    parser.add_argument("--duration", type=float, default=2.0, help="simulated seconds (default 2)")
+    args = parser.parse_args(argv)
+    if not args.duration > 0:
+        parser.error(f"--duration {args.duration}: must be > 0")
+    out = run(args.controller, args.reference, args.duration)
+    print(f"{args.controller} on {args.reference}, {args.duration:g} s: tool point error max "
+          f"{out['max_error_m'] * 1e3:.3f} mm, RMS over the 2nd half {out['rms_error_2nd_half_m'] * 1e3:.4f} mm "
+          f"({out['samples']} samples); max |u| = {np.array2string(out['max_abs_u'], precision=2)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,117 @@
+"""The checked-in diagrams/ are what the code builds now, so they never go stale.
+
+On a failure here, regenerate with ``scara-drake diagrams`` (needs Debian's graphviz for
+the .svg) and commit diagrams/.
+"""
+
+import difflib
+import html
+import re
+from pathlib import Path
+
+import pytest
+
+from scara_drake.cli import main
+from scara_drake.closed_loop import CONTROLLERS, build_closed_loop
+from scara_drake.commands import diagrams
+
+DIAGRAMS_DIR = Path(__file__).resolve().parents[1] / "diagrams"
+REGENERATE = "diagrams/ is stale: run `scara-drake diagrams` and commit diagrams/"
+
+
+def test_every_diagram_has_its_controller():
+    # flatness and computed torque are the paper's comparison (section 7.2): all three must exist
+    assert set(diagrams.DIAGRAMS.values()) <= set(CONTROLLERS)
+
+
+@pytest.mark.parametrize("stem, controller", diagrams.DIAGRAMS.items())
+def test_checked_in_dot_equals_the_code(stem, controller):
+    path = DIAGRAMS_DIR / f"{stem}.dot"
+    assert path.is_file(), f"{path} is missing; {REGENERATE}"
+    built = diagrams.closed_loop_dot(controller)
+    stored = path.read_text()
+    if built != stored:
+        diff = "".join(list(difflib.unified_diff(stored.splitlines(True), built.splitlines(True),
+                                                 f"{stem}.dot (checked in)", f"{stem}.dot (code)"))[:60])
+        pytest.fail(f"{REGENERATE}\n{diff}")
+
+
+def test_no_stray_diagram_files():
+    files = {p.name for p in DIAGRAMS_DIR.iterdir() if p.suffix in (".dot", ".svg")}
+    expected = {f"{stem}{ext}" for stem in diagrams.DIAGRAMS for ext in (".dot", ".svg")}
+    assert files == expected
+
+
+def labels_of_dot(text):
+    """The text the rendered diagram must show: system names and port names."""
+    names = set(re.findall(r"name=([\w-]+)", text))
+    ports = set(re.findall(r"<TD PORT=\"\w+\" BORDER=\"1\" >(?:<FONT COLOR=\"grey\">)?([\w-]+)", text))
+    return names | ports
+
+
+@pytest.mark.parametrize("stem", diagrams.DIAGRAMS)
+def test_checked_in_svg_shows_what_the_dot_says(stem):
+    """Without requiring graphviz here: every system and port name of the .dot is a text of the .svg."""
+    dot = (DIAGRAMS_DIR / f"{stem}.dot").read_text()
+    svg = (DIAGRAMS_DIR / f"{stem}.svg").read_text()
+    texts = {html.unescape(t) for t in re.findall(r"<text[^>]*>([^<]*)</text>", svg)}
+    texts |= {t.split("=", 1)[1] for t in texts if t.startswith("name=")}
+    labels = labels_of_dot(dot)
+    assert len(labels) > 20  # the plant alone has > 20 ports: the regexes do find them
+    missing = sorted(labels - texts)
+    assert not missing, f"{stem}.svg lacks {missing}: {REGENERATE}"
+
+
+def test_normalization_removes_the_process_dependent_ids():
+    raw1 = build_closed_loop(controller="hinf", log=False).diagram.GetGraphvizString()
+    build_closed_loop(controller="pd", log=False)  # more systems built: later ids shift
+    raw2 = build_closed_loop(controller="hinf", log=False).diagram.GetGraphvizString()
+    assert raw1 != raw2  # Drake's node ids depend on what the process built before
+    assert diagrams.normalize_dot(raw1) == diagrams.normalize_dot(raw2)
+    # sorting the edges: the same text whatever order Drake lists them in
+    lines = raw1.splitlines()
+    edges = [i for i, line in enumerate(lines) if " -> " in line]
+    shuffled = lines[:edges[0]] + [lines[i] for i in reversed(edges)] + lines[edges[-1] + 1:]
+    assert diagrams.normalize_dot("\n".join(shuffled)) == diagrams.normalize_dot(raw1)
+    text = diagrams.normalize_dot(raw1)
+    assert text.startswith("digraph _0 {") and "subgraph cluster0diagram" in text
+    # edges still connect the same ports: normalization is a renaming, not a loss
+    assert len(re.findall(r"->", text)) == len(re.findall(r"->", raw1)) >= 10
+
+
+def test_hinf_diagram_is_the_papers_loop():
+    """Fig. 2 of the paper: plant -> sensor -> H-inf KF -> controller -> plant, reference -> controller."""
+    text = diagrams.closed_loop_dot("hinf")
+    ids = dict(re.findall(r"^(s\d+(?:in|out)?) \[.*?name=([\w-]+)", text, re.S | re.M))
+    node = {name: sid for sid, name in ids.items()}
+    edges = set(re.findall(r"^(s\w+):y\d+:e -> (s\w+):u\d+:w$", text, re.M))
+    plant_in, plant_out = [s for s in re.findall(r"^(s\d+(?:in|out)) \[", text, re.M)]
+    sensor, kf, ctrl, ref = (node[n] for n in ("sensor", "hinf_kalman_filter", "hinf_controller", "reference"))
+    for src, dst in [(plant_out, sensor), (sensor, kf), (kf, ctrl), (ctrl, plant_in), (ctrl, kf), (ref, ctrl)]:
+        assert (src, dst) in edges, (src, dst)
+
+
+def test_cli_writes_dot_and_svg(tmp_path, capsys):
+    if diagrams.shutil.which("dot") is None:
+        pytest.skip("Graphviz 'dot' is not installed (Debian package graphviz); .ci/run installs it")
+    assert main(["diagrams", "--out", str(tmp_path)]) == 0
+    for stem in diagrams.DIAGRAMS:
+        assert (tmp_path / f"{stem}.dot").read_text() == (DIAGRAMS_DIR / f"{stem}.dot").read_text()
+        assert (tmp_path / f"{stem}.svg").read_text().lstrip().startswith("<?xml")
+    assert "wrote" in capsys.readouterr().out
+
+
+def test_cli_without_graphviz_writes_only_dot(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(diagrams.shutil, "which", lambda name: None)
+    assert main(["diagrams", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "Graphviz 'dot' not found (Debian package graphviz)" in out
+    assert sorted(p.suffix for p in tmp_path.iterdir()) == [".dot"] * len(diagrams.DIAGRAMS)
+
+
+def test_cli_unwritable_out_is_exit_2(tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    assert main(["diagrams", "--out", str(blocker)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("scara-drake diagrams: error: ") and str(blocker) in err and "Traceback" not in err

@@ -1,0 +1,59 @@
+"""Smoke tests: each example of examples/ runs as a script (``python examples/x.py``) with
+short settings and prints what it promises; the example test file passes under pytest."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+
+
+def run_example(*args, timeout=180):
+    env = dict(os.environ, MPLBACKEND="Agg")
+    done = subprocess.run([sys.executable, *map(str, args)], capture_output=True, text=True, timeout=timeout,
+                          cwd=EXAMPLES.parent, env=env)
+    assert done.returncode == 0, f"{args} exited with {done.returncode}:\n{done.stdout}\n{done.stderr[-3000:]}"
+    return done.stdout
+
+
+def test_custom_diagram_swaps_the_controller_and_logs_the_tool():
+    out = run_example(EXAMPLES / "custom_diagram.py", "--controller", "flatness", "--reference", "setpoint1",
+                      "--duration", "0.5")
+    assert out.startswith("flatness on setpoint1, 0.5 s: tool point error max")
+    assert "(501 samples)" in out  # the logger ran at Ts = 1 ms
+
+
+def test_custom_diagram_rejects_a_bad_duration():
+    done = subprocess.run([sys.executable, str(EXAMPLES / "custom_diagram.py"), "--duration", "-1"],
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and "--duration -1.0: must be > 0" in done.stderr
+
+
+def test_meshcat_replay_writes_an_offline_page(tmp_path):
+    out = run_example(EXAMPLES / "meshcat_replay.py", "--controller", "computed-torque", "--duration", "0.3",
+                      "--out", tmp_path)
+    assert "Meshcat: http://localhost:" in out and "tracking RMSE theta1" in out
+    html = (tmp_path / "replay.html").read_text()
+    assert html.lstrip().startswith("<!DOCTYPE html>") and len(html) > 1_000_000  # the viewer is inlined
+    assert (tmp_path / "metrics.json").is_file()
+
+
+def test_teleop_runs_for_a_duration():
+    out = run_example(EXAMPLES / "teleop.py", "--controller", "computed-torque", "--duration", "0.3",
+                      "--realtime-rate", "0")
+    assert "Meshcat: http://localhost:" in out and "stopped (duration) after 0.30 s simulated" in out
+
+
+def test_example_unit_test_of_a_leaf_system_passes():
+    out = run_example("-m", "pytest", "-q", "-p", "no:cacheprovider", EXAMPLES / "test_my_leaf_system.py")
+    assert "4 passed" in out
+
+
+@pytest.mark.parametrize("name", ["custom_diagram.py", "meshcat_replay.py", "teleop.py"])
+def test_examples_have_a_thin_main_and_a_docstring(name):
+    text = (EXAMPLES / name).read_text()
+    assert text.startswith('"""') and "Run: ``python examples/" in text
+    assert 'if __name__ == "__main__":\n    sys.exit(main())' in text
