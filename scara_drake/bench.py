@@ -143,15 +143,19 @@ def bench_closed_loop(duration: float = 10.0):
     return rows
 
 
+SWEEP_VARIANTS = ("hinf-ff", "computed-torque")
+
+
 def bench_sweep():
-    try:
-        from scara_drake import reproduce  # noqa: F401
-    except ImportError:
-        return {"skipped": "scara-drake reproduce is not implemented yet (issue #5)"}
+    """``reproduce --quick`` for two controllers (20 runs of 3 s), no cache, no figures,
+    with 1 and 2 worker processes."""
+    from scara_drake import reproduce
+
     rows = {}
     for jobs in (1, 2):
         t0 = time.perf_counter()
-        reproduce.run_reproduce(out=None, quick=True, jobs=jobs, use_cache=False)
+        reproduce.run_reproduce(out=None, quick=True, jobs=jobs, use_cache=False, variants=list(SWEEP_VARIANTS),
+                                progress=None, figures=False)
         rows[f"{jobs} worker(s)"] = {"wall_s": time.perf_counter() - t0}
     if all("wall_s" in v for v in rows.values()):
         rows["speedup"] = rows["1 worker(s)"]["wall_s"] / rows["2 worker(s)"]["wall_s"]
@@ -216,8 +220,8 @@ def format_table(results: dict) -> str:
         lines.append(f"sweep scaling: {sweep['skipped']}")
     else:
         for name, row in sweep.items():
-            lines.append(f"reproduce --quick, {name}: {row['wall_s']:.1f} s" if isinstance(row, dict)
-                         else f"reproduce --quick speedup 1 -> 2 workers: {row:.2f}x")
+            lines.append(f"reproduce --quick ({', '.join(SWEEP_VARIANTS)}, 20 runs), {name}: {row['wall_s']:.1f} s"
+                         if isinstance(row, dict) else f"reproduce --quick speedup 1 -> 2 workers: {row:.2f}x")
     lines.append("")
     r, t, met = results["ratios"], results["targets"], results["targets_met"]
 

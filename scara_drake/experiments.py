@@ -56,17 +56,23 @@ class RunSpec:
         return hashlib.sha256(payload.encode()).hexdigest()[:24]
 
 
+#: the modules whose code decides a run's numbers (tables, plots, the CLI and the executor do not)
+_RESULT_CODE = ("model.py", "parameters.py", "plant.py", "state.py", "riccati.py", "reference.py",
+                "closed_loop.py", "simulate.py", "metrics.py", "faults.py", "experiments.py", "systems/*.py",
+                "data/*", "models/*")
+
+
 def _code_fingerprint() -> str:
-    """A hash of the package's source: a changed controller invalidates cached results."""
+    """A hash of the source that produces results: a changed controller invalidates cached
+    runs, a changed table layout does not."""
     from pathlib import Path
 
     root = Path(__file__).resolve().parent
     h = hashlib.sha256()
-    for path in sorted(root.rglob("*.py")) + sorted((root / "data").glob("*")):
-        if "commands" in path.parts:
-            continue
-        h.update(path.relative_to(root).as_posix().encode())
-        h.update(path.read_bytes())
+    for pattern in _RESULT_CODE:
+        for path in sorted(root.glob(pattern)):
+            h.update(path.relative_to(root).as_posix().encode())
+            h.update(path.read_bytes())
     return h.hexdigest()[:16]
 
 

@@ -209,7 +209,7 @@ def comparison_rows(results, plan: Plan):
                                                                      for k in pos] for r in runs])),
             "quill RMSE, 2nd half (max of tests)": float(max(r["metrics"]["rmse_second_half"]["x5"] for r in runs)),
             "max convergence time [s]": float(max(max(r["metrics"]["convergence_time_s"].values()) for r in runs)),
-            "max |u1| [N m]": float(max(r["metrics"]["max_abs_u"]["u1"] for r in runs)),
+            "max abs u1 [N m]": float(max(r["metrics"]["max_abs_u"]["u1"] for r in runs)),
             "saturated updates (sum)": int(sum(r["metrics"]["counters"].get("controller_saturated_updates", 0)
                                                for r in runs)),
         }
@@ -274,10 +274,12 @@ def write_figures(results, plan: Plan, out_dir: Path, per_run_variants=("hinf", 
 
 def run_reproduce(out, quick: bool = False, jobs: int = 1, scheduler=None, variants=None, use_cache=True,
                   reference_dir=None, doc=None, progress=print, figures: bool = True):
-    """Everything ``scara-drake reproduce`` does; returns a summary dictionary."""
+    """Everything ``scara-drake reproduce`` does; returns a summary dictionary.
+
+    ``out=None`` writes into a temporary folder (the benchmark's use); ``progress=None``
+    prints nothing."""
     plan = make_plan(quick=quick, variants=variants)
-    tmp_out = out is None
-    if tmp_out:
+    if out is None:
         import tempfile
 
         out = tempfile.mkdtemp(prefix="scara_reproduce_")

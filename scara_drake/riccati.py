@@ -24,6 +24,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.linalg as sla
 from scipy.linalg.lapack import dgees as _dgees
+from scipy.linalg.lapack import dpotrf as _dpotrf
 from scipy.linalg.lapack import dtrsyl as _dtrsyl
 
 
@@ -243,7 +244,7 @@ class HinfRiccatiSolver:
         self.fallback = fallback
         self.Rinv = np.linalg.inv(self.R)
         self.LLt_rho2 = self.L @ self.L.T / self.rho**2
-        self._Q_size = float(np.abs(self.Q).max())
+        self._Q_norm = float(np.linalg.norm(self.Q))
         self.newton_tol = newton_tol
         self.max_newton = max_newton
         self.warm_start = warm_start
@@ -266,22 +267,20 @@ class HinfRiccatiSolver:
             self.stats["newton_iterations"] += 1
             PSP = P @ S @ P
             AtP = A.T @ P
-            residual = AtP + AtP.T + self.Q - PSP
-            size = 2 * np.abs(AtP).max() + self._Q_size + np.abs(PSP).max()
-            if np.abs(residual).max() <= self.newton_tol * size:
+            r = (AtP + AtP.T + self.Q - PSP).ravel()
+            # Frobenius norms (one dot product each): |residual| <= tol (2|A^T P| + |Q| + |P S P|)
+            size = 2.0 * np.sqrt(AtP.ravel() @ AtP.ravel()) + self._Q_norm + np.sqrt(PSP.ravel() @ PSP.ravel())
+            if np.sqrt(r @ r) <= self.newton_tol * size:
                 return P, True  # quadratic convergence: usually 1 step from the last period's P
         return P, False
 
     def _certified(self, A, B, P):
         """P > 0 and W = -((A - B K)^T P + P (A - B K)) > 0, by Cholesky. Then A - B K is
         Hurwitz (Lyapunov), and so is A - 2 B K, whose W is larger by 2 P B R^-1 B^T P >= 0."""
-        try:
-            np.linalg.cholesky(P)
-            AclP = (A - B @ self.gain(B, P)).T @ P
-            np.linalg.cholesky(-(AclP + AclP.T))
-        except np.linalg.LinAlgError:
+        if _dpotrf(P, lower=1, clean=0)[1] != 0:  # LAPACK Cholesky: info != 0 -> not > 0
             return False
-        return True
+        AclP = (A - B @ self.gain(B, P)).T @ P
+        return _dpotrf(-(AclP + AclP.T), lower=1, clean=0)[1] == 0
 
     def solve(self, A, B, P_guess=None):
         """The stabilizing P at (A, B); raises :class:`RiccatiError` if there is none."""

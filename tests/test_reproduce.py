@@ -108,3 +108,13 @@ def test_bad_input(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "scara_drake.cli", "reproduce", "--out", str(tmp_path),
                            "--variants", "hinf,nope"], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "unknown variant(s) ['nope']" in proc.stderr
+
+
+def test_cache_key_follows_the_configuration_and_the_result_code():
+    from scara_drake.experiments import RunSpec
+
+    a = RunSpec("hinf-ff", "setpoint1")
+    assert a.key() == RunSpec("hinf-ff", "setpoint1").key()
+    assert a.key() != RunSpec("hinf-ff", "setpoint1", noise_std=2e-5).key()
+    assert a.key() != RunSpec("hinf-ff", "setpoint1", m2_change=0.1).key()
+    assert a.key() != RunSpec("flatness", "setpoint1").key()
