@@ -57,8 +57,10 @@ def run_all(specs, cache=None, jobs: int = 1, scheduler: str | None = None, prog
         raise ValueError(f"jobs = {jobs}: must be >= 1")
     results = {}
     todo = []
-    for spec in specs:
-        key = spec.key()
+    # keys are computed once: they hash the source, which may change while a long sweep runs
+    keys = [spec.key() for spec in specs]
+    key_of = {id(spec): key for spec, key in zip(specs, keys)}
+    for spec, key in zip(specs, keys):
         cached = cache.get(key) if cache is not None else None
         if cached is not None:
             results[key] = cached
@@ -80,7 +82,7 @@ def run_all(specs, cache=None, jobs: int = 1, scheduler: str | None = None, prog
             if progress:
                 progress(f"[{done}/{total}] FAILED {spec.variant} {spec.reference}: {err}")
             continue
-        key = spec.key()
+        key = key_of[id(spec)]
         if cache is not None:
             cache.put(key, result)
         results[key] = result
@@ -91,4 +93,4 @@ def run_all(specs, cache=None, jobs: int = 1, scheduler: str | None = None, prog
                      f"(total {time.perf_counter() - start:.0f} s)")
     if failures:
         raise RuntimeError(f"{len(failures)} run(s) failed: " + "; ".join(failures))
-    return [results[spec.key()] for spec in specs]
+    return [results[key] for key in keys]

@@ -165,3 +165,9 @@ def test_feedforward_is_evaluated_at_the_middle_of_the_hold_interval(model):
     c_plain = NonlinearHinfController(model, feedforward_midpoint=False)
     u_plain, _, _ = _updated(c_plain, _context(c_plain))
     assert np.abs(u_plain - u).max() > 1e-6  # the option changes the torque
+
+
+def test_feedforward_flag_selects_the_law(model):
+    assert NonlinearHinfController(model, feedforward=False).law == "paper"
+    assert NonlinearHinfController(model, feedforward=True).law == "feedforward"
+    assert NonlinearHinfController(model).law == "feedforward"

@@ -118,3 +118,20 @@ def test_cache_key_follows_the_configuration_and_the_result_code():
     assert a.key() != RunSpec("hinf-ff", "setpoint1", noise_std=2e-5).key()
     assert a.key() != RunSpec("hinf-ff", "setpoint1", m2_change=0.1).key()
     assert a.key() != RunSpec("flatness", "setpoint1").key()
+
+
+def test_a_source_change_during_a_sweep_does_not_lose_results(tmp_path, monkeypatch):
+    """Keys hash the source; editing it while a sweep runs must not orphan finished runs
+    (it did once: KeyError at the end of a 40-run Monte Carlo)."""
+    import itertools
+
+    from scara_drake import experiments
+    from scara_drake.cache import ResultCache
+    from scara_drake.executor import run_all
+
+    counter = itertools.count()
+    monkeypatch.setattr(experiments, "_code_fingerprint", lambda: f"edit{next(counter)}")
+    specs = [experiments.RunSpec("hinf-ff", "setpoint1", duration=0.1),
+             experiments.RunSpec("hinf-ff", "setpoint2", duration=0.1)]
+    results = run_all(specs, cache=ResultCache(tmp_path))
+    assert [r["spec"]["reference"] for r in results] == ["setpoint1", "setpoint2"]

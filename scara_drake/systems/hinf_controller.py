@@ -52,7 +52,7 @@ class NonlinearHinfController(LeafSystem):
     Riccati equation (82)/(90) is solved for P, and the torque is held until the next
     update (zero-order hold; ``DeclareStateOutputPort``, so no direct feedthrough).
 
-    Control laws (``law``):
+    Control laws (``law``, or equivalently ``feedforward=True/False``):
         * ``"paper"``: u = -K e, eq. (81)/(91) exactly as printed;
         * ``"feedforward"`` (default): u = u_ref - K e with u_ref = M(q_d) q_d'' + C + G + d~
           along the reference, evaluated at the middle of the hold interval
@@ -81,11 +81,13 @@ class NonlinearHinfController(LeafSystem):
     def __init__(self, model, *, Q=None, R=None, rho=None, L=None, Ts: float = 1e-3,
                  law: str = "feedforward", riccati_method: str = "scipy", warm_start: bool = True,
                  u_limit=None, u0=None, actuated=(True, True, True, True), tracked=(True,) * 8,
-                 feedforward_midpoint: bool = True):
+                 feedforward_midpoint: bool = True, feedforward: bool | None = None):
         super().__init__()
         self.set_name("hinf_controller")
         if not (np.isfinite(Ts) and Ts > 0):
             raise ValueError(f"Ts = {Ts!r}: the sampling period must be > 0")
+        if feedforward is not None:  # the boolean spelling: feedforward=False is the printed law
+            law = "feedforward" if feedforward else "paper"
         if law not in ("paper", "feedforward"):
             raise ValueError(f"law = {law!r}: must be 'paper' or 'feedforward'")
         self.model = model
