@@ -180,29 +180,35 @@ class ScaraModel:
         q, v = split(x)
         return join(v, self.accelerations(q, v, u))
 
-    def _accelerations_one(self, x, u):
-        """theta'' = M^-1 (u - h) for one state in scalar arithmetic (the filter's RK4)."""
-        p1, p2, p3, p4, p5 = self._p_floats
-        b1, b2, b3, b4 = self._b_floats
-        v1, v2, v3, v4 = float(x[1]), float(x[3]), float(x[5]), float(x[7])
-        s2, c2 = math.sin(x[2]), math.cos(x[2])
-        a = p1 + p2 * c2
-        b = p3 + 0.5 * p2 * c2
+    def _minv_one(self, c2: float):
+        """M^-1 entries (i11, i12, i14, i22, i24, i44) of the (theta1, theta2, theta4) block
+        at cos(theta2) = c2, by cofactors over the determinant (eq. 4, corrected); the quill's
+        entry is 1/p4. Scalar arithmetic for the one-state fast paths."""
+        p1, p2, p3, _, p5 = self._p_floats
+        a = p1 + p2 * c2    # m11
+        b = p3 + 0.5 * p2 * c2  # m12 = m21
         co11 = p3 * p5 - p5 * p5
         co12 = -(b * p5 - p5 * p5)
         co13 = -b * p5 + p3 * p5
         inv_det = 1.0 / (a * co11 + b * co12 - p5 * co13)
-        co22 = a * p5 - p5 * p5
-        co23 = a * p5 - b * p5
-        co33 = a * p3 - b * b
+        return (co11 * inv_det, co12 * inv_det, co13 * inv_det,
+                (a * p5 - p5 * p5) * inv_det, (a * p5 - b * p5) * inv_det, (a * p3 - b * b) * inv_det)
+
+    def _accelerations_one(self, x, u):
+        """theta'' = M^-1 (u - h) for one state in scalar arithmetic (the filter's RK4)."""
+        _, p2, _, p4, _ = self._p_floats
+        b1, b2, b3, b4 = self._b_floats
+        v1, v2, v3, v4 = float(x[1]), float(x[3]), float(x[5]), float(x[7])
+        s2, c2 = math.sin(x[2]), math.cos(x[2])
+        i11, i12, i14, i22, i24, i44 = self._minv_one(c2)
         r1 = float(u[0]) + p2 * s2 * (v1 * v2 + 0.5 * v2 * v2) - b1 * v1
         r2 = float(u[1]) - 0.5 * p2 * s2 * v1 * v1 - b2 * v2
         r3 = float(u[2]) - p4 * self._g - b3 * v3
         r4 = float(u[3]) - b4 * v4
-        return ((co11 * r1 + co12 * r2 + co13 * r4) * inv_det,
-                (co12 * r1 + co22 * r2 + co23 * r4) * inv_det,
+        return (i11 * r1 + i12 * r2 + i14 * r4,
+                i12 * r1 + i22 * r2 + i24 * r4,
                 r3 / p4,
-                (co13 * r1 + co23 * r2 + co33 * r4) * inv_det)
+                i14 * r1 + i24 * r2 + i44 * r4)
 
     # ------------------------------------------------------------------ eq. (16)-(70)
     def jacobians(self, x, u):
@@ -257,24 +263,14 @@ class ScaraModel:
         """:meth:`jacobians` for one state, in scalar arithmetic: the same closed form,
         without the per-call overhead of small numpy arrays (the controller's hot path;
         tests/test_model.py checks it against the vectorized path)."""
-        p1, p2, p3, p4, p5 = self._p_floats
+        _, p2, _, p4, _ = self._p_floats
         b1, b2, b3, b4 = self._b_floats
         # the quill's rows are constant (theta3'' = (u3 - p4 g - b3 v3) / p4): no v3, u3 needed
         v1, v2, v4 = float(x[1]), float(x[3]), float(x[7])
         u1, u2, u4 = float(u[0]), float(u[1]), float(u[3])
         s2, c2 = math.sin(x[2]), math.cos(x[2])
         # M^-1 by cofactors of the (theta1, theta2, theta4) block, eq. (4); quill: 1/p4
-        a = p1 + p2 * c2
-        b = p3 + 0.5 * p2 * c2
-        co11 = p3 * p5 - p5 * p5
-        co12 = -(b * p5 - p5 * p5)
-        co13 = -b * p5 + p3 * p5
-        co22 = a * p5 - p5 * p5
-        co23 = a * p5 - b * p5
-        co33 = a * p3 - b * b
-        inv_det = 1.0 / (a * co11 + b * co12 - p5 * co13)
-        i11, i12, i14 = co11 * inv_det, co12 * inv_det, co13 * inv_det
-        i22, i24, i44 = co22 * inv_det, co23 * inv_det, co33 * inv_det
+        i11, i12, i14, i22, i24, i44 = self._minv_one(c2)
         i33 = 1.0 / p4
         # theta'' = M^-1 (u - h)
         cv = v1 * v2 + 0.5 * v2 * v2
