@@ -115,6 +115,8 @@ def simulate(*, controller: str = "hinf", reference="setpoint1", duration: float
     context = simulator.get_mutable_context()
     n = int(round(duration / Ts))
     if meshcat is not None:
+        # the teleop session's view: Meshcat's default camera leaves the robot ~120 x 90 px
+        meshcat.SetCameraPose(camera_in_world=[0.9, -1.0, 0.85], target_in_world=[0.2, 0.0, 0.3])
         loop.visualizer.StartRecording()
     start = time.perf_counter()
     chunk = 0.5

@@ -9,13 +9,13 @@ Where Chromium is missing the tests skip, saying which package to install, unles
 environment variable CI is set: then they fail, so CI cannot pass without running them
 (``.ci/run`` installs the packages and sets CI).
 
-Measured on the 1024x768 screenshots of a 2 s setpoint3 run (default Meshcat camera, the
-robot ~120 x 90 px in the middle): the arm's materials cover ~870 (arm_orange), ~700
-(arm_blue) and 100-120 (tool_green) pixels, with median hues 2-5 deg from their URDF
-colours' hues, in touching blobs (arm 2 to the tool: 35-42 px, the quill between); the
-tool's blob moves 15.8 px from the first frame (virtual time 1 ms) to the last (the robot
-converging onto the reference; 11 px at 150 ms, 0.5 px at 800 ms). The thresholds below
-are well under these numbers.
+Measured on the 1024x768 screenshots of a 2 s setpoint3 run (the camera ``simulate`` sets,
+the robot ~250 x 190 px in the middle; identical in repeated runs): the arm's materials cover
+3300-4300 (arm_orange), 5000-6000 (arm_blue) and 350-570 (tool_green) pixels, in touching
+blobs (arm 2 to the tool: 67-91 px, the quill between); the tool's blob moves 46 px from the
+first frame (virtual time 1 ms) to the last (the robot converging onto the reference). With
+Meshcat's default camera (before ``simulate`` set one) the counts were ~870, ~700 and 100-120
+and the move 15.8 px. The thresholds below are well under these numbers.
 """
 
 import colorsys
@@ -36,7 +36,7 @@ MISSING = ("Chromium is not installed: the browser replay test needs the Debian 
 WIDTH, HEIGHT = 1024, 768
 MATERIALS = ("arm_orange", "arm_blue", "tool_green")
 HUE_WINDOW = 12.0  # deg either side of the material's hue (measured medians 2-5 deg off)
-MIN_PIXELS = {"arm_orange": 300, "arm_blue": 250, "tool_green": 40}  # measured ~870, ~700, 100-120
+MIN_PIXELS = {"arm_orange": 1500, "arm_blue": 1500, "tool_green": 150}  # measured 3300+, 5000+, 345+
 
 
 def chromium_or_skip() -> str:
@@ -135,9 +135,9 @@ def test_replay_screenshot_shows_the_robot(shots):
     for name, minimum in MIN_PIXELS.items():
         assert counts[name] >= minimum, counts
     boxes = {name: bbox(m) for name, m in found.items()}
-    # one robot: the arms touch, the tool hangs from arm 2's end on the quill (~40 px)
+    # one robot: the arms touch, the tool hangs from arm 2's end on the quill (~90 px)
     assert gap(boxes["arm_orange"], boxes["arm_blue"]) <= 5, boxes
-    assert gap(boxes["arm_blue"], boxes["tool_green"]) <= 80, boxes  # measured 35-42
+    assert gap(boxes["arm_blue"], boxes["tool_green"]) <= 130, boxes  # measured 67-91
     # ...and nothing else in the picture has its colours: they all lie in one compact region
     x0 = min(b[0] for b in boxes.values())
     x1 = max(b[1] for b in boxes.values())
@@ -153,7 +153,7 @@ def test_replay_shows_the_robot_moving(shots):
     assert before["tool_green"].sum() >= MIN_PIXELS["tool_green"]
     centre = lambda m: np.array(np.nonzero(m)).mean(axis=1)  # noqa: E731
     moved = np.linalg.norm(centre(after["tool_green"]) - centre(before["tool_green"]))
-    assert moved > 5.0, f"the tool moved {moved:.1f} px between the first and the last frame"
+    assert moved > 20.0, f"the tool moved {moved:.1f} px between the first and the last frame"  # measured 46
 
 
 def test_missing_chromium_skips_with_the_package_name_but_fails_under_ci(monkeypatch):
