@@ -157,6 +157,15 @@ class ScaraParameters:
 
     # ------------------------------------------------------------------ derived values
     @property
+    def q_mid(self) -> np.ndarray:
+        """Joint positions at the middle of the joint ranges (0 for a joint without limits):
+        the nominal point of the default gains."""
+        lo, hi = np.array(self.q_lower), np.array(self.q_upper)
+        with np.errstate(invalid="ignore"):
+            mid = 0.5 * (lo + hi)
+        return np.where(np.isfinite(mid), mid, 0.0)
+
+    @property
     def p(self) -> np.ndarray:
         """p1..p5 of eq. (2)-(3), corrected (docs/ERRATA.md E1, E2).
 

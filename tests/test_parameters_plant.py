@@ -201,3 +201,10 @@ def test_urdf_with_non_physical_inertia(tmp_path):
     text = default_urdf_path().read_text().replace('izz="0.00125"', 'izz="-0.00125"')
     with pytest.raises(ModelStructureError):
         ScaraParameters.from_urdf(_write(tmp_path, text))
+
+
+def test_mid_range_positions():
+    p = ScaraParameters.from_urdf()
+    np.testing.assert_allclose(p.q_mid, [0.0, 0.0, 0.105, 0.0], atol=1e-15)
+    free = p.replace(q_lower=(-np.inf,) * 4, q_upper=(np.inf,) * 4)
+    assert np.array_equal(free.q_mid, np.zeros(4))  # no limits: the middle is taken as 0

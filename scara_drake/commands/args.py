@@ -14,21 +14,20 @@ def positive_int(text: str) -> int:
     return value
 
 
-def nonnegative_float(text: str) -> float:
+def _finite_float(text: str, allow_zero: bool) -> float:
     try:
         value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not value >= 0 or value == float("inf"):
-        raise argparse.ArgumentTypeError(f"{value} must be finite and >= 0")
+    ok = value >= 0 if allow_zero else value > 0  # False for NaN too
+    if not ok or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"{value} must be finite and {'>=' if allow_zero else '>'} 0")
     return value
+
+
+def nonnegative_float(text: str) -> float:
+    return _finite_float(text, allow_zero=True)
 
 
 def positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not value > 0 or value == float("inf"):
-        raise argparse.ArgumentTypeError(f"{value} must be finite and > 0")
-    return value
+    return _finite_float(text, allow_zero=False)

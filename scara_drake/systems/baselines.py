@@ -34,8 +34,7 @@ def _diagonal_gain(value, name: str) -> np.ndarray:
 
 def mid_range_state(model) -> np.ndarray:
     """x at the middle of the joint ranges, at rest (the nominal point of the baselines)."""
-    q = 0.5 * (np.asarray(model.params.q_lower) + np.asarray(model.params.q_upper))
-    return join(q, np.zeros(4))
+    return join(model.params.q_mid, np.zeros(4))
 
 
 class HeldTorqueController(LeafSystem):

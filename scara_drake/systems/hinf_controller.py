@@ -35,9 +35,7 @@ def default_hinf_weights(model, omega: float = 10.0, q_position: float = 100.0, 
     rho = 2 sqrt(max Q_ii): with L = I the smallest feasible rho is ~sqrt(max Q_ii)
     (measured 1.03, 3.17, 10.0, 31.6 for Q = 1, 10, 100, 1000 times I).
     """
-    params = model.params
-    q_mid = 0.5 * (np.array(params.q_lower) + np.array(params.q_upper))
-    minv = model.mass_matrix_inverse(q_mid)
+    minv = model.mass_matrix_inverse(model.params.q_mid)
     R = 2.0 * q_position / omega**4 * (minv.T @ minv)
     Q = np.tile([q_position, q_velocity], 4)
     rho = 2.0 * np.sqrt(max(q_position, q_velocity))

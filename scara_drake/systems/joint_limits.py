@@ -26,8 +26,7 @@ class JointLimitForces(LeafSystem):
         p = model.params
         self.lower = np.array(p.q_lower, dtype=float)
         self.upper = np.array(p.q_upper, dtype=float)
-        q_mid = np.where(np.isfinite(self.lower + self.upper), 0.5 * (self.lower + self.upper), 0.0)
-        m = np.diag(model.mass_matrix(q_mid))
+        m = np.diag(model.mass_matrix(p.q_mid))
         self.k = m * omega**2
         self.c = 2.0 * m * omega
         self._state = self.DeclareVectorInputPort("plant_state", 8)
