@@ -1,11 +1,14 @@
 """Build the closed loop by hand: swap the controller, add your own LeafSystem and loggers.
 
-``scara_drake.closed_loop.build_closed_loop()`` wires the standard loop (plant -> sensor ->
-H-inf Kalman filter -> controller -> plant, reference -> controller). This script does the
-same wiring with Drake's DiagramBuilder, so that any part can be changed:
+``scara_drake.closed_loop.build_closed_loop()`` wires the standard loop (station -> H-inf
+Kalman filter -> controller -> station, reference -> controller). This script does the same
+wiring with Drake's DiagramBuilder around the station, as with manipulation's hardware
+station, so that any part can be changed:
 
-* the controller is any name of ``closed_loop.CONTROLLERS`` (``--controller``), made by
-  ``closed_loop.make_controller``: every controller has the ports x_hat, x_ref, a_ref -> u, V;
+* ``add_scara_station(builder, scenario)`` adds the robot (plant from the URDF, joint stops,
+  position sensor) and exports its ports ``u`` -> ``y``, ``x``, ``plant_state``;
+* the controller is any registry name (``--controller``, ``scara_drake.registry``): every
+  controller has the ports x_hat, x_ref, a_ref -> u, V;
 * ``ToolPoseSensor``, a LeafSystem defined here, turns a state into the tool pose
   (x, y, z, yaw) with :mod:`scara_drake.kinematics`; one instance watches the robot, one
   the reference;
@@ -27,14 +30,15 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import BasicVector, DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import LogVectorOutput
 
-from scara_drake.closed_loop import CONTROLLERS, make_controller
+from scara_drake import registry
+from scara_drake.closed_loop import make_estimator
 from scara_drake.kinematics import ScaraKinematics
 from scara_drake.model import ScaraModel
-from scara_drake.parameters import ScaraParameters
-from scara_drake.plant import add_scara_plant
 from scara_drake.reference import resolve
-from scara_drake.state import POSITION_INDICES, drake_from_paper
-from scara_drake.systems import HinfKalmanFilter, PositionSensor, ReferenceSource
+from scara_drake.scenario import Scenario
+from scara_drake.state import POSITION_INDICES
+from scara_drake.station import add_scara_station
+from scara_drake.systems import ReferenceSource
 
 
 class ToolPoseSensor(LeafSystem):
@@ -59,46 +63,45 @@ class ToolPoseSensor(LeafSystem):
         output.SetFromVector([p[0], p[1], p[2], float(yaw)])
 
 
-def build(controller: str = "computed-torque", reference="setpoint4", Ts: float = 1e-3, noise_std: float = 1e-5):
+def build(controller: str = "computed-torque", reference="setpoint4", noise_std: float = 1e-5):
     """The closed loop with ``controller``, two ToolPoseSensors and three loggers."""
-    builder = DiagramBuilder()
-    plant, _ = add_scara_plant(builder)
-    model = ScaraModel(ScaraParameters.from_plant(plant))
-    kinematics = ScaraKinematics.from_plant(plant)
+    scenario = Scenario(reference=reference, controller=controller, noise_std=noise_std).validate()
+    Ts = scenario.Ts
     trajectory = resolve(reference)
+    builder = DiagramBuilder()
+    station = add_scara_station(builder, scenario, q0=trajectory.x0[POSITION_INDICES])  # the robot starts there
+    model = ScaraModel(station.nominal_params)
+    kinematics = ScaraKinematics.from_plant(station.plant)
 
-    sensor = builder.AddSystem(PositionSensor(noise_std=noise_std, Ts=Ts))
-    estimator = builder.AddSystem(HinfKalmanFilter(model, Ts=Ts, x0=trajectory.x0, R=max(noise_std**2, 1e-10)))
-    ctrl = builder.AddSystem(make_controller(controller, model, Ts))  # <- swap the controller here
+    estimator = builder.AddSystem(make_estimator(scenario, model, trajectory.x0))
+    ctrl = builder.AddSystem(registry.create(controller, model, Ts))  # <- swap the controller here
     source = builder.AddSystem(ReferenceSource(trajectory))
-    builder.Connect(plant.get_state_output_port(), sensor.GetInputPort("plant_state"))
-    builder.Connect(sensor.GetOutputPort("y"), estimator.GetInputPort("y"))
+    builder.Connect(station.GetOutputPort("y"), estimator.GetInputPort("y"))
     builder.Connect(ctrl.GetOutputPort("u"), estimator.GetInputPort("u"))
     builder.Connect(estimator.GetOutputPort("x_hat"), ctrl.GetInputPort("x_hat"))
     builder.Connect(source.GetOutputPort("x_ref"), ctrl.GetInputPort("x_ref"))
     builder.Connect(source.GetOutputPort("a_ref"), ctrl.GetInputPort("a_ref"))
-    builder.Connect(ctrl.GetOutputPort("u"), plant.get_actuation_input_port())
+    builder.Connect(ctrl.GetOutputPort("u"), station.GetInputPort("u"))
 
     # your own systems and loggers
     tool = builder.AddNamedSystem("tool_pose", ToolPoseSensor(kinematics, order="drake"))
     tool_ref = builder.AddNamedSystem("tool_pose_ref", ToolPoseSensor(kinematics, order="paper"))
-    builder.Connect(plant.get_state_output_port(), tool.GetInputPort("state"))
+    builder.Connect(station.GetOutputPort("plant_state"), tool.GetInputPort("state"))
     builder.Connect(source.GetOutputPort("x_ref"), tool_ref.GetInputPort("state"))
     loggers = {"tool": LogVectorOutput(tool.GetOutputPort("tool_pose"), builder, Ts),
                "tool_ref": LogVectorOutput(tool_ref.GetOutputPort("tool_pose"), builder, Ts),
                "u": LogVectorOutput(ctrl.GetOutputPort("u"), builder, Ts)}
     diagram = builder.Build()
     diagram.set_name(f"custom_{controller}")
-    return diagram, plant, trajectory, loggers
+    return diagram, loggers
 
 
 def run(controller="computed-torque", reference="setpoint4", duration=2.0, noise_std=1e-5) -> dict:
     """Simulate and return the tool point's tracking errors [m] and the largest torques."""
-    diagram, plant, trajectory, loggers = build(controller, reference, noise_std=noise_std)
-    context = diagram.CreateDefaultContext()
-    plant.SetPositionsAndVelocities(plant.GetMyMutableContextFromRoot(context), drake_from_paper(trajectory.x0))
-    simulator = Simulator(diagram, context)
+    diagram, loggers = build(controller, reference, noise_std=noise_std)
+    simulator = Simulator(diagram)  # the defaults are the scenario's robot, at the reference's start
     simulator.AdvanceTo(duration)
+    context = simulator.get_context()
     tool = loggers["tool"].FindLog(context).data().T
     tool_ref = loggers["tool_ref"].FindLog(context).data().T
     err = np.linalg.norm(tool[:, :3] - tool_ref[:, :3], axis=1)
@@ -109,7 +112,7 @@ def run(controller="computed-torque", reference="setpoint4", duration=2.0, noise
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--controller", default="computed-torque", choices=CONTROLLERS)
+    parser.add_argument("--controller", default="computed-torque", choices=registry.names())
     parser.add_argument("--reference", default="setpoint4", help="setpoint1..setpoint8 or a CSV file")
     parser.add_argument("--duration", type=float, default=2.0, help="simulated seconds (default 2)")
     args = parser.parse_args(argv)

@@ -14,14 +14,14 @@ import argparse
 import sys
 from pathlib import Path
 
-from scara_drake.closed_loop import CONTROLLERS
+from scara_drake import registry
 from scara_drake.meshcat_utils import start_meshcat
 from scara_drake.simulate import simulate
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--controller", default="hinf", choices=CONTROLLERS)
+    parser.add_argument("--controller", default="hinf", choices=registry.names())
     parser.add_argument("--reference", default="setpoint3", help="setpoint1..setpoint8 or a CSV file")
     parser.add_argument("--duration", type=float, default=3.0, help="simulated seconds (default 3)")
     parser.add_argument("--out", default="out/replay", help="output folder (default out/replay)")
@@ -31,8 +31,8 @@ def main(argv=None) -> int:
 
     meshcat = start_meshcat()  # localhost only
     print(f"Meshcat: {meshcat.web_url()}", flush=True)
-    result = simulate(controller=args.controller, reference=args.reference, duration=args.duration,
-                      noise_std=1e-5, meshcat=meshcat, out=args.out, figures=False)
+    result = simulate(args.reference, controller=args.controller, duration_s=args.duration, meshcat=meshcat,
+                      out=args.out, figures=False)
     rmse = result.metrics()["rmse"]
     positions = {f"theta{j + 1}": rmse[f"x{2 * j + 1}"] for j in range(4)}  # x1, x3, x5, x7
     replay = Path(args.out) / "replay.html"

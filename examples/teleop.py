@@ -13,14 +13,14 @@ from __future__ import annotations
 import argparse
 import sys
 
-from scara_drake.closed_loop import CONTROLLERS
+from scara_drake import registry
 from scara_drake.meshcat_utils import start_meshcat
 from scara_drake.teleop import SLIDER_MODES, run_teleop
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--controller", default="hinf", choices=CONTROLLERS)
+    parser.add_argument("--controller", default="hinf", choices=registry.names())
     parser.add_argument("--sliders", default="cartesian", choices=SLIDER_MODES)
     parser.add_argument("--duration", type=float, default=None,
                         help="stop after this many simulated seconds (default: until Ctrl-C)")

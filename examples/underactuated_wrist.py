@@ -70,7 +70,7 @@ def variants():
 def run_variant(name: str, reference: str = "setpoint4", duration: float = 4.0, noise_std: float = 1e-5,
                 seed: int = 0):
     """One closed-loop run of variant ``name``; returns the SimulationResult."""
-    return simulate(reference=reference, duration=duration, noise_std=noise_std, seed=seed, figures=False,
+    return simulate(reference, duration_s=duration, noise_std=noise_std, seed=seed, figures=False,
                     **variants()[name])
 
 

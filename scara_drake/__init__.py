@@ -4,19 +4,45 @@ Robotica 2023) as a Drake systems-framework diagram.
 Public API::
 
     from scara_drake import ScaraParameters, ScaraModel, make_plant, default_urdf_path
+    from scara_drake import Scenario, load_scenario, build_closed_loop, simulate
+
+The names are loaded on first use (PEP 562), so ``import scara_drake.errors`` or the
+command line's ``--help`` does not pay for pydrake, scipy and matplotlib.
 """
 
-from scara_drake.model import ScaraModel
-from scara_drake.parameters import ModelStructureError, ScaraParameters, default_urdf_path
-from scara_drake.plant import add_scara_plant, apply_parameters, make_plant
+from importlib import import_module
 
-__all__ = [
-    "ModelStructureError",
-    "ScaraModel",
-    "ScaraParameters",
-    "add_scara_plant",
-    "apply_parameters",
-    "default_urdf_path",
-    "make_plant",
-]
-__version__ = "0.1.0"
+__version__ = "0.2.0"
+
+#: public name -> the module that defines it
+_EXPORTS = {
+    "ScaraError": "scara_drake.errors",
+    "ModelStructureError": "scara_drake.errors",
+    "ScaraModel": "scara_drake.model",
+    "ScaraParameters": "scara_drake.parameters",
+    "default_urdf_path": "scara_drake.plant",
+    "add_scara_plant": "scara_drake.plant",
+    "apply_parameters": "scara_drake.plant",
+    "make_plant": "scara_drake.plant",
+    "Scenario": "scara_drake.scenario",
+    "RobotConfig": "scara_drake.scenario",
+    "EstimatorConfig": "scara_drake.scenario",
+    "load_scenario": "scara_drake.scenario",
+    "add_scara_station": "scara_drake.station",
+    "build_closed_loop": "scara_drake.closed_loop",
+    "simulate": "scara_drake.simulate",
+}
+
+__all__ = sorted(_EXPORTS) + ["__version__"]
+
+
+def __getattr__(name):
+    if name in _EXPORTS:
+        value = getattr(import_module(_EXPORTS[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'scara_drake' has no attribute {name!r}")
+
+
+def __dir__():
+    return __all__

@@ -41,7 +41,7 @@ def recorded_trajectory(duration: float = 2.5, reference: str = "setpoint5"):
     """(x_hat, u) pairs of a real closed-loop run: what the controller linearizes at."""
     from scara_drake.simulate import simulate
 
-    r = simulate(reference=reference, duration=duration, noise_std=1e-5, figures=False)
+    r = simulate(reference, duration_s=duration, noise_std=1e-5, figures=False)
     return r.x_hat, np.vstack([np.zeros((1, 4)), r.u[:-1]])  # u(t - Ts) at each update
 
 
@@ -128,22 +128,17 @@ def bench_controller_update(n_updates: int = 2000, naive_updates: int = 300):
 
 
 def bench_closed_loop(duration: float = 10.0):
-    from scara_drake.closed_loop import CONTROLLERS
     from scara_drake.simulate import simulate
 
     rows = {}
     for name, controller in (("H-inf + KF", "hinf"), ("flatness + KF", "flatness"),
                              ("computed torque + KF", "computed-torque")):
-        if controller not in CONTROLLERS:
-            rows[name] = {"skipped": f"controller {controller!r} not available"}
-            continue
-        r = simulate(controller=controller, reference="setpoint3", duration=duration, noise_std=1e-5,
-                     figures=False)
+        r = simulate("setpoint3", controller=controller, duration_s=duration, noise_std=1e-5, figures=False)
         rows[name] = {"simulated_s": duration, "wall_s": r.wall_time_s, "realtime_factor": duration / r.wall_time_s}
     return rows
 
 
-SWEEP_VARIANTS = ("hinf-ff", "computed-torque")
+SWEEP_VARIANTS = ("hinf", "computed-torque")
 
 
 def bench_sweep():

@@ -15,7 +15,8 @@ from pydrake.systems.framework import OutputPortSelection
 from pydrake.systems.primitives import FirstOrderTaylorApproximation
 
 from scara_drake.model import ScaraModel
-from scara_drake.plant import make_plant
+from scara_drake.parameters import ScaraParameters
+from scara_drake.plant import apply_parameters, make_plant
 from scara_drake.state import drake_from_paper, join, paper_from_drake, paper_matrix_from_drake, split
 
 
@@ -64,8 +65,6 @@ class DrakeReference:
         self.plant_ad = self.plant.ToAutoDiffXd()
         self.context_ad = self.plant_ad.CreateDefaultContext()
         if params is not None:
-            from scara_drake.plant import apply_parameters
-
             apply_parameters(self.plant, self.context, params)
             self.context_ad.SetTimeStateAndParametersFrom(self.context)
 
@@ -155,8 +154,6 @@ TOLERANCES = {
 
 def run_checks(n: int = 200, seed: int = 0, urdf=None, params=None) -> list[CheckResult]:
     """All cross-checks at ``n`` random states; returns one :class:`CheckResult` per quantity."""
-    from scara_drake.parameters import ScaraParameters
-
     nominal = ScaraParameters.from_urdf(urdf)
     params = params or nominal
     model = ScaraModel(params)

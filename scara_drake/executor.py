@@ -12,22 +12,23 @@ import concurrent.futures as cf
 import multiprocessing
 import time
 
+from scara_drake.errors import ConfigError
+from scara_drake.experiments import run_one
+
 
 def _local_futures(specs, jobs):
-    from scara_drake.experiments import run_spec
-
     if jobs <= 1:
         for spec in specs:
             future = cf.Future()
             try:
-                future.set_result(run_spec(spec.to_dict()))
+                future.set_result(run_one(spec.to_dict()))
             except BaseException as err:  # noqa: BLE001 - reported per run by the caller
                 future.set_exception(err)
             yield spec, future
         return
     # spawn: fresh interpreters; pydrake and threads do not mix well with fork
     with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-        futures = {pool.submit(run_spec, spec.to_dict()): spec for spec in specs}
+        futures = {pool.submit(run_one, spec.to_dict()): spec for spec in specs}
         for future in cf.as_completed(futures):
             yield futures[future], future
 
@@ -36,25 +37,23 @@ def _dask_futures(specs, scheduler):
     try:
         from dask.distributed import Client, as_completed
     except ImportError:
-        raise ValueError("--scheduler needs Dask: pip install 'scara_drake[dask]'") from None
-    from scara_drake.experiments import run_spec
-
+        raise ConfigError("--scheduler needs Dask: pip install 'scara_drake[dask]'") from None
     try:
         client = Client(scheduler, timeout="10s")
     except (OSError, TimeoutError) as err:
-        raise ValueError(f"cannot reach the Dask scheduler at {scheduler!r}: {err}") from None
+        raise ConfigError(f"cannot reach the Dask scheduler at {scheduler!r}: {err}") from None
     with client:
-        futures = {client.submit(run_spec, spec.to_dict(), pure=False): spec for spec in specs}
+        futures = {client.submit(run_one, spec.to_dict(), pure=False): spec for spec in specs}
         for future in as_completed(futures):
             yield futures[future], future
 
 
 def run_all(specs, cache=None, jobs: int = 1, scheduler: str | None = None, progress=None):
-    """Run every spec (list of :class:`~scara_drake.experiments.RunSpec`); returns a list of
+    """Run every spec (list of :class:`~scara_drake.experiments.Run`); returns a list of
     results in the same order. Raises RuntimeError listing the runs that failed, after
     storing every run that succeeded."""
     if jobs < 1:
-        raise ValueError(f"jobs = {jobs}: must be >= 1")
+        raise ConfigError(f"jobs = {jobs}: must be >= 1")
     results = {}
     todo = []
     # keys are computed once: they hash the source, which may change while a long sweep runs
@@ -78,9 +77,9 @@ def run_all(specs, cache=None, jobs: int = 1, scheduler: str | None = None, prog
         try:
             result = future.result()
         except Exception as err:  # noqa: BLE001
-            failures.append(f"{spec.variant}/{spec.reference}: {err}")
+            failures.append(f"{spec.label}: {err}")
             if progress:
-                progress(f"[{done}/{total}] FAILED {spec.variant} {spec.reference}: {err}")
+                progress(f"[{done}/{total}] FAILED {spec.label}: {err}")
             continue
         key = key_of[id(spec)]
         if cache is not None:
@@ -88,9 +87,8 @@ def run_all(specs, cache=None, jobs: int = 1, scheduler: str | None = None, prog
         results[key] = result
         if progress:
             m = result["metrics"]
-            progress(f"[{done}/{total}] {spec.variant:<16} {spec.reference:<10} m2 {spec.m2_change:+.0%} "
-                     f"{spec.duration:g} s in {m['wall_time_s']:.1f} s "
-                     f"(total {time.perf_counter() - start:.0f} s)")
+            progress(f"[{done}/{total}] {spec.label:<40} {m['config']['duration_s']:g} s in "
+                     f"{m['wall_time_s']:.1f} s (total {time.perf_counter() - start:.0f} s)")
     if failures:
         raise RuntimeError(f"{len(failures)} run(s) failed: " + "; ".join(failures))
     return [results[key] for key in keys]

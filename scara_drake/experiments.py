@@ -1,120 +1,109 @@
-"""One closed-loop experiment as data: a :class:`RunSpec` in, a result dictionary out.
+"""One closed-loop experiment as data: a :class:`Run` (a scenario) in, a result dictionary out.
 
-``reproduce`` and ``montecarlo`` describe their runs as specs, hash them for the cache, and
-send them through :mod:`scara_drake.executor`; :func:`run_spec` is the function a worker
-process (or a Dask worker) executes.
+``reproduce`` and ``montecarlo`` describe their runs as scenarios, hash each scenario's YAML
+for the cache, and send them through :mod:`scara_drake.executor`; :func:`run_one` is the
+function a worker process (or a Dask worker) executes. A run's scenario travels as its YAML
+text, so what a worker simulates is exactly what the cache key hashes and what
+``scenario.yaml`` beside a result reruns.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
-#: controller variants used by the experiments: name -> (closed_loop controller, options)
-VARIANTS = {
-    "hinf": ("hinf", {"law": "paper"}),             # the paper's printed law u = -K e (eq. 81)
-    "hinf-ff": ("hinf", {"law": "feedforward"}),    # u = u_ref - K e (the project's default)
-    "flatness": ("flatness", {}),
-    "computed-torque": ("computed-torque", {}),
-    "lqr": ("lqr", {}),
-    "pd": ("pd", {}),
-}
+from scara_drake import __version__
+from scara_drake.errors import ConfigError
+from scara_drake.plant import default_urdf_path
+from scara_drake.scenario import Scenario, load_scenario
+from scara_drake.simulate import SimulationResult, simulate
+
+#: the modules whose code decides a run's numbers (tables, plots, the CLI and the executor do not)
+_RESULT_CODE = ("model.py", "parameters.py", "plant.py", "state.py", "riccati.py", "reference.py", "scenario.py",
+                "registry.py", "station.py", "closed_loop.py", "simulate.py", "metrics.py", "faults.py",
+                "experiments.py", "systems/*.py", "data/*.json", "data/*.yaml", "models/*")
+
+_FINGERPRINT: dict = {}
+
+
+def code_fingerprint() -> str:
+    """A hash of the source that produces results: a changed controller invalidates cached
+    runs, a changed table layout does not. Computed once per process."""
+    if "code" not in _FINGERPRINT:
+        root = Path(__file__).resolve().parent
+        h = hashlib.sha256()
+        for pattern in _RESULT_CODE:
+            for path in sorted(root.glob(pattern)):
+                h.update(path.relative_to(root).as_posix().encode())
+                h.update(path.read_bytes())
+        _FINGERPRINT["code"] = h.hexdigest()[:16]
+    return _FINGERPRINT["code"]
 
 
 @dataclass(frozen=True)
-class RunSpec:
-    """Everything that determines one run (and so its cache key)."""
+class Run:
+    """One experiment: a scenario (its YAML text) and how much of its time series to keep.
 
-    variant: str
-    reference: str
-    duration: float = 10.0
-    m2_change: float = 0.0
-    noise_std: float = 1e-5
-    seed: int = 0
-    Ts: float = 1e-3
-    true_params: dict = field(default_factory=dict)   # ScaraParameters field overrides
-    controller_options: dict = field(default_factory=dict)
-    faults: tuple = ()
-    decimate: int = 5                                 # keep every n-th sample for figures
+    ``label`` names the run in progress lines and tables; ``decimate`` keeps every n-th
+    sample of the series (the metrics are computed on every sample first)."""
+
+    scenario_yaml: str
+    label: str = ""
+    decimate: int = 5
+
+    @classmethod
+    def of(cls, scenario: Scenario, label: str = "", decimate: int = 5) -> "Run":
+        if not (isinstance(decimate, int) and decimate >= 1):
+            raise ConfigError(f"decimate = {decimate!r}: must be an integer >= 1")
+        return cls(scenario.validate().to_yaml(), label or scenario.description or scenario.reference, decimate)
+
+    @property
+    def scenario(self) -> Scenario:
+        return load_scenario(data=self.scenario_yaml)
 
     def to_dict(self) -> dict:
-        d = asdict(self)
-        d["faults"] = list(self.faults)
-        return d
+        return {"scenario_yaml": self.scenario_yaml, "label": self.label, "decimate": self.decimate}
 
     def key(self) -> str:
-        """sha256 of the canonical configuration, the package version and the URDF."""
-        from scara_drake import __version__
-        from scara_drake.parameters import default_urdf_path
-
-        payload = json.dumps({"spec": self.to_dict(), "version": __version__,
+        """sha256 of the scenario's YAML, the decimation, the package version, the packaged
+        URDF and the result code."""
+        payload = json.dumps({"scenario": self.scenario_yaml, "decimate": self.decimate, "version": __version__,
                               "urdf": hashlib.sha256(default_urdf_path().read_bytes()).hexdigest(),
-                              "code": _code_fingerprint()}, sort_keys=True, default=str)
+                              "code": code_fingerprint()}, sort_keys=True)
         return hashlib.sha256(payload.encode()).hexdigest()[:24]
 
 
-#: the modules whose code decides a run's numbers (tables, plots, the CLI and the executor do not)
-_RESULT_CODE = ("model.py", "parameters.py", "plant.py", "state.py", "riccati.py", "reference.py",
-                "closed_loop.py", "simulate.py", "metrics.py", "faults.py", "experiments.py", "systems/*.py",
-                "data/*", "models/*")
+def describe(scenario: Scenario) -> dict:
+    """The fields tables and summaries select runs by (JSON-able)."""
+    scale = dict(scenario.robot.scale)
+    return {"controller": scenario.controller, "reference": scenario.reference, "seed": scenario.seed,
+            "noise_std": scenario.noise_std, "duration_s": scenario.duration_s,
+            "m2_change": round(scale.get("m2", 1.0) - 1.0, 12), "scale": scale,
+            "payload_kg": scenario.robot.payload_kg, "faults": list(scenario.faults)}
 
 
-def _code_fingerprint() -> str:
-    """A hash of the source that produces results: a changed controller invalidates cached
-    runs, a changed table layout does not."""
-    from pathlib import Path
-
-    root = Path(__file__).resolve().parent
-    h = hashlib.sha256()
-    for pattern in _RESULT_CODE:
-        for path in sorted(root.glob(pattern)):
-            h.update(path.relative_to(root).as_posix().encode())
-            h.update(path.read_bytes())
-    return h.hexdigest()[:16]
-
-
-def run_spec(spec: dict) -> dict:
-    """Run one experiment; returns metrics and decimated time series (lists, JSON-able
-    apart from the arrays under ``series``)."""
-    from scara_drake.parameters import ScaraParameters
-    from scara_drake.simulate import simulate
-
-    spec = RunSpec(**{**spec, "faults": tuple(spec.get("faults", ()))})
-    if spec.variant not in VARIANTS:
-        raise ValueError(f"unknown variant {spec.variant!r}; choose one of {', '.join(VARIANTS)}")
-    controller, options = VARIANTS[spec.variant]
-    options = {**options, **spec.controller_options}
-    true_params = None
-    if spec.true_params:
-        nominal = ScaraParameters.from_urdf()
-        changes = dict(spec.true_params)
-        payload = changes.pop("payload", None)
-        true_params = nominal.scaled(**changes) if changes else nominal
-        if payload:
-            true_params = true_params.with_payload(float(payload))
-    kwargs = {}
-    if spec.faults:
-        kwargs["faults"] = list(spec.faults)
-    result = simulate(controller=controller, reference=spec.reference, duration=spec.duration,
-                      seed=spec.seed, noise_std=spec.noise_std, m2_change=spec.m2_change, Ts=spec.Ts,
-                      controller_options=options or None, true_params=true_params, figures=False, **kwargs)
-    d = max(1, int(spec.decimate))
+def run_one(run: dict) -> dict:
+    """Run one experiment (a :meth:`Run.to_dict`); returns the spec, the metrics and the
+    decimated time series (lists, JSON-able apart from the arrays under ``series``)."""
+    run = Run(**run)
+    scenario = run.scenario
+    result = simulate(scenario, figures=False)
+    d = run.decimate
     return {
-        "spec": spec.to_dict(),
+        "spec": {"label": run.label, "scenario_yaml": run.scenario_yaml, "decimate": d, **describe(scenario)},
         "metrics": result.metrics(),
         "series": {k: getattr(result, k)[::d] for k in ("t", "x", "x_hat", "x_ref", "u", "V")},
     }
 
 
-def series_to_result(data: dict):
+def series_to_result(data: dict) -> SimulationResult:
     """A :class:`~scara_drake.simulate.SimulationResult` view of a stored run, for the plots."""
-    from scara_drake.simulate import SimulationResult
-
     s = data["series"]
     spec = data["spec"]
     return SimulationResult(t=np.asarray(s["t"]), x=np.asarray(s["x"]), x_hat=np.asarray(s["x_hat"]),
                             x_ref=np.asarray(s["x_ref"]), u=np.asarray(s["u"]), V=np.asarray(s["V"]),
-                            config={"controller": spec["variant"], "reference": spec["reference"]})
+                            config={"controller": spec["controller"], "reference": spec["reference"]})

@@ -19,13 +19,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from scara_drake.errors import FaultError
+
 KINDS = ("sensor-nan", "sensor-inf", "spike", "dropout", "torque-limit")
 _NEEDS_JOINT = ("sensor-nan", "sensor-inf", "spike", "torque-limit")
 _NEEDS_VALUE = ("spike", "torque-limit")
 
-
-class FaultError(ValueError):
-    """A fault description that cannot be used."""
 
 
 @dataclass(frozen=True)

@@ -26,11 +26,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from scara_drake.errors import ConfigError, UnreachableError
+from scara_drake.plant import make_plant, scara_joints
+
 ELBOWS = ("up", "down")
 
-
-class UnreachableError(ValueError):
-    """A tool pose the arm cannot reach (out of the annulus, or only outside the joint limits)."""
 
 
 @dataclass(frozen=True)
@@ -56,8 +56,6 @@ class ScaraKinematics:
     @classmethod
     def from_plant(cls, plant, tool_offset=(0.0, 0.0, 0.0)) -> "ScaraKinematics":
         """Read the geometry from a finalized SCARA MultibodyPlant (default context, q = 0)."""
-        from scara_drake.plant import scara_joints
-
         joints = scara_joints(plant)
         context = plant.CreateDefaultContext()
         plant.SetPositions(context, np.zeros(plant.num_positions()))
@@ -74,8 +72,6 @@ class ScaraKinematics:
     @classmethod
     def from_urdf(cls, urdf=None, tool_offset=(0.0, 0.0, 0.0)) -> "ScaraKinematics":
         """The kinematics of a SCARA URDF (``None``: the packaged one)."""
-        from scara_drake.plant import make_plant
-
         return cls.from_plant(make_plant(urdf), tool_offset=tool_offset)
 
     # ------------------------------------------------------------------ workspace
@@ -127,7 +123,7 @@ class ScaraKinematics:
         ``check_limits``, when this branch needs a joint outside its limits.
         """
         if elbow not in ELBOWS:
-            raise ValueError(f"elbow = {elbow!r}: choose one of {', '.join(ELBOWS)}")
+            raise ConfigError(f"elbow = {elbow!r}: choose one of {', '.join(ELBOWS)}")
         p = np.asarray(p, dtype=float).reshape(3)
         yaw = float(yaw)
         if not (np.all(np.isfinite(p)) and np.isfinite(yaw)):

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import warnings
 
+from pydrake.geometry import Meshcat, MeshcatParams
+
 LOCAL_HOSTS = ("localhost", "127.0.0.1", "::1")
 
 
@@ -14,8 +16,6 @@ def start_meshcat(host: str = "localhost", port: int | None = None):
     Any other host exposes the viewer (and its control sliders) to the network, so it
     warns.
     """
-    from pydrake.geometry import Meshcat, MeshcatParams
-
     if host not in LOCAL_HOSTS:
         warnings.warn(f"Meshcat will listen on {host!r}: anyone who can reach this machine can "
                       "open the viewer", stacklevel=2)

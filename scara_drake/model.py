@@ -15,6 +15,7 @@ import math
 
 import numpy as np
 
+from scara_drake.errors import ConfigError
 from scara_drake.parameters import ScaraParameters
 from scara_drake.state import POSITION_INDICES, VELOCITY_INDICES, join, split
 
@@ -22,7 +23,7 @@ from scara_drake.state import POSITION_INDICES, VELOCITY_INDICES, join, split
 def _vec(a, n: int, name: str) -> np.ndarray:
     a = np.asarray(a, dtype=float)
     if a.ndim == 0 or a.shape[-1] != n:
-        raise ValueError(f"{name} must have a last dimension of {n}, got shape {a.shape}")
+        raise ConfigError(f"{name} must have a last dimension of {n}, got shape {a.shape}")
     return a
 
 

@@ -12,10 +12,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from scara_drake import registry
 from scara_drake.cache import ResultCache
+from scara_drake.errors import ConfigError
 from scara_drake.executor import run_all
-from scara_drake.experiments import VARIANTS, RunSpec
+from scara_drake.experiments import Run
 from scara_drake.io import atomic_write_json, atomic_write_text, ensure_writable_dir
+from scara_drake.scenario import Scenario
 
 MASS_RANGE = (0.4, 1.6)
 PAYLOAD_RANGE = (0.0, 2.0)
@@ -33,14 +36,31 @@ def draw_robot(seed: int, index: int) -> dict:
     return changes
 
 
-def plan(runs: int, seed: int = 0, variant: str = "hinf-ff", reference: str = "setpoint3",
-         duration: float = 5.0, noise_std: float = 1e-5):
+def perturbed_scenario(base: Scenario, seed: int, index: int) -> Scenario:
+    """Run ``index``'s scenario: ``base`` with the perturbation of :func:`draw_robot` on top of
+    its robot (factors multiply its ``robot.scale``, the payload adds to its payload) and the
+    noise seed ``seed + index``."""
+    changes = draw_robot(seed, index)
+    payload = changes.pop("payload")
+    scale = dict(base.robot.scale)
+    for key, factor in changes.items():
+        scale[key] = scale.get(key, 1.0) * factor
+    robot = base.robot.replace(payload_kg=base.robot.payload_kg + payload, scale=scale)
+    return base.replace(seed=seed + index, robot=robot)
+
+
+def plan(runs: int, seed: int = 0, variant: str = "hinf", reference: str = "setpoint3",
+         duration: float = 5.0, noise_std: float = 1e-5, base: Scenario | None = None) -> list[Run]:
+    """The runs of a study: ``base`` (default: the reference with the controller, duration and
+    noise given) on ``runs`` perturbed robots."""
     if runs < 1:
-        raise ValueError(f"runs = {runs}: must be >= 1")
-    if variant not in VARIANTS:
-        raise ValueError(f"unknown controller {variant!r}; choose one of {', '.join(VARIANTS)}")
-    return [RunSpec(variant, reference, duration, 0.0, noise_std, seed + i, true_params=draw_robot(seed, i),
-                    decimate=50) for i in range(runs)]
+        raise ConfigError(f"runs = {runs}: must be >= 1")
+    registry.get(variant)
+    if base is None:
+        base = Scenario(reference=reference, controller=variant, duration_s=duration, noise_std=noise_std)
+    base.validate()
+    return [Run.of(perturbed_scenario(base, seed, i), label=f"{base.controller}/{base.reference}/robot {i}",
+                   decimate=50) for i in range(runs)]
 
 
 def summarize(results, bound: float) -> dict:
@@ -48,7 +68,8 @@ def summarize(results, bound: float) -> dict:
     for r in results:
         m = r["metrics"]
         worst = max(m["rmse_second_half"][k] for k in ("x1", "x3", "x5", "x7"))
-        rows.append({"seed": r["spec"]["seed"], "robot": r["spec"]["true_params"], "worst_position_rmse": worst,
+        robot = {**r["spec"]["scale"], "payload": r["spec"]["payload_kg"]}
+        rows.append({"seed": r["spec"]["seed"], "robot": robot, "worst_position_rmse": worst,
                      "finite": m["finite"], "saturation_time_s": m.get("saturation_time_s", 0.0),
                      "riccati_failures": m["counters"].get("controller_riccati_failures", 0)})
     within = [row for row in rows if row["finite"] and row["worst_position_rmse"] <= bound]
@@ -68,10 +89,15 @@ def progress_bar(done: int, total: int, width: int = 30) -> str:
     return f"[{'#' * filled}{'.' * (width - filled)}] {done}/{total}"
 
 
-def run_montecarlo(out, runs: int, jobs: int = 1, scheduler=None, seed: int = 0, variant: str = "hinf-ff",
-                   reference: str = "setpoint3", duration: float = 5.0, bound: float = 1e-2, progress=print):
+def run_montecarlo(out, runs: int, jobs: int = 1, scheduler=None, seed: int = 0, variant: str = "hinf",
+                   reference: str = "setpoint3", duration: float = 5.0, bound: float = 1e-2, progress=print,
+                   base: Scenario | None = None):
+    """Everything ``scara-drake montecarlo`` does; ``base`` (a scenario) replaces the
+    reference/controller/duration arguments as the scenario every run perturbs."""
     out = ensure_writable_dir(out)
-    specs = plan(runs, seed, variant, reference, duration)
+    specs = plan(runs, seed, variant, reference, duration, base=base)
+    if base is not None:
+        variant, reference, duration = base.controller, base.reference, base.duration_s
     state = {"done": 0}
 
     def on_progress(line):

@@ -9,9 +9,11 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
+
+from scara_drake.errors import ConfigError, ModelStructureError
+from scara_drake.plant import default_urdf_path, make_plant, scara_joints
 
 #: Joint names in the paper's order theta1..theta4 (eq. 1) as written in the packaged URDF.
 JOINT_NAMES = ("shoulder", "elbow", "quill", "wrist")
@@ -20,13 +22,7 @@ _FOUR = ("m", "I", "b", "q_lower", "q_upper", "v_limit", "effort_limit")
 _TWO = ("l", "d")
 
 
-class ModelStructureError(ValueError):
-    """The URDF does not describe the SCARA structure that the paper's model assumes."""
-
-
-def default_urdf_path() -> Path:
-    """Path of the packaged SCARA URDF (``scara_drake/models/scara.urdf``)."""
-    return Path(__file__).resolve().parent / "models" / "scara.urdf"
+__all__ = ["JOINT_NAMES", "ModelStructureError", "ScaraParameters", "default_urdf_path"]
 
 
 @dataclass(frozen=True)
@@ -65,9 +61,9 @@ class ScaraParameters:
             value = tuple(float(v) for v in np.ravel(getattr(self, name)))
             n = 4 if name in _FOUR else 2
             if len(value) != n:
-                raise ValueError(f"ScaraParameters.{name} must have {n} entries, got {len(value)}")
+                raise ConfigError(f"ScaraParameters.{name} must have {n} entries, got {len(value)}")
             if any(np.isnan(v) for v in value):
-                raise ValueError(f"ScaraParameters.{name} = {value} contains NaN")
+                raise ConfigError(f"ScaraParameters.{name} = {value} contains NaN")
             object.__setattr__(self, name, value)
         object.__setattr__(self, "g", float(self.g))
         checks = [
@@ -82,12 +78,12 @@ class ScaraParameters:
         for name, ok, rule in checks:
             for i, v in enumerate(getattr(self, name)):
                 if not ok(v):
-                    raise ValueError(f"ScaraParameters.{name}[{i}] = {v!r}: {rule}")
+                    raise ConfigError(f"ScaraParameters.{name}[{i}] = {v!r}: {rule}")
         if not (np.isfinite(self.g) and self.g >= 0):
-            raise ValueError(f"ScaraParameters.g = {self.g!r}: gravity must be finite and >= 0")
+            raise ConfigError(f"ScaraParameters.g = {self.g!r}: gravity must be finite and >= 0")
         for i, (lo, hi) in enumerate(zip(self.q_lower, self.q_upper)):
             if not lo < hi:
-                raise ValueError(
+                raise ConfigError(
                     f"joint {i + 1} limits [{lo}, {hi}]: the lower limit must be below the upper one"
                 )
 
@@ -101,15 +97,11 @@ class ScaraParameters:
         not the serial shoulder/elbow/quill/wrist chain with vertical axes that the
         paper's model (eq. 1-3) describes, and ``FileNotFoundError`` when it is missing.
         """
-        from scara_drake.plant import make_plant
-
         return cls.from_plant(make_plant(path), where="URDF " + str(path or default_urdf_path()))
 
     @classmethod
     def from_plant(cls, plant, where: str = "plant") -> "ScaraParameters":
         """Read the parameters from a finalized SCARA MultibodyPlant's default values."""
-        from scara_drake.plant import scara_joints
-
         joints = scara_joints(plant, where=where)
         bodies = [j.child_body() for j in joints]
 
@@ -206,11 +198,11 @@ class ScaraParameters:
             if key == "g":
                 g *= float(factor)
             elif name not in fields:
-                raise ValueError(f"scaled(): unknown parameter '{key}'")
+                raise ConfigError(f"scaled(): unknown parameter '{key}'")
             elif index:
                 i = int(index) - 1
                 if not 0 <= i < len(fields[name]):
-                    raise ValueError(f"scaled(): '{key}' has no index {index}")
+                    raise ConfigError(f"scaled(): '{key}' has no index {index}")
                 fields[name][i] *= float(factor)
             else:
                 fields[name] = [v * float(factor) for v in fields[name]]
@@ -227,7 +219,7 @@ class ScaraParameters:
         ``mass`` to m4 and ``mass * radius**2 / 2`` to I4.
         """
         if mass < 0 or radius < 0:
-            raise ValueError(f"with_payload(mass={mass}, radius={radius}): both must be >= 0")
+            raise ConfigError(f"with_payload(mass={mass}, radius={radius}): both must be >= 0")
         m = list(self.m)
         inertia = list(self.I)
         m[3] += mass

@@ -1,7 +1,15 @@
-"""The SCARA MultibodyPlant built from the URDF: standalone, or in a diagram with SceneGraph."""
+"""The SCARA MultibodyPlant built from the URDF: standalone, or in a diagram with SceneGraph.
+
+The URDF is the single source of physical parameters. A perturbed robot (another mass, a
+payload, other friction: a :class:`~scara_drake.parameters.ScaraParameters`) is built from
+the same URDF with those values written into its ``<inertial>`` and ``<dynamics>`` elements
+(:func:`perturbed_urdf_text`), so the perturbed values are the plant's *defaults*: every
+context the plant (or a diagram holding it) creates simulates that robot.
+"""
 
 from __future__ import annotations
 
+import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +22,7 @@ from pydrake.multibody.tree import (
     SpatialInertia,
 )
 
-from scara_drake.parameters import ModelStructureError, default_urdf_path
+from scara_drake.errors import ConfigError, ModelStructureError
 
 # (joint type, axis) of theta1..theta4 as the paper's sign structure needs them (eq. 2-3).
 _EXPECTED = (
@@ -25,6 +33,11 @@ _EXPECTED = (
 )
 
 
+def default_urdf_path() -> Path:
+    """Path of the packaged SCARA URDF (``scara_drake/models/scara.urdf``)."""
+    return Path(__file__).resolve().parent / "models" / "scara.urdf"
+
+
 def _resolve_urdf(urdf) -> Path:
     path = Path(urdf) if urdf is not None else default_urdf_path()
     if not path.is_file():
@@ -32,14 +45,17 @@ def _resolve_urdf(urdf) -> Path:
     return path
 
 
-def _parse_and_finalize(plant: MultibodyPlant, urdf) -> MultibodyPlant:
+def _parse_and_finalize(plant: MultibodyPlant, urdf, params=None) -> MultibodyPlant:
     path = _resolve_urdf(urdf)
     parser = Parser(plant)
     parser.SetStrictParsing()  # Drake otherwise only warns, e.g. about a non-physical inertia
     try:
-        (model,) = parser.AddModels(str(path))
-    except RuntimeError as err:  # Drake reports malformed XML and bad inertias this way.
-        raise ModelStructureError(f"URDF {path} could not be parsed: {err}") from err
+        if params is None:
+            (model,) = parser.AddModels(str(path))
+        else:
+            (model,) = parser.AddModelsFromString(perturbed_urdf_text(params, path), "urdf")
+    except (RuntimeError, SystemExit) as err:  # Drake reports malformed XML and bad inertias this way
+        raise ModelStructureError(f"URDF {path} could not be parsed: {_first_line(err)}") from None
     children = {plant.get_joint(j).child_body().index() for j in plant.GetJointIndices(model)}
     roots = [b for b in plant.GetBodyIndices(model) if b not in children]
     if len(roots) != 1:
@@ -95,63 +111,125 @@ def scara_joints(plant: MultibodyPlant, where: str = "plant") -> list:
     return joints
 
 
-def make_plant(urdf=None, time_step: float = 0.0) -> MultibodyPlant:
+def _first_line(err) -> str:
+    text = str(err).strip()
+    return text.splitlines()[0] if text else type(err).__name__
+
+
+def make_plant(urdf=None, time_step: float = 0.0, params=None) -> MultibodyPlant:
     """A finalized standalone SCARA MultibodyPlant (no SceneGraph).
 
     For linearization (``FirstOrderTaylorApproximation``), autodiff (``ToAutoDiffXd``)
     and direct dynamics queries. ``urdf=None`` uses the packaged URDF; ``time_step=0``
-    gives a continuous-time plant.
+    gives a continuous-time plant; ``params`` (a ScaraParameters) makes its masses,
+    inertias and friction the plant's defaults (:func:`perturbed_urdf_text`).
     """
     if not time_step >= 0:
-        raise ValueError(f"time_step = {time_step!r}: must be >= 0 (0 = continuous)")
+        raise ConfigError(f"time_step = {time_step!r}: must be >= 0 (0 = continuous)")
     plant = MultibodyPlant(time_step)
     if time_step > 0:
         plant.SetUseSampledOutputPorts(False)  # so a discrete plant can be linearized
-    return _parse_and_finalize(plant, urdf)
+    return _parse_and_finalize(plant, urdf, params)
 
 
-def add_scara_plant(builder, urdf=None, time_step: float = 0.0):
-    """Add the SCARA plant and a SceneGraph to ``builder``; returns ``(plant, scene_graph)``."""
+def add_scara_plant(builder, urdf=None, time_step: float = 0.0, params=None):
+    """Add the SCARA plant and a SceneGraph to ``builder``; returns ``(plant, scene_graph)``.
+
+    ``params`` as in :func:`make_plant`: the plant's defaults are that robot."""
     if not time_step >= 0:
-        raise ValueError(f"time_step = {time_step!r}: must be >= 0 (0 = continuous)")
+        raise ConfigError(f"time_step = {time_step!r}: must be >= 0 (0 = continuous)")
     plant, scene_graph = AddMultibodyPlantSceneGraph(builder, time_step)
     plant.set_name("scara_plant")
-    _parse_and_finalize(plant, urdf)
+    _parse_and_finalize(plant, urdf, params)
     return plant, scene_graph
 
 
+def link_inertias(plant: MultibodyPlant, params=None) -> list:
+    """Per joint theta1..theta4: (mass, centre of mass, central inertia 3x3 in the body frame)
+    of its child link, as the plant's defaults hold them, or with the masses, vertical
+    inertias I of ``params`` (the URDF's ixx, iyy kept, raised to I/2 if needed so the
+    inertia stays physical: they do not enter the dynamics, all joint axes being vertical).
+    Centres of mass are geometry and stay the URDF's."""
+    out = []
+    for k, joint in enumerate(scara_joints(plant)):
+        body = joint.child_body()
+        com = np.array(body.default_com())
+        m = body.default_mass()
+        inertia_o = body.default_rotational_inertia().CopyToFullMatrix3()
+        inertia_cm = inertia_o - m * (np.dot(com, com) * np.eye(3) - np.outer(com, com))
+        if params is not None:
+            m = float(params.m[k])
+            inertia_cm[2, 2] = params.I[k]
+            inertia_cm[0, 0] = max(inertia_cm[0, 0], 0.5 * params.I[k])
+            inertia_cm[1, 1] = max(inertia_cm[1, 1], 0.5 * params.I[k])
+        out.append((m, com, inertia_cm))
+    return out
+
+
+def _check_geometry(plant, params, where: str) -> None:
+    """Lengths and centres of mass are the URDF's geometry: ``params`` must agree with them."""
+    joints = scara_joints(plant)
+    l = (joints[1].frame_on_parent().GetFixedPoseInBodyFrame().translation()[0],
+         joints[2].frame_on_parent().GetFixedPoseInBodyFrame().translation()[0])
+    d = (joints[0].child_body().default_com()[0], joints[1].child_body().default_com()[0])
+    if not (np.allclose(params.l, l, rtol=0, atol=1e-12) and np.allclose(params.d, d, rtol=0, atol=1e-12)):
+        raise ConfigError(
+            f"{where}: lengths l={tuple(params.l)} and centres of mass d={tuple(params.d)} differ from "
+            f"the URDF's l={tuple(map(float, l))}, d={tuple(map(float, d))}; geometry cannot be perturbed, "
+            "write a URDF with that geometry instead")
+
+
+def perturbed_urdf_text(params, urdf=None) -> str:
+    """The URDF's text with the masses, vertical inertias and friction of ``params``.
+
+    Each moving link's ``<inertial>`` is rewritten about its (unchanged) centre of mass in
+    the link frame, with the inertia of :func:`link_inertias`; each joint's
+    ``<dynamics damping>`` becomes ``params.b``. Relative mesh paths are made absolute, so
+    the text parses from a string. Raises ConfigError if ``params`` changes the geometry.
+    """
+    path = _resolve_urdf(urdf)
+    nominal = make_plant(path)
+    _check_geometry(nominal, params, "perturbed robot")
+    joints = scara_joints(nominal)
+    tree = ET.parse(path)
+    root = tree.getroot()
+    links = {e.get("name"): e for e in root.findall("link")}
+    joint_elements = {e.get("name"): e for e in root.findall("joint")}  # not a <transmission>'s <joint>
+    for joint, b, (m, com, inertia) in zip(joints, params.b, link_inertias(nominal, params)):
+        link = links[joint.child_body().name()]
+        for old in link.findall("inertial"):
+            link.remove(old)
+        inertial = ET.SubElement(link, "inertial")
+        ET.SubElement(inertial, "origin", xyz=" ".join(repr(float(v)) for v in com), rpy="0 0 0")
+        ET.SubElement(inertial, "mass", value=repr(float(m)))
+        ET.SubElement(inertial, "inertia", **{
+            name: repr(float(inertia[i, j])) for name, (i, j) in
+            (("ixx", (0, 0)), ("ixy", (0, 1)), ("ixz", (0, 2)), ("iyy", (1, 1)), ("iyz", (1, 2)), ("izz", (2, 2)))})
+        element = joint_elements[joint.name()]
+        dynamics = element.find("dynamics")
+        if dynamics is None:
+            dynamics = ET.SubElement(element, "dynamics")
+        dynamics.set("damping", repr(float(b)))
+    for mesh in root.iter("mesh"):
+        name = mesh.get("filename", "")
+        if name and "://" not in name and not Path(name).is_absolute():
+            mesh.set("filename", str((path.parent / name).resolve()))
+    return ET.tostring(root, encoding="unicode")
+
+
 def apply_parameters(plant: MultibodyPlant, plant_context, params) -> None:
-    """Write a (perturbed) :class:`ScaraParameters` into a plant context.
+    """Write a (perturbed) :class:`~scara_drake.parameters.ScaraParameters` into a plant context.
 
     Masses, vertical inertias and joint damping become the context's parameters, so the
     simulated robot can differ from the nominal model the controllers use. Lengths and
     centre-of-mass positions are geometry and stay those of the URDF; changing them needs
-    a different URDF.
+    a different URDF. (To make a perturbed robot the plant's default instead, build the plant
+    with ``params``: :func:`make_plant`, :func:`add_scara_plant`.)
     """
-    from scara_drake.parameters import ScaraParameters
-
-    geometry = ScaraParameters.from_plant(plant)
-    if not (np.allclose(params.l, geometry.l, rtol=0, atol=1e-12)
-            and np.allclose(params.d, geometry.d, rtol=0, atol=1e-12)):
-        raise ValueError(
-            f"apply_parameters: lengths l={params.l} and centres of mass d={params.d} differ from "
-            f"the plant's l={geometry.l}, d={geometry.d}; geometry cannot change in a context, "
-            "build the plant from a URDF with that geometry instead")
-    joints = scara_joints(plant)
-    for k, joint in enumerate(joints):
-        body = joint.child_body()
-        com = body.default_com()
-        inertia_o = body.default_rotational_inertia().CopyToFullMatrix3()
-        m0 = body.default_mass()
-        shift0 = m0 * (np.dot(com, com) * np.eye(3) - np.outer(com, com))
-        inertia_cm = inertia_o - shift0
-        # Keep the URDF's ixx, iyy (they do not enter the dynamics); set izz.
-        inertia_cm[2, 2] = params.I[k]
-        inertia_cm[0, 0] = max(inertia_cm[0, 0], 0.5 * params.I[k])
-        inertia_cm[1, 1] = max(inertia_cm[1, 1], 0.5 * params.I[k])
-        m = params.m[k]
+    _check_geometry(plant, params, "apply_parameters")
+    for joint, b, (m, com, inertia) in zip(scara_joints(plant), params.b, link_inertias(plant, params)):
         spatial = SpatialInertia.MakeFromCentralInertia(
-            m, com, RotationalInertia(inertia_cm[0, 0], inertia_cm[1, 1], inertia_cm[2, 2],
-                                      inertia_cm[0, 1], inertia_cm[0, 2], inertia_cm[1, 2]))
-        body.SetSpatialInertiaInBodyFrame(plant_context, spatial)
-        joint.SetDampingVector(plant_context, [params.b[k]])
+            m, com, RotationalInertia(inertia[0, 0], inertia[1, 1], inertia[2, 2],
+                                      inertia[0, 1], inertia[0, 2], inertia[1, 2]))
+        joint.child_body().SetSpatialInertiaInBodyFrame(plant_context, spatial)
+        joint.SetDampingVector(plant_context, [float(b)])

@@ -16,14 +16,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from pydrake.trajectories import PiecewisePolynomial
 
+from scara_drake.errors import TrajectoryError
 from scara_drake.state import join
 
 _DATA = Path(__file__).resolve().parent / "data" / "setpoints.json"
 
-
-class ReferenceError(ValueError):
-    """A reference trajectory that cannot be used (malformed, outside the joint limits...)."""
 
 
 def _quintic_blend(s):
@@ -70,11 +69,11 @@ class Steps(JointProfile):
 
     def __post_init__(self):
         if len(self.times) != len(self.values):
-            raise ReferenceError("steps: 'times' and 'values' must have the same length")
+            raise TrajectoryError("steps: 'times' and 'values' must have the same length")
         if self.transition <= 0:
-            raise ReferenceError(f"steps: transition = {self.transition} must be > 0")
+            raise TrajectoryError(f"steps: transition = {self.transition} must be > 0")
         if np.any(np.diff(self.times) < self.transition):
-            raise ReferenceError("steps: step times must be increasing and at least one transition apart")
+            raise TrajectoryError("steps: step times must be increasing and at least one transition apart")
 
     def evaluate_scalar(self, t: float):
         q, qd, qdd = float(self.initial), 0.0, 0.0
@@ -157,7 +156,7 @@ class Trajectory:
         return join(q, qd)
 
     def check_limits(self, params, samples: int = 2001, margin: float = 0.0):
-        """Raise :class:`ReferenceError` if the positions leave the joint limits."""
+        """Raise :class:`TrajectoryError` if the positions leave the joint limits."""
         t_end = self.duration if self.duration else 10.0
         t = np.linspace(0.0, t_end, samples)
         q, _, _ = self.evaluate(t)
@@ -167,7 +166,7 @@ class Trajectory:
             bad = (q[:, j] < lo[j]) | (q[:, j] > hi[j])
             if bad.any():
                 k = int(np.argmax(bad))
-                raise ReferenceError(
+                raise TrajectoryError(
                     f"reference '{self.name}': joint {j + 1} = {q[k, j]:.4g} at t = {t[k]:.3f} s is "
                     f"outside the joint limits [{lo[j]:.4g}, {hi[j]:.4g}]")
 
@@ -178,7 +177,7 @@ class ProfileTrajectory(Trajectory):
     def __init__(self, name, profiles, description="", duration=None, x0=None):
         super().__init__(name, description, duration)
         if len(profiles) != 4:
-            raise ReferenceError(f"reference '{name}' needs 4 joint profiles, got {len(profiles)}")
+            raise TrajectoryError(f"reference '{name}' needs 4 joint profiles, got {len(profiles)}")
         self.profiles = list(profiles)
         self.x0 = None if x0 is None else np.asarray(x0, dtype=float)
 
@@ -195,17 +194,31 @@ class PolynomialTrajectory(Trajectory):
     """A Drake ``PiecewisePolynomial`` through user waypoints (cubic, continuous second
     derivative); held constant outside its time span."""
 
-    def __init__(self, name, times, positions, description=""):
-        from pydrake.trajectories import PiecewisePolynomial
-
-        super().__init__(name, description, float(times[-1]))
-        self._pp = PiecewisePolynomial.CubicWithContinuousSecondDerivatives(
-            np.asarray(times, float), np.asarray(positions, float).T,
-            np.zeros(4), np.zeros(4))  # rest at both ends
+    def __init__(self, name, times=None, positions=None, description="", polynomial=None):
+        if polynomial is None:
+            polynomial = PiecewisePolynomial.CubicWithContinuousSecondDerivatives(
+                np.asarray(times, float), np.asarray(positions, float).T,
+                np.zeros(4), np.zeros(4))  # rest at both ends
+        if polynomial.rows() != 4 or polynomial.cols() != 1:
+            raise TrajectoryError(f"reference {name!r}: a PiecewisePolynomial of the 4 joint positions (4 x 1) "
+                                  f"is needed, got {polynomial.rows()} x {polynomial.cols()}")
+        self._t0, self._t1 = float(polynomial.start_time()), float(polynomial.end_time())
+        super().__init__(name, description, self._t1)
+        self._pp = polynomial
         self._d1 = self._pp.derivative(1)
         self._d2 = self._pp.derivative(2)
-        self._t0, self._t1 = float(times[0]), float(times[-1])
         self.x0 = None
+
+    @classmethod
+    def from_piecewise_polynomial(cls, polynomial, name: str = "piecewise_polynomial", description: str = ""):
+        """A reference from a Drake ``PiecewisePolynomial`` of the joint positions (4 x 1, paper
+        order); velocities and accelerations are its derivatives, held at rest outside its span."""
+        return cls(name, description=description or "a PiecewisePolynomial", polynomial=polynomial)
+
+    @property
+    def polynomial(self):
+        """The Drake ``PiecewisePolynomial`` of the positions."""
+        return self._pp
 
     def evaluate(self, t):
         t = np.asarray(t, dtype=float)
@@ -225,7 +238,7 @@ def _profile(spec) -> JointProfile:
     try:
         return {"constant": Constant, "steps": Steps, "sines": Sines}[kind](**args)
     except KeyError:
-        raise ReferenceError(f"unknown joint profile type {kind!r}") from None
+        raise TrajectoryError(f"unknown joint profile type {kind!r}") from None
 
 
 def _load_tests() -> dict:
@@ -243,7 +256,7 @@ def setpoint(name: str) -> ProfileTrajectory:
     tests = _load_tests()
     key = f"setpoint{name}" if isinstance(name, int) or str(name).isdigit() else str(name)
     if key not in tests:
-        raise ReferenceError(f"unknown reference {name!r}; choose one of {', '.join(tests)} or a CSV file")
+        raise TrajectoryError(f"unknown reference {name!r}; choose one of {', '.join(tests)} or a CSV file")
     spec = tests[key]
     x0 = join(spec["initial_state"]["q"], spec["initial_state"]["v"])
     return ProfileTrajectory(key, [_profile(p) for p in spec["joints"]], spec["description"],
@@ -258,30 +271,30 @@ def load_csv(path) -> PolynomialTrajectory:
     """
     path = Path(path)
     if not path.is_file():
-        raise ReferenceError(f"reference file not found: {path}")
+        raise TrajectoryError(f"reference file not found: {path}")
     with open(path, newline="") as fh:
         rows = list(csv.reader(fh))
     rows = [r for r in rows if r and not r[0].lstrip().startswith("#")]
     expected = ["t", "q1", "q2", "q3", "q4"]
     if not rows or [c.strip() for c in rows[0]] != expected:
         got = rows[0] if rows else []
-        raise ReferenceError(f"{path}: the header must be {','.join(expected)}, got {','.join(got)}")
+        raise TrajectoryError(f"{path}: the header must be {','.join(expected)}, got {','.join(got)}")
     body = rows[1:]
     if len(body) < 3:
-        raise ReferenceError(f"{path}: at least 3 rows of data are needed, got {len(body)}")
+        raise TrajectoryError(f"{path}: at least 3 rows of data are needed, got {len(body)}")
     for i, r in enumerate(body):
         if len(r) != 5:
-            raise ReferenceError(f"{path}: row {i + 2} has {len(r)} values; every row needs 5 (t,q1,q2,q3,q4)")
+            raise TrajectoryError(f"{path}: row {i + 2} has {len(r)} values; every row needs 5 (t,q1,q2,q3,q4)")
     try:
         data = np.array([[float(v) for v in r] for r in body])
     except ValueError as err:
-        raise ReferenceError(f"{path}: non-numeric value ({err})") from None
+        raise TrajectoryError(f"{path}: non-numeric value ({err})") from None
     if not np.all(np.isfinite(data)):
         row = int(np.argmax(~np.all(np.isfinite(data), axis=1))) + 2
-        raise ReferenceError(f"{path}: row {row} has a NaN or infinite value")
+        raise TrajectoryError(f"{path}: row {row} has a NaN or infinite value")
     if np.any(np.diff(data[:, 0]) <= 0):
         row = int(np.argmax(np.diff(data[:, 0]) <= 0)) + 3
-        raise ReferenceError(f"{path}: time must be strictly increasing (row {row})")
+        raise TrajectoryError(f"{path}: time must be strictly increasing (row {row})")
     return PolynomialTrajectory(path.stem, data[:, 0], data[:, 1:], description=f"from {path.name}")
 
 

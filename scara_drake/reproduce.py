@@ -1,110 +1,100 @@
 """``scara-drake reproduce``: the paper's Tables I-X and figures, beside the printed values.
 
-Runs tests 1-8 for the H-infinity controller (the printed law, eq. 81) and the flatness
-controller (both with the H-infinity KF), the m2 sweep of Tables II/VII, and the same for the
-baselines and the H-infinity controller with feedforward; writes CSV and Markdown tables,
-figures and REPRODUCTION.md. Independent runs go through :mod:`scara_drake.executor`
-(``--jobs`` local processes, or ``--scheduler`` for Dask) and are cached by configuration hash.
+Runs tests 1-8 (the packaged scenarios setpoint1..setpoint8) for every registered controller
+(``hinf`` and ``flatness`` beside the paper's tables, the others in their own tables), all
+with the H-infinity KF, and the m2 sweep of Tables II/VII; writes CSV and Markdown tables,
+figures and REPRODUCTION.md. Each run is a :class:`~scara_drake.scenario.Scenario`; independent
+runs go through :mod:`scara_drake.executor` (``--jobs`` local processes, or ``--scheduler``
+for Dask) and are cached by the hash of the scenario's YAML.
 """
 
 from __future__ import annotations
 
 import csv
 import io
-import os
+import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
+import matplotlib
 import numpy as np
 
-from scara_drake.cache import ResultCache
-from scara_drake.executor import run_all
-from scara_drake.experiments import VARIANTS, RunSpec, series_to_result
-from scara_drake.io import atomic_write_text, ensure_writable_dir
-from scara_drake.reference import setpoint_names
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
 
-#: the paper's tables: number -> (file, variant, kind, printed unit scale, caption)
-PAPER_TABLES = {
-    1: ("paper_table01_hinf_rmse_nominal.csv", "hinf", "rmse", 1e-3,
-        "H-inf tracking RMSE x 1e-3, disturbance-free"),
-    2: ("paper_table02_hinf_rmse_m2_change.csv", "hinf", "rmse_m2", 1e-3,
-        "H-inf tracking RMSE x 1e-3, m2 changed"),
-    3: ("paper_table03_hinf_kf_rmse.csv", "hinf", "estimation_rmse", 1e-5,
-        "H-inf: H-inf KF estimation RMSE x 1e-5"),
-    4: ("paper_table04_hinf_convergence_time.csv", "hinf", "convergence_time_s", 1.0, "H-inf convergence time [s]"),
-    5: ("paper_table05_hinf_power_distribution.csv", "hinf", "energy_share_percent", 1.0,
-        "H-inf distribution of actuator energy [%]"),
-    6: ("paper_table06_flat_rmse_nominal.csv", "flatness", "rmse", 1e-3,
-        "flatness tracking RMSE x 1e-3, disturbance-free"),
-    7: ("paper_table07_flat_rmse_m2_change.csv", "flatness", "rmse_m2", 1e-3,
-        "flatness tracking RMSE x 1e-3, m2 changed"),
-    8: ("paper_table08_flat_kf_rmse.csv", "flatness", "estimation_rmse", 1e-5,
-        "flatness: H-inf KF estimation RMSE x 1e-5"),
-    9: ("paper_table09_flat_convergence_time.csv", "flatness", "convergence_time_s", 1.0,
-        "flatness convergence time [s]"),
-    10: ("paper_table10_flat_power_distribution.csv", "flatness", "energy_share_percent", 1.0,
-         "flatness distribution of actuator energy [%]"),
-}
-ROMAN = {1: "I", 2: "II", 3: "III", 4: "IV", 5: "V", 6: "VI", 7: "VII", 8: "VIII", 9: "IX", 10: "X"}
+from scara_drake import registry  # noqa: E402
+from scara_drake.cache import ResultCache  # noqa: E402
+from scara_drake.errors import ConfigError  # noqa: E402
+from scara_drake.executor import run_all  # noqa: E402
+from scara_drake.experiments import Run, series_to_result  # noqa: E402
+from scara_drake.io import atomic_write_text, ensure_writable_dir  # noqa: E402
+from scara_drake.paper_tables import PAPER_TABLES, ROMAN, read_paper_table, tables_dir  # noqa: E402
+from scara_drake.plots import plot_result  # noqa: E402
+from scara_drake.reference import setpoint_names  # noqa: E402
+from scara_drake.reproduction_doc import render  # noqa: E402
+from scara_drake.scenario import Scenario  # noqa: E402
+
 M2_TEST = "setpoint3"  # the paper's Table II 0 % row is Table I's test 3 (up to E25)
 
 
 @dataclass
 class Plan:
-    variants: list
+    """The runs of a reproduction: every controller on every test, and the m2 sweep.
+
+    Each run is ``base`` (default ``Scenario()``: noise 1e-5, seed 0, the packaged robot)
+    with the test's reference, the controller, the duration and, for the sweep, the real m2
+    multiplied by (1 + change) on top of the base robot."""
+
+    variants: list  # registry controller names
     tests: list
     m2_changes: list
     duration: float
-    noise_std: float = 1e-5
-    seed: int = 0
+    base: Scenario = field(default_factory=Scenario)
 
-    def specs(self):
+    @property
+    def noise_std(self) -> float:
+        return self.base.noise_std
+
+    @property
+    def seed(self) -> int:
+        return self.base.seed
+
+    def scenario(self, controller: str, test: str, m2_change: float = 0.0) -> Scenario:
+        robot = self.base.robot
+        if m2_change:
+            scale = {**robot.scale, "m2": round(robot.scale.get("m2", 1.0) * (1.0 + m2_change), 12)}
+            robot = robot.replace(scale=scale)
+        return self.base.replace(reference=test, controller=controller, duration_s=self.duration, robot=robot)
+
+    def specs(self) -> list[Run]:
         out = []
         for variant in self.variants:
             for test in self.tests:
-                out.append(RunSpec(variant, test, self.duration, 0.0, self.noise_std, self.seed))
+                out.append(Run.of(self.scenario(variant, test), label=f"{variant}/{test}"))
             for change in self.m2_changes:
                 if change != 0.0:
-                    out.append(RunSpec(variant, M2_TEST, self.duration, change, self.noise_std, self.seed))
+                    out.append(Run.of(self.scenario(variant, M2_TEST, change),
+                                      label=f"{variant}/{M2_TEST}/m2{change:+.0%}"))
         return out
 
 
-def make_plan(quick: bool = False, variants=None) -> Plan:
-    from scara_drake.closed_loop import CONTROLLERS
-
-    available = [v for v, (controller, _) in VARIANTS.items() if controller in CONTROLLERS]
-    chosen = [v for v in (variants or available) if v in available]
-    unknown = [v for v in (variants or []) if v not in VARIANTS]
+def make_plan(quick: bool = False, variants=None, base: Scenario | None = None) -> Plan:
+    available = registry.names()
+    unknown = [v for v in (variants or []) if v not in available]
     if unknown:
-        raise ValueError(f"unknown variant(s) {unknown}; choose from {', '.join(VARIANTS)}")
+        raise ConfigError(f"unknown controller(s) {', '.join(unknown)}; choose from {', '.join(available)}")
+    chosen = list(variants) if variants else available
+    base = (base or Scenario()).validate()
     if quick:
-        return Plan(chosen, setpoint_names(), [0.0, 0.3, 0.6], duration=3.0)
-    return Plan(chosen, setpoint_names(), [round(0.1 * k, 1) for k in range(7)], duration=10.0)
-
-
-def _read_paper(reference_dir: Path, name: str):
-    path = reference_dir / name
-    if not path.is_file():
-        return None
-    with open(path) as fh:
-        rows = [r for r in csv.reader(fh) if r and not r[0].startswith("#")]
-    header = rows[0]
-    return {r[0]: dict(zip(header[1:], (float(v) for v in r[1:]))) for r in rows[1:]}
-
-
-def default_reference_dir() -> Path:
-    """../shared/reference next to the repository (where the printed tables are kept)."""
-    env = os.environ.get("SCARA_DRAKE_PAPER_TABLES")
-    if env:
-        return Path(env)
-    return Path(__file__).resolve().parents[2] / "shared" / "reference"
+        return Plan(chosen, setpoint_names(), [0.0, 0.3, 0.6], duration=3.0, base=base)
+    return Plan(chosen, setpoint_names(), [round(0.1 * k, 1) for k in range(7)], duration=10.0, base=base)
 
 
 def _lookup(results, variant, reference, m2=0.0):
     for r in results:
         s = r["spec"]
-        if s["variant"] == variant and s["reference"] == reference and abs(s["m2_change"] - m2) < 1e-12:
+        if s["controller"] == variant and s["reference"] == reference and abs(s["m2_change"] - m2) < 1e-9:
             return r
     return None
 
@@ -157,14 +147,14 @@ def write_table(out_dir: Path, stem: str, caption: str, rows: dict, paper: dict 
     return md
 
 
-def write_tables(results, plan: Plan, out_dir: Path, reference_dir: Path):
+def write_tables(results, plan: Plan, out_dir: Path, reference_dir=None):
     tables_dir = ensure_writable_dir(out_dir / "tables")
     markdown = {}
     for number, (fname, variant, kind, scale, caption) in PAPER_TABLES.items():
         if variant not in plan.variants:
             continue
         rows = table_rows(results, plan, variant, kind, scale)
-        paper = _read_paper(reference_dir, fname)
+        paper = read_paper_table(fname, reference_dir)
         title = f"Table {ROMAN[number]}: {caption} (ours / paper (ratio))"
         row_title = "m2 change %" if kind == "rmse_m2" else "test"
         markdown[number] = write_table(tables_dir, Path(fname).stem.replace("paper_", ""), title, rows, paper,
@@ -216,14 +206,7 @@ def comparison_rows(results, plan: Plan):
     return out
 
 
-def write_figures(results, plan: Plan, out_dir: Path, per_run_variants=("hinf", "flatness", "hinf-ff")):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from scara_drake.plots import plot_result
-
+def write_figures(results, plan: Plan, out_dir: Path, per_run_variants=("hinf", "flatness", "hinf-printed")):
     fig_dir = ensure_writable_dir(out_dir / "figures")
     written = []
     for variant in plan.variants:
@@ -273,28 +256,24 @@ def write_figures(results, plan: Plan, out_dir: Path, per_run_variants=("hinf", 
 
 
 def run_reproduce(out, quick: bool = False, jobs: int = 1, scheduler=None, variants=None, use_cache=True,
-                  reference_dir=None, doc=None, progress=print, figures: bool = True):
+                  reference_dir=None, doc=None, progress=print, figures: bool = True, base: Scenario | None = None):
     """Everything ``scara-drake reproduce`` does; returns a summary dictionary.
 
     ``out=None`` writes into a temporary folder (the benchmark's use); ``progress=None``
     prints nothing."""
-    plan = make_plan(quick=quick, variants=variants)
+    plan = make_plan(quick=quick, variants=variants, base=base)
+    reference_dir = tables_dir(reference_dir)  # a missing folder fails before the runs, not after
     if out is None:
-        import tempfile
-
         out = tempfile.mkdtemp(prefix="scara_reproduce_")
     out = ensure_writable_dir(out)
     cache = ResultCache(out / "cache") if use_cache else None
     start = time.perf_counter()
     results = run_all(plan.specs(), cache=cache, jobs=jobs, scheduler=scheduler, progress=progress)
     wall = time.perf_counter() - start
-    reference_dir = Path(reference_dir) if reference_dir else default_reference_dir()
     markdown, extra = write_tables(results, plan, out, reference_dir)
     paths = write_figures(results, plan, out) if figures else []
     comparison = comparison_rows(results, plan)
     doc_path = Path(doc) if doc else out / "REPRODUCTION.md"
-    from scara_drake.reproduction_doc import render
-
     atomic_write_text(doc_path, render(plan, markdown, extra, comparison, out, doc_path.parent, wall, quick,
                                        reference_dir.is_dir()))
     return {"out": out, "doc": doc_path, "runs": len(results), "wall_s": wall, "figures": len(paths),

@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 from datetime import datetime, timezone
 
-from scara_drake.reproduce import PAPER_TABLES
+from scara_drake.paper_tables import PAPER_TABLES
 
 
 def _rel(path, doc_dir):

@@ -27,9 +27,7 @@ from scipy.linalg.lapack import dgees as _dgees
 from scipy.linalg.lapack import dpotrf as _dpotrf
 from scipy.linalg.lapack import dtrsyl as _dtrsyl
 
-
-class RiccatiError(ValueError):
-    """No valid stabilizing solution of eq. (82) for these weights."""
+from scara_drake.errors import ConfigError, RiccatiError
 
 
 def as_weight_matrix(w, n: int, name: str, allow_semidefinite: bool = False) -> np.ndarray:
@@ -40,20 +38,20 @@ def as_weight_matrix(w, n: int, name: str, allow_semidefinite: bool = False) -> 
         w = w * np.eye(n)
     elif w.ndim == 1:
         if w.shape != (n,):
-            raise ValueError(f"{name} must be a scalar, {n} diagonal entries or {n}x{n}, got shape {w.shape}")
+            raise ConfigError(f"{name} must be a scalar, {n} diagonal entries or {n}x{n}, got shape {w.shape}")
         w = np.diag(w)
     elif w.shape != (n, n):
-        raise ValueError(f"{name} must be a scalar, {n} diagonal entries or {n}x{n}, got shape {w.shape}")
+        raise ConfigError(f"{name} must be a scalar, {n} diagonal entries or {n}x{n}, got shape {w.shape}")
     if not np.all(np.isfinite(w)):
-        raise ValueError(f"{name} must be finite")
+        raise ConfigError(f"{name} must be finite")
     if not np.allclose(w, w.T, rtol=0, atol=1e-12 * max(1.0, np.abs(w).max())):
-        raise ValueError(f"{name} must be symmetric")
+        raise ConfigError(f"{name} must be symmetric")
     eig_min = np.linalg.eigvalsh(w).min()
     if allow_semidefinite:
         if eig_min < -1e-12 * max(1.0, np.abs(w).max()):
-            raise ValueError(f"{name} must be positive semi-definite (smallest eigenvalue {eig_min:.3g})")
+            raise ConfigError(f"{name} must be positive semi-definite (smallest eigenvalue {eig_min:.3g})")
     elif eig_min <= 0:
-        raise ValueError(f"{name} must be positive definite (smallest eigenvalue {eig_min:.3g})")
+        raise ConfigError(f"{name} must be positive definite (smallest eigenvalue {eig_min:.3g})")
     return w
 
 
@@ -145,16 +143,16 @@ def solve_hinf_riccati(A, B, Q, R, rho: float, L=None, method: str = "scipy", va
     B = np.asarray(B, float)
     n, m = B.shape
     if A.shape != (n, n):
-        raise ValueError(f"A must be {n}x{n} to match B {B.shape}, got {A.shape}")
+        raise ConfigError(f"A must be {n}x{n} to match B {B.shape}, got {A.shape}")
     Q = as_weight_matrix(Q, n, "Q", allow_semidefinite=True)
     R = as_weight_matrix(R, m, "R (the input weight r)")
     L = np.eye(n) if L is None else np.asarray(L, float)
     if L.ndim != 2 or L.shape[0] != n:
-        raise ValueError(f"L must have {n} rows, got shape {L.shape}")
+        raise ConfigError(f"L must have {n} rows, got shape {L.shape}")
     if not (np.isfinite(rho) and rho > 0):
-        raise ValueError(f"rho = {rho!r}: the attenuation level must be finite and > 0")
+        raise ConfigError(f"rho = {rho!r}: the attenuation level must be finite and > 0")
     if method not in _SOLVERS:
-        raise ValueError(f"method = {method!r}: must be one of {sorted(_SOLVERS)}")
+        raise ConfigError(f"method = {method!r}: must be one of {sorted(_SOLVERS)}")
     try:
         P = _SOLVERS[method](A, B, Q, R, rho, L)
     except (np.linalg.LinAlgError, ValueError) as err:
@@ -234,13 +232,13 @@ class HinfRiccatiSolver:
         self.Q = as_weight_matrix(Q, n, "Q", allow_semidefinite=True)
         self.R = as_weight_matrix(R, m, "R (the input weight r)")
         if not (np.isfinite(rho) and rho > 0):
-            raise ValueError(f"rho = {rho!r}: the attenuation level must be finite and > 0")
+            raise ConfigError(f"rho = {rho!r}: the attenuation level must be finite and > 0")
         self.rho = float(rho)
         self.L = np.eye(n) if L is None else np.asarray(L, float)
         if self.L.ndim != 2 or self.L.shape[0] != n:
-            raise ValueError(f"L must have {n} rows, got shape {self.L.shape}")
+            raise ConfigError(f"L must have {n} rows, got shape {self.L.shape}")
         if fallback not in _SOLVERS:
-            raise ValueError(f"fallback = {fallback!r}: must be one of {sorted(_SOLVERS)}")
+            raise ConfigError(f"fallback = {fallback!r}: must be one of {sorted(_SOLVERS)}")
         self.fallback = fallback
         self.Rinv = np.linalg.inv(self.R)
         self.LLt_rho2 = self.L @ self.L.T / self.rho**2

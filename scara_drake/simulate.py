@@ -1,6 +1,9 @@
-"""Run one closed-loop simulation and write its results.
+"""Run one closed-loop simulation of a scenario and write its results.
 
-``simulate(...)`` is what ``scara-drake simulate`` calls; scripts use it directly.
+``simulate(scenario)`` is what ``scara-drake simulate`` calls; scripts use it directly::
+
+    result = simulate("setpoint3", noise_std=0.0, out="out/s3")   # a packaged scenario
+    result = simulate(load_scenario("my.yaml"))                    # a user's scenario
 """
 
 from __future__ import annotations
@@ -12,9 +15,10 @@ from pathlib import Path
 import numpy as np
 
 from scara_drake.closed_loop import build_closed_loop
+from scara_drake.errors import ScenarioError
 from scara_drake.io import atomic_savez, atomic_write_json, atomic_write_text, ensure_writable_dir
 from scara_drake.metrics import compute_metrics
-from scara_drake.state import paper_from_drake
+from scara_drake.plots import plot_result
 
 
 @dataclass
@@ -35,6 +39,7 @@ class SimulationResult:
     counters: dict = field(default_factory=dict)
     config: dict = field(default_factory=dict)
     wall_time_s: float = 0.0
+    scenario_yaml: str = ""
 
     def metrics(self) -> dict:
         m = compute_metrics(self.t, self.x, self.x_hat, self.x_ref, self.u)
@@ -51,69 +56,54 @@ class SimulationResult:
         return m
 
     def save(self, out_dir, figures: bool = True) -> dict:
-        """Write result.npz, metrics.json and (optionally) the figures; returns the paths."""
+        """Write result.npz, metrics.json, scenario.yaml (what reruns this run exactly) and
+        (optionally) the figures; returns the paths."""
         out_dir = ensure_writable_dir(out_dir)
         paths = {
             "result": atomic_savez(out_dir / "result.npz", t=self.t, x=self.x, x_hat=self.x_hat,
                                    x_ref=self.x_ref, u=self.u, V=self.V),
             "metrics": atomic_write_json(out_dir / "metrics.json", self.metrics()),
         }
+        if self.scenario_yaml:
+            paths["scenario"] = atomic_write_text(out_dir / "scenario.yaml", self.scenario_yaml)
         if figures:
-            from scara_drake.plots import plot_result
-
             paths["figures"] = plot_result(self, out_dir)
         return paths
 
 
-def _config(**kwargs):
-    out = {}
-    for k, v in kwargs.items():
-        if isinstance(v, np.ndarray):
-            v = v.tolist()
-        elif isinstance(v, Path):
-            v = str(v)
-        elif not isinstance(v, (int, float, str, bool, type(None), list, dict, tuple)):
-            v = getattr(v, "name", repr(v))
-        out[k] = v
-    return out
-
-
-def simulate(*, controller: str = "hinf", reference="setpoint1", duration: float | None = None,
-             seed: int = 0, noise_std: float = 0.0, m2_change: float = 0.0, Ts: float = 1e-3,
-             controller_options: dict | None = None, kf_options: dict | None = None,
-             urdf=None, true_params=None, x0=None, meshcat=None, out=None, figures: bool = True,
-             progress=None, integrator: str = "runge_kutta3:fixed", faults=()) -> SimulationResult:
-    """Simulate the closed loop built by :func:`build_closed_loop` and collect the samples.
+def simulate(scenario=None, *, controller=None, reference=None, meshcat=None, out=None, figures: bool = True,
+             progress=None, **overrides) -> SimulationResult:
+    """Simulate the closed loop of ``scenario`` built by :func:`build_closed_loop` and collect
+    the samples.
 
     Args:
-        duration: seconds (default: the reference's own duration, or 10 s).
+        scenario: a Scenario, a packaged name (``"setpoint3"``), ``"FILE.yaml[:NAME]"`` or
+            None (``Scenario()``); ``overrides`` replace its fields (``duration_s=2``).
+        controller, reference: as in :func:`build_closed_loop` (a registry name or a
+            controller instance; a trajectory).
         meshcat: a ``pydrake.geometry.Meshcat``; the run is recorded and, with ``out``,
             written as a self-contained ``replay.html``.
-        out: folder for result.npz, metrics.json, figures (and replay.html).
+        out: folder for result.npz, metrics.json, scenario.yaml, figures (and replay.html);
+            checked before the simulation starts.
         progress: optional callable ``progress(t, duration)`` called about every 0.5 s
             of simulated time.
-        faults: injected faults, e.g. ``["sensor-nan:joint=2:t=3.0"]`` (:mod:`scara_drake.faults`).
     """
-    loop = build_closed_loop(controller=controller, reference=reference, urdf=urdf,
-                             true_params=true_params, m2_change=m2_change, noise_std=noise_std,
-                             seed=seed, Ts=Ts, controller_options=controller_options,
-                             kf_options=kf_options, x0=x0, meshcat=meshcat, integrator=integrator,
-                             faults=faults)
-    if duration is None:
-        duration = loop.trajectory.duration or 10.0
-    if not (np.isfinite(duration) and duration > 0):
-        raise ValueError(f"duration = {duration!r}: must be > 0")
-    if Ts > duration:
-        raise ValueError(f"Ts = {Ts} s is longer than the duration {duration} s")
     if out is not None:
         ensure_writable_dir(out)  # fail before simulating, not after
-    loop.controller.check_feasible(loop.x0)
+    loop = build_closed_loop(scenario, controller=controller, reference=reference, meshcat=meshcat,
+                             **overrides)
+    sc = loop.scenario
+    duration = sc.duration_s or loop.trajectory.duration or 10.0
+    if sc.Ts > duration:
+        raise ScenarioError(f"scenario field Ts = {sc.Ts} s is longer than the duration {duration} s")
+    if hasattr(loop.controller, "check_feasible"):
+        loop.controller.check_feasible(loop.x0)
     if hasattr(loop.estimator, "check_theta"):
         loop.estimator.check_theta(loop.x0)
 
     simulator = loop.create_simulator()
     context = simulator.get_mutable_context()
-    n = int(round(duration / Ts))
+    n = int(round(duration / sc.Ts))
     if meshcat is not None:
         # the teleop session's view: Meshcat's default camera leaves the robot ~120 x 90 px
         meshcat.SetCameraPose(camera_in_world=[0.9, -1.0, 0.85], target_in_world=[0.2, 0.0, 0.3])
@@ -121,11 +111,11 @@ def simulate(*, controller: str = "hinf", reference="setpoint1", duration: float
     start = time.perf_counter()
     chunk = 0.5
     t = 0.0
-    while t < n * Ts - 1e-12:
-        t = min(t + chunk, n * Ts)
+    while t < n * sc.Ts - 1e-12:
+        t = min(t + chunk, n * sc.Ts)
         simulator.AdvanceTo(t)
         if progress is not None:
-            progress(t, n * Ts)
+            progress(t, n * sc.Ts)
     wall = time.perf_counter() - start
     if meshcat is not None:
         loop.visualizer.StopRecording()
@@ -142,16 +132,16 @@ def simulate(*, controller: str = "hinf", reference="setpoint1", duration: float
     _, x_ref = log("x_ref")
     _, u = log("u")
     _, V = log("V")
-    counters = loop.counters(context)
+    label = sc.controller if controller is None or isinstance(controller, str) else controller.get_name()
+    config = {**sc.to_dict(), "controller": label, "reference": loop.trajectory.name, "duration_s": n * sc.Ts}
     result = SimulationResult(
-        t=times[:n], x=paper_from_drake(x[:n]), x_hat=x_hat[:n], x_ref=x_ref[:n],
-        u=u[1:n + 1], V=V[1:n + 1, 0], counters=counters, wall_time_s=wall,
-        config=_config(controller=controller, reference=loop.trajectory.name, duration=n * Ts,
-                       seed=seed, noise_std=noise_std, m2_change=m2_change, Ts=Ts,
-                       controller_options=controller_options or {}, kf_options=kf_options or {},
-                       urdf=urdf, integrator=integrator, faults=[f.describe() for f in loop.faults]))
+        t=times[:n], x=x[:n], x_hat=x_hat[:n], x_ref=x_ref[:n], u=u[1:n + 1], V=V[1:n + 1, 0],
+        counters=loop.counters(context), wall_time_s=wall, config=config,
+        scenario_yaml=sc.replace(duration_s=n * sc.Ts).to_yaml())
     if out is not None:
         result.save(out, figures=figures)
         if meshcat is not None:
             atomic_write_text(Path(out) / "replay.html", meshcat.StaticHtml())
     return result
+
+

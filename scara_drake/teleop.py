@@ -29,9 +29,19 @@ from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
-from pydrake.systems.framework import BasicVector, LeafSystem
+from pydrake.geometry import Rgba, Sphere
+from pydrake.math import RigidTransform
 
-from scara_drake.state import join
+from scara_drake import registry
+from scara_drake.closed_loop import build_closed_loop
+from scara_drake.errors import ConfigError, UnreachableError
+from scara_drake.kinematics import ELBOWS, ScaraKinematics
+from scara_drake.reference import setpoint_names
+from scara_drake.scenario import Scenario, packaged_scenarios
+from scara_drake.systems.teleop_reference import TeleopReference, critically_damped_transition
+
+__all__ = ["HOME_Q", "SLIDER_MODES", "SliderTarget", "TeleopReference", "TeleopReport", "TeleopSession",
+           "critically_damped_transition", "run_teleop"]
 
 #: the robot's pose when a session starts (elbow up, arm at mid-reach, quill mid-stroke)
 HOME_Q = (0.0, 1.2, 0.10, 0.0)
@@ -42,94 +52,6 @@ FLIP_BUTTON = "flip elbow"
 QUIT_BUTTON = "quit"
 TRAIL_PATH = "/teleop/trail"
 TARGET_PATH = "/teleop/target"
-
-
-def critically_damped_transition(omega: float, h: float) -> np.ndarray:
-    """Exact one-step map of e'' = -omega^2 e - 2 omega e' over h: [e, e'](t+h) = A [e, e'](t).
-
-    A = exp(-omega h) [[1 + omega h, h], [-omega^2 h, 1 - omega h]] (double eigenvalue -omega).
-    """
-    w, decay = float(omega), np.exp(-omega * h)
-    return decay * np.array([[1.0 + w * h, h], [-w * w * h, 1.0 - w * h]])
-
-
-class TeleopReference(LeafSystem):
-    """A reference that follows a live target through a critically damped filter.
-
-    Output ports (as :class:`~scara_drake.systems.reference_source.ReferenceSource`):
-    ``x_ref`` (8, paper order: filtered positions and their velocities), ``a_ref`` (4,
-    their accelerations) and ``q_target`` (4, the sampled target). No input ports: the
-    target comes from ``target()``, a callable returning 4 joint positions (e.g. a
-    :class:`SliderTarget`), called once per period Ts inside the update: the one impure
-    part (it reads the outside world), so keep it cheap. State: the filter ``[q, q']``
-    and the target held over the current period; one periodic update at Ts, offset 0 (the
-    controllers' own schedule), so a new target acts one period after it is read.
-
-    Args:
-        target: callable, no arguments, returning the joint target (paper order).
-        q0: initial positions (the filter starts at rest there, with target q0).
-        Ts: sampling period [s].
-        omega: filter bandwidth [rad/s]; a step of size d peaks at speed 0.37 d omega and
-            at acceleration d omega^2 (at its start).
-        q_lower, q_upper: the target is clipped to these (default: no clipping).
-    """
-
-    def __init__(self, target, q0, Ts: float = 1e-3, omega: float = 4.0, q_lower=None, q_upper=None):
-        super().__init__()
-        if not (np.isfinite(Ts) and Ts > 0):
-            raise ValueError(f"Ts = {Ts!r}: the sampling period must be > 0")
-        if not (np.isfinite(omega) and omega > 0):
-            raise ValueError(f"omega = {omega!r}: the filter bandwidth must be finite and > 0")
-        q0 = np.asarray(q0, dtype=float).reshape(4)
-        self.set_name("teleop_reference")
-        self.target = target
-        self.Ts = float(Ts)
-        self.omega = float(omega)
-        self.q_lower = np.full(4, -np.inf) if q_lower is None else np.asarray(q_lower, float)
-        self.q_upper = np.full(4, np.inf) if q_upper is None else np.asarray(q_upper, float)
-        self._A = critically_damped_transition(self.omega, self.Ts)
-        self._filter = self.DeclareDiscreteState(np.concatenate([q0, np.zeros(4)]))  # [q, q']
-        self._target = self.DeclareDiscreteState(q0)
-        self.DeclarePeriodicDiscreteUpdateEvent(self.Ts, 0.0, self._update)
-        self.DeclareVectorOutputPort("x_ref", BasicVector(8), self._calc_x_ref,
-                                     prerequisites_of_calc={self.xd_ticket()})
-        self.DeclareVectorOutputPort("a_ref", BasicVector(4), self._calc_a_ref,
-                                     prerequisites_of_calc={self.xd_ticket()})
-        self.DeclareVectorOutputPort("q_target", BasicVector(4), self._calc_q_target,
-                                     prerequisites_of_calc={self.xd_ticket()})
-
-    def clip(self, q):
-        return np.clip(np.asarray(q, dtype=float).reshape(4), self.q_lower, self.q_upper)
-
-    def _update(self, context, discrete_state):
-        s = context.get_discrete_state(self._filter).get_value()
-        r = context.get_discrete_state(self._target).get_value()
-        e, v = s[:4] - r, s[4:]
-        A = self._A
-        discrete_state.get_mutable_vector(self._filter).SetFromVector(
-            np.concatenate([r + A[0, 0] * e + A[0, 1] * v, A[1, 0] * e + A[1, 1] * v]))
-        discrete_state.get_mutable_vector(self._target).SetFromVector(self.clip(self.target()))
-
-    def _calc_x_ref(self, context, output):
-        s = context.get_discrete_state(self._filter).get_value()
-        output.SetFromVector(join(s[:4], s[4:]))
-
-    def _calc_a_ref(self, context, output):
-        s = context.get_discrete_state(self._filter).get_value()
-        r = context.get_discrete_state(self._target).get_value()
-        output.SetFromVector(self.omega**2 * (r - s[:4]) - 2.0 * self.omega * s[4:])
-
-    def _calc_q_target(self, context, output):
-        output.SetFromVector(context.get_discrete_state(self._target).get_value())
-
-    def reset(self, context, q, qd=None, target=None) -> None:
-        """Set the filter to ``(q, qd)`` and the held target (default q) in ``context``, the
-        root context (of a diagram containing this system, or of this system alone)."""
-        context = self.GetMyMutableContextFromRoot(context)
-        q = np.asarray(q, dtype=float).reshape(4)
-        qd = np.zeros(4) if qd is None else np.asarray(qd, dtype=float).reshape(4)
-        context.get_mutable_discrete_state(self._filter).SetFromVector(np.concatenate([q, qd]))
-        context.get_mutable_discrete_state(self._target).SetFromVector(self.clip(q if target is None else target))
 
 
 class SliderTarget:
@@ -144,14 +66,12 @@ class SliderTarget:
 
     def __init__(self, meshcat, kinematics, q0=HOME_Q, mode: str = "cartesian", elbow: str | None = None,
                  step: float = 1e-3):
-        from scara_drake.kinematics import ELBOWS
-
         if mode not in SLIDER_MODES:
-            raise ValueError(f"sliders = {mode!r}: choose one of {', '.join(SLIDER_MODES)}")
+            raise ConfigError(f"sliders = {mode!r}: choose one of {', '.join(SLIDER_MODES)}")
         q0 = np.asarray(q0, dtype=float).reshape(4)
         elbow = kinematics.elbow_of(q0) if elbow is None else elbow
         if elbow not in ELBOWS:
-            raise ValueError(f"elbow = {elbow!r}: choose one of {', '.join(ELBOWS)}")
+            raise ConfigError(f"elbow = {elbow!r}: choose one of {', '.join(ELBOWS)}")
         self.meshcat = meshcat
         self.kinematics = kinematics
         self.mode = mode
@@ -183,8 +103,6 @@ class SliderTarget:
         return np.array([self.meshcat.GetSliderValue(n) for n in self.names])
 
     def _solve(self, values) -> bool:
-        from scara_drake.kinematics import UnreachableError
-
         try:
             self._q = self.kinematics.inverse(values[:3], values[3], elbow=self.elbow, q4_near=self._q[3])
         except UnreachableError as err:
@@ -266,18 +184,11 @@ class TeleopSession:
                  elbow: str | None = None, Ts: float = 1e-3, omega: float = 4.0, noise_std: float = 0.0,
                  realtime_rate: float = 1.0, q0=HOME_Q, test_duration: float | None = None,
                  trail_points: int = 600, ui_period: float = 0.05, log=print):
-        from pydrake.geometry import Rgba, Sphere
-
-        from scara_drake.closed_loop import CONTROLLERS, build_closed_loop
-        from scara_drake.kinematics import ScaraKinematics
-        from scara_drake.reference import setpoint_names
-
-        if controller not in CONTROLLERS:
-            raise ValueError(f"controller = {controller!r}: choose one of {', '.join(CONTROLLERS)}")
+        registry.get(controller)
         if not (np.isfinite(realtime_rate) and realtime_rate >= 0):
-            raise ValueError(f"realtime_rate = {realtime_rate!r}: must be finite and >= 0 (0 = as fast as possible)")
+            raise ConfigError(f"realtime_rate = {realtime_rate!r}: must be finite and >= 0 (0 = as fast as possible)")
         if test_duration is not None and not test_duration > 0:
-            raise ValueError(f"test_duration = {test_duration!r}: must be > 0")
+            raise ConfigError(f"test_duration = {test_duration!r}: must be > 0")
         self.meshcat = meshcat
         self.controller = controller
         self.Ts = float(Ts)
@@ -289,17 +200,19 @@ class TeleopSession:
         self.kinematics = ScaraKinematics.from_urdf()
         q0 = np.asarray(q0, dtype=float).reshape(4)
         if not self.kinematics.within_limits(q0):
-            raise ValueError(f"q0 = {q0.tolist()}: outside the joint limits")
+            raise ConfigError(f"q0 = {q0.tolist()}: outside the joint limits")
         self.target = SliderTarget(meshcat, self.kinematics, q0, mode=sliders, elbow=elbow)
         self.reference = TeleopReference(self.target, q0, Ts=self.Ts, omega=omega,
                                          q_lower=self.kinematics.q_lower, q_upper=self.kinematics.q_upper)
-        self.loop = build_closed_loop(controller=controller, reference_source=self.reference,
-                                      x0=join(q0, np.zeros(4)), noise_std=noise_std, Ts=self.Ts,
-                                      meshcat=meshcat, log=False)
+        self.scenario = Scenario(controller=controller, noise_std=noise_std, Ts=self.Ts).validate()
+        self.loop = build_closed_loop(self.scenario.replace(initial_q=[float(v) for v in q0]),
+                                      reference_source=self.reference, meshcat=meshcat, log=False)
         self.loop.controller.check_feasible(self.loop.x0)  # as simulate() does: fail early, with a message
         self.loop.estimator.check_theta(self.loop.x0)
         self.simulator = self._simulator(self.loop)
         self.tests_available = setpoint_names()
+        packaged = packaged_scenarios()
+        self._test_scenarios = {name: packaged[name] for name in self.tests_available}
         self.test_buttons = {f"run {name}": name for name in self.tests_available}
         for i, button in enumerate(self.test_buttons, start=1):
             meshcat.AddButton(button, f"Digit{i}" if i < 10 else "")
@@ -345,21 +258,15 @@ class TeleopSession:
             self.reference.GetMyContextFromRoot(self.simulator.get_context()))
 
     def _update_ui(self, loop, context, q_target) -> None:
-        from pydrake.math import RigidTransform
-
         q = loop.plant.GetPositions(loop.plant.GetMyContextFromRoot(context))
         p, _ = self.kinematics.forward(q)
         self.trail.append(p)
         if len(self.trail) > 1:
-            from pydrake.geometry import Rgba
-
             self.meshcat.SetLine(TRAIL_PATH, np.array(self.trail).T, 2.0, Rgba(0.85, 0.1, 0.6, 1.0))
         p_target = self.kinematics.forward(q_target)[0] if q_target is not None else self.target.values()[:3]
         self.meshcat.SetTransform(TARGET_PATH, RigidTransform(p_target))
         ok = self.target.error is None
         if ok != self._target_ok:
-            from pydrake.geometry import Sphere
-
             self.meshcat.SetObject(TARGET_PATH, Sphere(0.015), self._rgba_ok if ok else self._rgba_bad)
             self._target_ok = ok
         if self.target.error and self.target.error != self._last_error:
@@ -387,9 +294,10 @@ class TeleopSession:
         """Run until ``duration`` simulated seconds have passed (None: until the ``quit``
         button or Ctrl-C). Ctrl-C ends the run cleanly: it returns a report."""
         if duration is not None and not (np.isfinite(duration) and duration > 0):
-            raise ValueError(f"duration = {duration!r}: must be > 0")
+            raise ConfigError(f"duration = {duration!r}: must be > 0")
         budget_end = None if duration is None else self.time + duration
         start_time, start_wall, first_test = self.time, time.perf_counter(), len(self.tests_run)
+        self.simulator.ResetStatistics()  # real-time pacing counts from now, not from construction
         stopped_by = "duration"
         try:
             while budget_end is None or self.time < budget_end - 1e-9:
@@ -410,11 +318,10 @@ class TeleopSession:
         return self._report(start_time, start_wall, first_test, stopped_by)
 
     def _run_test(self, name, budget_end) -> None:
-        from scara_drake.closed_loop import build_closed_loop
-
-        loop = build_closed_loop(controller=self.controller, reference=name, noise_std=self.noise_std,
-                                 Ts=self.Ts, meshcat=self.meshcat, log=False)
-        duration = self.test_duration or loop.trajectory.duration or 10.0
+        scenario = self._test_scenarios[name].replace(controller=self.controller, noise_std=self.noise_std,
+                                                      Ts=self.Ts)
+        loop = build_closed_loop(scenario, meshcat=self.meshcat, log=False)
+        duration = self.test_duration or scenario.duration_s or loop.trajectory.duration or 10.0
         self.log(f"running {name} ({loop.trajectory.description}) for {duration:g} s")
         self.tests_run.append(name)
         simulator = self._simulator(loop)

@@ -4,51 +4,19 @@ closed-loop convergence on the eight setpoint tests."""
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
+from helpers import A_REF, SETPOINTS, X_HAT, X_REF, fixed_context, one_update
 from scipy.linalg import solve_continuous_are
 
-from scara_drake import ScaraModel
-from scara_drake.closed_loop import CONTROLLERS, build_closed_loop
 from scara_drake.simulate import simulate
 from scara_drake.state import join, split
 from scara_drake.systems import ComputedTorqueController, LqrController, PdGravityController
-from scara_drake.systems.baselines import mid_range_state
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from test_flatness_controller import (  # noqa: E402
-    A_REF,
-    SETPOINTS,
-    X_HAT,
-    X_REF,
-    fixed_context,
-    one_update,
-)
+from scara_drake.systems.held_torque import mid_range_state
 
 CLASSES = {"computed-torque": ComputedTorqueController, "lqr": LqrController, "pd": PdGravityController}
 
 
-@pytest.fixture(scope="module")
-def model():
-    return ScaraModel()
-
-
-@pytest.mark.parametrize("name", list(CLASSES))
-def test_ports_sizes_and_builder(model, name):
-    c = CLASSES[name](model)
-    assert [c.get_input_port(i).get_name() for i in range(c.num_input_ports())] == ["x_hat", "x_ref", "a_ref"]
-    assert [c.get_input_port(i).size() for i in range(3)] == [8, 8, 4]
-    assert [c.get_output_port(i).get_name() for i in range(c.num_output_ports())] == ["u", "V"]
-    assert [c.get_output_port(i).size() for i in range(2)] == [4, 1]
-    assert not c.HasAnyDirectFeedthrough()
-    assert c.GetUniquePeriodicDiscreteUpdateAttribute().period_sec() == 1e-3
-    assert name in CONTROLLERS
-    loop = build_closed_loop(controller=name, reference="setpoint1", log=False)
-    assert isinstance(loop.controller, CLASSES[name])
-    assert loop.estimator.get_name() == "hinf_kalman_filter"
 
 
 # ---------------------------------------------------------------- one update by hand
@@ -140,20 +108,6 @@ def test_second_update_is_evaluated_at_the_middle_of_the_hold_interval(model):
     np.testing.assert_allclose(one_update(plain, ctx)[0], plain.control(X_HAT, X_REF, a_new)[0], rtol=1e-12)
 
 
-@pytest.mark.parametrize("name", list(CLASSES))
-def test_nonfinite_and_saturation_guards(model, name):
-    c = CLASSES[name](model, u0=[1.0, 2.0, 24.0, 0.0])
-    bad = X_HAT.copy()
-    bad[0] = np.nan
-    u, V, stats = one_update(c, fixed_context(c, x_hat=bad))
-    np.testing.assert_array_equal(u, [1.0, 2.0, 24.0, 0.0])
-    assert np.isfinite(V) and stats["nonfinite_outputs"] == 1
-    far = X_REF.copy()
-    far[0] += 3.0
-    far[4] += 0.2
-    u, _, stats = one_update(c, fixed_context(c, x_hat=far))
-    assert np.all(np.abs(u) <= np.array(model.params.effort_limit))
-    assert stats["saturated_updates"] == 1 and stats["nonfinite_outputs"] == 0
 
 
 def test_absent_actuator_outputs_zero(model):
@@ -210,11 +164,11 @@ SETPOINT1_BOUNDS = (1e-5, 1e-3)
 
 @pytest.fixture(scope="module")
 def baseline_runs():
-    return {(name, ref): simulate(controller=name, reference=ref, noise_std=1e-5, duration=DURATION[name],
-                                  figures=False)
+    return {(name, ref): simulate(ref, controller=name, noise_std=1e-5, duration_s=DURATION[name], figures=False)
             for name in BOUNDS for ref in SETPOINTS}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", list(BOUNDS))
 @pytest.mark.parametrize("ref", SETPOINTS)
 def test_closed_loop_on_every_setpoint(baseline_runs, name, ref):
@@ -226,6 +180,7 @@ def test_closed_loop_on_every_setpoint(baseline_runs, name, ref):
     assert r2[[1, 3, 5, 7]].max() < vel, r2
 
 
+@pytest.mark.slow
 def test_feedforward_matters(baseline_runs):
     """Computed torque beats the feedback-only baselines on every moving reference by > 100x
     in the x1, x3 position RMSE (2nd halves of the runs above; measured: >= 29000x for LQR,

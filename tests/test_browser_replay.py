@@ -30,6 +30,8 @@ import pytest
 from scara_drake.cli import main
 from scara_drake.parameters import default_urdf_path
 
+pytestmark = pytest.mark.browser
+
 CHROMIUM_NAMES = ("chromium", "chromium-browser")
 MISSING = ("Chromium is not installed: the browser replay test needs the Debian packages chromium and "
            "chromium-driver (apt-get install -y chromium chromium-driver; .ci/run installs them)")

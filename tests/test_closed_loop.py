@@ -7,8 +7,6 @@ measured value over the 8 tests is quoted beside each bound.
 
 import json
 import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -22,9 +20,10 @@ POS, VEL = [0, 2, 4, 6], [1, 3, 5, 7]
 
 @pytest.fixture(scope="module")
 def runs():
-    return {name: simulate(reference=name, noise_std=1e-5, seed=0) for name in setpoint_names()}
+    return {name: simulate(name, noise_std=1e-5, seed=0) for name in setpoint_names()}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", setpoint_names())
 def test_tracking_converges_on_every_setpoint(runs, name):
     r = runs[name]
@@ -46,6 +45,7 @@ def test_tracking_converges_on_every_setpoint(runs, name):
     assert counters["controller_updates"] == len(r.t)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", setpoint_names())
 def test_filter_estimates_are_accurate(runs, name):
     m = runs[name].metrics()
@@ -56,11 +56,13 @@ def test_filter_estimates_are_accurate(runs, name):
     assert m["counters"]["kf_rejected_measurements"] == 0
 
 
+@pytest.mark.slow
 def test_lyapunov_function_decays(runs):
     V = runs["setpoint1"].V
     assert V[0] > 1e3 * V[-1] and V[-1] < 1e-6  # measured V(0) ~ 1e1, V(10 s) ~ 1e-9
 
 
+@pytest.mark.slow
 def test_energy_shares_sum_to_100_and_quill_dominates(runs):
     for r in runs.values():
         shares = r.metrics()["energy_share_percent"]
@@ -69,21 +71,22 @@ def test_energy_shares_sum_to_100_and_quill_dominates(runs):
 
 
 def test_same_seed_same_result_and_seed_matters():
-    a = simulate(reference="setpoint2", duration=0.5, noise_std=1e-4, seed=7)
-    b = simulate(reference="setpoint2", duration=0.5, noise_std=1e-4, seed=7)
-    c = simulate(reference="setpoint2", duration=0.5, noise_std=1e-4, seed=8)
+    a = simulate("setpoint2", duration_s=0.5, noise_std=1e-4, seed=7)
+    b = simulate("setpoint2", duration_s=0.5, noise_std=1e-4, seed=7)
+    c = simulate("setpoint2", duration_s=0.5, noise_std=1e-4, seed=8)
     for field in ("x", "x_hat", "u", "V"):
         assert np.array_equal(getattr(a, field), getattr(b, field))
     assert not np.array_equal(a.x_hat, c.x_hat)
 
 
+@pytest.mark.slow
 def test_m2_change_robustness():
     """The real m2 is 60 % heavier than the model: the loop stays stable and tracks, but a
     proportional H-inf loop with a nominal feedforward and filter model is not immune to it
     (measured 2nd-half position RMSE on setpoint3: 1.2e-2 rad against 1.05e-6 nominal; the
     paper's Table II reports almost no change)."""
-    r = simulate(reference="setpoint3", duration=10.0, noise_std=1e-5, m2_change=0.6)
-    nominal = simulate(reference="setpoint3", duration=10.0, noise_std=1e-5)
+    r = simulate("setpoint3_m2_plus60", duration_s=10.0, noise_std=1e-5)
+    nominal = simulate("setpoint3", duration_s=10.0, noise_std=1e-5)
     half = len(r.t) // 2
     rmse = np.sqrt(np.mean((r.x - r.x_ref)[half:, POS] ** 2, axis=0)).max()
     rmse_nominal = np.sqrt(np.mean((nominal.x - nominal.x_ref)[half:, POS] ** 2, axis=0)).max()
@@ -93,14 +96,16 @@ def test_m2_change_robustness():
 
 
 def test_diagram_has_named_subsystems_and_no_algebraic_loop():
-    loop = build_closed_loop(reference="setpoint1")
+    loop = build_closed_loop("setpoint1")
     names = {s.get_name() for s in loop.diagram.GetSystems()}
-    assert {"scara_plant", "sensor", "hinf_kalman_filter", "hinf_controller", "reference"} <= names
+    assert {"scara_station", "hinf_kalman_filter", "hinf_controller", "reference"} <= names
+    inside = {s.get_name() for s in loop.station.diagram.GetSystems()}
+    assert {"scara_plant", "sensor", "joint_limits"} <= inside
     loop.create_simulator().AdvanceTo(0.01)  # an algebraic loop would throw here
 
 
 def test_simulate_writes_results(tmp_path):
-    r = simulate(reference="setpoint4", duration=0.2, out=tmp_path)
+    r = simulate("setpoint4", duration_s=0.2, out=tmp_path)
     with np.load(tmp_path / "result.npz") as data:
         assert set(data.files) == {"t", "x", "x_hat", "x_ref", "u", "V"}
         assert data["t"].shape == (200,)
@@ -123,43 +128,41 @@ def test_meshcat_replay_is_self_contained(tmp_path):
 
     meshcat = start_meshcat()
     assert meshcat.web_url().startswith("http://localhost:")
-    simulate(reference="setpoint1", duration=0.3, meshcat=meshcat, out=tmp_path, figures=False)
+    simulate("setpoint1", duration_s=0.3, meshcat=meshcat, out=tmp_path, figures=False)
     html = (tmp_path / "replay.html").read_text()
     assert len(html) > 1_000_000  # measured 2.4 MB: meshcat's JavaScript is inlined
     assert "<script" in html and "http://localhost" not in html.split("<body")[0][:2000]
 
 
-def _cli(*args, timeout=300):
-    return subprocess.run([sys.executable, "-m", "scara_drake.cli", *args], capture_output=True,
-                          text=True, timeout=timeout)
-
-
-def test_cli_simulate(tmp_path):
+def test_cli_simulate(tmp_path, cli_process):
+    """In a fresh process, as a user types it."""
     out = tmp_path / "run"
-    proc = _cli("simulate", "--controller", "hinf", "--reference", "setpoint3", "--duration", "0.3",
-                "--out", str(out), "--seed", "3", "--noise", "1e-5", "--m2-change", "0.2")
-    assert proc.returncode == 0, proc.stderr
-    assert "tracking RMSE" in proc.stdout
+    proc = cli_process("simulate", "--controller", "hinf", "--reference", "setpoint3", "--duration", "0.3",
+                       "--out", str(out), "--seed", "3", "--noise", "1e-5", "--m2-change", "0.2")
+    assert proc.code == 0, proc.err
+    assert "tracking RMSE" in proc.out
     assert (out / "result.npz").is_file() and (out / "metrics.json").is_file()
+    assert "m2: 1.2" in (out / "scenario.yaml").read_text()
 
 
 @pytest.mark.parametrize("args,message", [
     (["--reference", "setpoint9"], "unknown reference 'setpoint9'"),
     (["--duration", "-1"], "-1.0 must be finite and > 0"),
     (["--noise", "-0.1"], "must be finite and >= 0"),
-    (["--m2-change", "-1.5"], "m2_change = -1.5"),
+    (["--m2-change", "-1.5"], "--m2-change -1.5: the real m2 must stay > 0"),
     (["--reference", "missing.csv"], "reference file not found"),
-    (["--ts", "20"], "longer than the duration"),
+    (["--ts", "0.5"], "scenario field Ts = 0.5: the sampling period must be within [1e-05, 0.1] s"),
+    (["--ts", "0.05", "--duration", "0.01"], "scenario field Ts = 0.05: must not exceed duration_s = 0.01 s"),
 ])
-def test_cli_bad_input_exits_2_without_traceback(tmp_path, args, message):
-    proc = _cli("simulate", "--out", str(tmp_path / "o"), "--duration", "1", *args)
-    assert proc.returncode == 2
-    assert message in proc.stderr
-    assert "Traceback" not in proc.stderr
+def test_cli_bad_input_exits_2_without_traceback(tmp_path, args, message, cli):
+    proc = cli("simulate", "--out", tmp_path / "o", "--duration", "1", *args)
+    assert proc.code == 2
+    assert message in proc.err
+    assert "Traceback" not in proc.err
 
 
-def test_cli_unwritable_output_dir(tmp_path):
+def test_cli_unwritable_output_dir(tmp_path, cli):
     blocker = tmp_path / "file"
     blocker.write_text("not a directory")
-    proc = _cli("simulate", "--out", str(blocker / "sub"), "--duration", "0.1")
-    assert proc.returncode == 2 and "cannot be created" in proc.stderr
+    proc = cli("simulate", "--out", blocker / "sub", "--duration", "0.1")
+    assert proc.code == 2 and "cannot be created" in proc.err

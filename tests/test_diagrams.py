@@ -11,20 +11,25 @@ from pathlib import Path
 
 import pytest
 
+from scara_drake import graphviz as diagrams
+from scara_drake import registry
 from scara_drake.cli import main
-from scara_drake.closed_loop import CONTROLLERS, build_closed_loop
-from scara_drake.commands import diagrams
+from scara_drake.closed_loop import build_closed_loop
 
 DIAGRAMS_DIR = Path(__file__).resolve().parents[1] / "diagrams"
 REGENERATE = "diagrams/ is stale: run `scara-drake diagrams` and commit diagrams/"
 
 
+DIAGRAMS = diagrams.available_diagrams()
+
+
 def test_every_diagram_has_its_controller():
-    # flatness and computed torque are the paper's comparison (section 7.2): all three must exist
-    assert set(diagrams.DIAGRAMS.values()) <= set(CONTROLLERS)
+    # H-inf, and flatness and computed torque, the paper's comparison (section 7.2), are drawn
+    assert set(DIAGRAMS.values()) == {"hinf", "flatness", "computed-torque"}
+    assert all(name in registry.names() for name in DIAGRAMS.values())
 
 
-@pytest.mark.parametrize("stem, controller", diagrams.DIAGRAMS.items())
+@pytest.mark.parametrize("stem, controller", DIAGRAMS.items())
 def test_checked_in_dot_equals_the_code(stem, controller):
     path = DIAGRAMS_DIR / f"{stem}.dot"
     assert path.is_file(), f"{path} is missing; {REGENERATE}"
@@ -38,7 +43,7 @@ def test_checked_in_dot_equals_the_code(stem, controller):
 
 def test_no_stray_diagram_files():
     files = {p.name for p in DIAGRAMS_DIR.iterdir() if p.suffix in (".dot", ".svg")}
-    expected = {f"{stem}{ext}" for stem in diagrams.DIAGRAMS for ext in (".dot", ".svg")}
+    expected = {f"{stem}{ext}" for stem in DIAGRAMS for ext in (".dot", ".svg")}
     assert files == expected
 
 
@@ -49,7 +54,7 @@ def labels_of_dot(text):
     return names | ports
 
 
-@pytest.mark.parametrize("stem", diagrams.DIAGRAMS)
+@pytest.mark.parametrize("stem", DIAGRAMS)
 def test_checked_in_svg_shows_what_the_dot_says(stem):
     """Without requiring graphviz here: every system and port name of the .dot is a text of the .svg."""
     dot = (DIAGRAMS_DIR / f"{stem}.dot").read_text()
@@ -69,10 +74,15 @@ def test_normalization_removes_the_process_dependent_ids():
     assert raw1 != raw2  # Drake's node ids depend on what the process built before
     assert diagrams.normalize_dot(raw1) == diagrams.normalize_dot(raw2)
     # sorting the edges: the same text whatever order Drake lists them in
-    lines = raw1.splitlines()
-    edges = [i for i, line in enumerate(lines) if " -> " in line]
-    shuffled = lines[:edges[0]] + [lines[i] for i in reversed(edges)] + lines[edges[-1] + 1:]
-    assert diagrams.normalize_dot("\n".join(shuffled)) == diagrams.normalize_dot(raw1)
+    lines, shuffled, block = raw1.splitlines(), [], []
+    for line in lines + [""]:  # reverse every run of edge lines (nested diagrams have several)
+        if " -> " in line:
+            block.append(line)
+            continue
+        shuffled += block[::-1] + [line]
+        block = []
+    assert shuffled[:-1] != lines
+    assert diagrams.normalize_dot("\n".join(shuffled[:-1])) == diagrams.normalize_dot(raw1)
     text = diagrams.normalize_dot(raw1)
     assert text.startswith("digraph _0 {") and "subgraph cluster0diagram" in text
     # edges still connect the same ports: normalization is a renaming, not a loss
@@ -80,14 +90,20 @@ def test_normalization_removes_the_process_dependent_ids():
 
 
 def test_hinf_diagram_is_the_papers_loop():
-    """Fig. 2 of the paper: plant -> sensor -> H-inf KF -> controller -> plant, reference -> controller."""
+    """Fig. 2 of the paper: plant -> sensor -> H-inf KF -> controller -> plant, reference ->
+    controller; the plant and the sensor inside the station, reached through its ports."""
     text = diagrams.closed_loop_dot("hinf")
-    ids = dict(re.findall(r"^(s\d+(?:in|out)?) \[.*?name=([\w-]+)", text, re.S | re.M))
-    node = {name: sid for sid, name in ids.items()}
-    edges = set(re.findall(r"^(s\w+):y\d+:e -> (s\w+):u\d+:w$", text, re.M))
-    plant_in, plant_out = [s for s in re.findall(r"^(s\d+(?:in|out)) \[", text, re.M)]
+    node = {name: sid for sid, name in re.findall(r"^(s\d+) \[.*?name=([\w-]+)", text, re.S | re.M)}
+    node.update({name + ":" + side: f"s{n}{side}" for n, name in
+                 re.findall(r"^subgraph cluster(\d+)diagram \{.*?name=([\w-]+)", text, re.S | re.M)
+                 for side in ("in", "out")})
+    edges = set(re.findall(r"^(s\w+):\w+:e -> (s\w+):\w+:w", text, re.M))
+    plant_in, plant_out = sorted(set(re.findall(r"^(s\d+(?:in|out)) \[", text, re.M))
+                                 - {node["scara_station:in"], node["scara_station:out"]})
     sensor, kf, ctrl, ref = (node[n] for n in ("sensor", "hinf_kalman_filter", "hinf_controller", "reference"))
-    for src, dst in [(plant_out, sensor), (sensor, kf), (kf, ctrl), (ctrl, plant_in), (ctrl, kf), (ref, ctrl)]:
+    station_in, station_out = node["scara_station:in"], node["scara_station:out"]
+    for src, dst in [(plant_out, sensor), (sensor, station_out), (station_out, kf), (kf, ctrl), (ctrl, station_in),
+                     (station_in, plant_in), (ctrl, kf), (ref, ctrl)]:
         assert (src, dst) in edges, (src, dst)
 
 
@@ -95,7 +111,7 @@ def test_cli_writes_dot_and_svg(tmp_path, capsys):
     if diagrams.shutil.which("dot") is None:
         pytest.skip("Graphviz 'dot' is not installed (Debian package graphviz); .ci/run installs it")
     assert main(["diagrams", "--out", str(tmp_path)]) == 0
-    for stem in diagrams.DIAGRAMS:
+    for stem in DIAGRAMS:
         assert (tmp_path / f"{stem}.dot").read_text() == (DIAGRAMS_DIR / f"{stem}.dot").read_text()
         assert (tmp_path / f"{stem}.svg").read_text().lstrip().startswith("<?xml")
     assert "wrote" in capsys.readouterr().out
@@ -106,7 +122,7 @@ def test_cli_without_graphviz_writes_only_dot(tmp_path, capsys, monkeypatch):
     assert main(["diagrams", "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
     assert "Graphviz 'dot' not found (Debian package graphviz)" in out
-    assert sorted(p.suffix for p in tmp_path.iterdir()) == [".dot"] * len(diagrams.DIAGRAMS)
+    assert sorted(p.suffix for p in tmp_path.iterdir()) == [".dot"] * len(DIAGRAMS)
 
 
 def test_cli_unwritable_out_is_exit_2(tmp_path, capsys):

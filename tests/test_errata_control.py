@@ -3,24 +3,18 @@ printed tables. Each test evaluates the printed form and shows that it fails whe
 corrected form works; docs/ERRATA.md quotes the numbers measured here."""
 
 import csv
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from scara_drake import ScaraModel
 from scara_drake.crosscheck import DrakeReference
+from scara_drake.paper_tables import PACKAGED_DIR
 from scara_drake.riccati import RiccatiError, min_feasible_rho, solve_hinf_riccati
 from scara_drake.simulate import simulate
 from scara_drake.systems.hinf_controller import NonlinearHinfController, default_hinf_weights
 from scara_drake.systems.hinf_kalman_filter import discretize, rk4_step
 
-REFERENCE = Path(__file__).resolve().parents[2] / "shared" / "reference"
-
-
-@pytest.fixture(scope="module")
-def model():
-    return ScaraModel()
+REFERENCE = PACKAGED_DIR  # the printed tables ship with the package
 
 
 @pytest.fixture(scope="module")
@@ -31,8 +25,8 @@ def hold_runs():
 
     hold = ProfileTrajectory("quill_high_hold", [Constant(0.5), Constant(0.8), Constant(0.205), Constant(0.6)],
                              duration=4.0, x0=[0.2, 0, 0.5, 0, 0.15, 0, 0.3, 0])
-    return {law: simulate(reference=hold, duration=4.0, noise_std=0.0,
-                          controller_options={"law": law}) for law in ("paper", "feedforward")}
+    return {law: simulate(reference=hold, duration_s=4.0, noise_std=0.0, controller=name)
+            for law, name in (("paper", "hinf-printed"), ("feedforward", "hinf"))}
 
 
 def test_E20_printed_law_cannot_hold_the_quill(model, hold_runs):
@@ -152,7 +146,6 @@ def _table(name):
     return rows[0], {r[0]: np.array([float(v) for v in r[1:]]) for r in rows[1:]}
 
 
-@pytest.mark.skipif(not REFERENCE.is_dir(), reason="../shared/reference is not beside the repository")
 def test_E25_printed_tables_disagree_with_themselves():
     """Table II's 0 % row should be Table I's test 3 (same run, no change of m2), and Table
     VII's 0 % row Table VI's test 3. Printed: x5 0.0617 vs 0.0547 (H-inf); x4 0.2354 vs

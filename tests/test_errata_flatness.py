@@ -32,11 +32,6 @@ K1, K2 = 5.0, 20.0  # the controller's defaults
 
 
 @pytest.fixture(scope="module")
-def model():
-    return ScaraModel()
-
-
-@pytest.fixture(scope="module")
 def drake():
     return DrakeReference()
 

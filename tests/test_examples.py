@@ -47,12 +47,19 @@ def test_teleop_runs_for_a_duration():
     assert "Meshcat: http://localhost:" in out and "stopped (duration) after 0.30 s simulated" in out
 
 
+def test_a_controller_in_one_file_and_one_registry_line():
+    out = run_example(EXAMPLES / "toy_controller.py", "--reference", "setpoint1", "--duration", "1")
+    lines = out.splitlines()
+    assert lines[0].startswith("toy-pd ") and lines[1].startswith("computed-torque ")
+    assert "1000 updates" in lines[0]
+
+
 def test_example_unit_test_of_a_leaf_system_passes():
     out = run_example("-m", "pytest", "-q", "-p", "no:cacheprovider", EXAMPLES / "test_my_leaf_system.py")
     assert "4 passed" in out
 
 
-@pytest.mark.parametrize("name", ["custom_diagram.py", "meshcat_replay.py", "teleop.py"])
+@pytest.mark.parametrize("name", ["custom_diagram.py", "meshcat_replay.py", "teleop.py", "toy_controller.py"])
 def test_examples_have_a_thin_main_and_a_docstring(name):
     text = (EXAMPLES / name).read_text()
     assert text.startswith('"""') and "Run: ``python examples/" in text

@@ -11,47 +11,21 @@ from typing import NamedTuple
 
 import numpy as np
 import pytest
+from helpers import A_REF, SETPOINTS, X_HAT, X_REF, fixed_context, one_update
 from pydrake.systems.analysis import ApplySimulatorConfig, Simulator, SimulatorConfig
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import LogVectorOutput, MatrixGain
 
-from scara_drake import ScaraModel
-from scara_drake.closed_loop import CONTROLLERS, build_closed_loop
+from scara_drake.closed_loop import build_closed_loop
+from scara_drake.errors import ScenarioError
 from scara_drake.plant import add_scara_plant
 from scara_drake.reference import resolve
 from scara_drake.simulate import simulate
 from scara_drake.state import DRAKE_INDEX_OF_PAPER, VELOCITY_INDICES, drake_from_paper, split
 from scara_drake.systems import ComputedTorqueController, FlatnessController
-from scara_drake.systems.baselines import HELD_COUNTERS
 from scara_drake.systems.flatness_controller import z_from_x
 
-X_HAT = np.array([0.31, 0.2, 0.52, -0.1, 0.11, 0.01, 0.21, 0.3])
-X_REF = np.array([0.30, 0.05, 0.50, 0.02, 0.10, -0.01, 0.20, 0.1])
-A_REF = np.array([0.1, -0.2, 0.05, 0.3])
-SETPOINTS = [f"setpoint{i}" for i in range(1, 9)]
-
-
-@pytest.fixture(scope="module")
-def model():
-    return ScaraModel()
-
-
 # ---------------------------------------------------------------- helpers
-def fixed_context(controller, x_hat=X_HAT, x_ref=X_REF, a_ref=A_REF):
-    context = controller.CreateDefaultContext()
-    controller.GetInputPort("x_hat").FixValue(context, x_hat)
-    controller.GetInputPort("x_ref").FixValue(context, x_ref)
-    controller.GetInputPort("a_ref").FixValue(context, a_ref)
-    return context
-
-
-def one_update(controller, context):
-    """(u, V, counters) after one periodic update from ``context``."""
-    state = controller.EvalUniquePeriodicDiscreteUpdate(context)
-    u = state.get_vector(0).get_value().copy()
-    V = state.get_vector(1).get_value()[0]
-    stats = dict(zip(HELD_COUNTERS, state.get_vector(2).get_value()))
-    return u, V, stats
 
 
 class Run(NamedTuple):
@@ -99,16 +73,6 @@ def true_state_loop(controller, reference, x0, duration: float, Ts: float = 1e-3
 
 
 # ---------------------------------------------------------------- the LeafSystem
-def test_ports_and_sizes(model):
-    c = FlatnessController(model)
-    assert [c.get_input_port(i).get_name() for i in range(c.num_input_ports())] == ["x_hat", "x_ref", "a_ref"]
-    assert [c.get_input_port(i).size() for i in range(3)] == [8, 8, 4]
-    assert [c.get_output_port(i).get_name() for i in range(c.num_output_ports())] == ["u", "V"]
-    assert [c.get_output_port(i).size() for i in range(2)] == [4, 1]
-    assert not c.HasAnyDirectFeedthrough()  # zero-order hold: the outputs are states
-    period = c.GetUniquePeriodicDiscreteUpdateAttribute()
-    assert period.period_sec() == 1e-3 and period.offset_sec() == 0.0
-    assert "flatness" in CONTROLLERS
 
 
 def test_reordered_state_eq107():
@@ -148,30 +112,10 @@ def test_equals_computed_torque_with_kp_k1k2_kd_k1_plus_k2(model):
                                    rtol=1e-10, atol=1e-9)
 
 
-def test_output_holds_the_state_between_updates(model):
-    c = FlatnessController(model)
-    context = fixed_context(c)
-    context.SetDiscreteState(0, [1.0, 2.0, 3.0, 4.0])
-    assert np.array_equal(c.GetOutputPort("u").Eval(context), [1.0, 2.0, 3.0, 4.0])
 
 
-def test_nonfinite_estimate_keeps_the_last_finite_torque(model):
-    c = FlatnessController(model, u0=[1.0, 2.0, 24.0, 0.0])
-    x_bad = X_HAT.copy()
-    x_bad[3] = np.inf
-    u, V, stats = one_update(c, fixed_context(c, x_hat=x_bad))
-    np.testing.assert_array_equal(u, [1.0, 2.0, 24.0, 0.0])
-    assert np.isfinite(V) and stats["nonfinite_outputs"] == 1
 
 
-def test_torque_is_clamped_to_the_effort_limits(model):
-    c = FlatnessController(model)
-    far = X_REF.copy()
-    far[0] += 3.0  # Kp e = 300 rad/s^2 on the shoulder: ~690 N m > 150 N m
-    u, _, stats = one_update(c, fixed_context(c, x_hat=far))
-    assert np.all(np.abs(u) <= np.array(model.params.effort_limit))
-    assert abs(u[0]) == model.params.effort_limit[0]
-    assert stats["saturated_updates"] == 1
 
 
 def test_feasibility_check(model):
@@ -249,10 +193,11 @@ VELOCITY_BOUND = 5e-4
 
 @pytest.fixture(scope="module")
 def flatness_runs():
-    return {ref: simulate(controller="flatness", reference=ref, noise_std=1e-5, duration=10.0, figures=False)
+    return {ref: simulate(ref, controller="flatness", noise_std=1e-5, duration_s=10.0, figures=False)
             for ref in SETPOINTS}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("ref", SETPOINTS)
 def test_closed_loop_converges_on_every_setpoint(flatness_runs, ref):
     m = flatness_runs[ref].metrics()
@@ -265,8 +210,8 @@ def test_closed_loop_converges_on_every_setpoint(flatness_runs, ref):
 
 
 def test_build_closed_loop_swaps_the_controller_keeping_the_filter():
-    loop = build_closed_loop(controller="flatness", reference="setpoint2", log=False)
+    loop = build_closed_loop("setpoint2", controller="flatness", log=False)
     assert isinstance(loop.controller, FlatnessController)
     assert loop.estimator.get_name() == "hinf_kalman_filter"
-    with pytest.raises(TypeError):
+    with pytest.raises(ScenarioError, match="controller 'flatness': unknown option.*law"):
         build_closed_loop(controller="flatness", controller_options={"law": "paper"}, log=False)

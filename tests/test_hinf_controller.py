@@ -2,48 +2,24 @@
 
 import numpy as np
 import pytest
+from helpers import A_REF, after_update, fixed_context, one_update
 
-from scara_drake import ScaraModel
 from scara_drake.riccati import RiccatiError, hinf_gain, solve_hinf_riccati
 from scara_drake.state import split
-from scara_drake.systems.hinf_controller import HINF_COUNTERS, NonlinearHinfController
+from scara_drake.systems.hinf_controller import NonlinearHinfController
 
+# a reference at rest, so that the printed law (no feedforward) is checked on a plain error
 X_HAT = np.array([0.31, 0.2, 0.52, -0.1, 0.11, 0.01, 0.21, 0.3])
 X_REF = np.array([0.30, 0.0, 0.50, 0.00, 0.10, 0.00, 0.20, 0.0])
-A_REF = np.array([0.1, -0.2, 0.05, 0.3])
-
-
-@pytest.fixture(scope="module")
-def model():
-    return ScaraModel()
 
 
 def _context(controller, x_hat=X_HAT, x_ref=X_REF, a_ref=A_REF):
-    context = controller.CreateDefaultContext()
-    controller.GetInputPort("x_hat").FixValue(context, x_hat)
-    controller.GetInputPort("x_ref").FixValue(context, x_ref)
-    controller.GetInputPort("a_ref").FixValue(context, a_ref)
-    return context
+    return fixed_context(controller, x_hat, x_ref, a_ref)
 
 
-def _updated(controller, context):
-    state = controller.EvalUniquePeriodicDiscreteUpdate(context)
-    u = state.get_vector(0).get_value().copy()
-    V = state.get_vector(1).get_value()[0]
-    stats = dict(zip(HINF_COUNTERS, state.get_vector(4).get_value()))
-    return u, V, stats
+_updated = one_update
 
 
-def test_ports_and_sizes(model):
-    c = NonlinearHinfController(model)
-    assert [c.get_input_port(i).get_name() for i in range(c.num_input_ports())] == ["x_hat", "x_ref", "a_ref"]
-    assert [c.get_input_port(i).size() for i in range(3)] == [8, 8, 4]
-    assert [c.get_output_port(i).get_name() for i in range(c.num_output_ports())] == ["u", "V"]
-    assert [c.get_output_port(i).size() for i in range(2)] == [4, 1]
-    # zero-order hold: the output is a state, so there is no direct feedthrough
-    assert not c.HasAnyDirectFeedthrough()
-    period = c.GetUniquePeriodicDiscreteUpdateAttribute()
-    assert period.period_sec() == 1e-3 and period.offset_sec() == 0.0
 
 
 @pytest.mark.parametrize("law", ["paper", "feedforward"])
@@ -72,24 +48,20 @@ def test_forced_update_does_not_run_the_periodic_event(model):
     context = _context(c)
     state = c.AllocateDiscreteVariables()
     c.CalcForcedDiscreteVariableUpdate(context, state)
-    assert np.array_equal(state.get_vector(0).get_value(), np.zeros(4))
+    after = context.Clone()
+    after.SetDiscreteState(state)  # a forced update: after_update would run the periodic one
+    assert np.array_equal(c.GetOutputPort("u").Eval(after), np.zeros(4))
     u, _, _ = _updated(c, context)
     assert np.abs(u).max() > 1.0
 
 
-def test_output_holds_the_state_between_updates(model):
-    c = NonlinearHinfController(model)
-    context = _context(c)
-    context.SetDiscreteState(0, [1.0, 2.0, 3.0, 4.0])
-    assert np.array_equal(c.GetOutputPort("u").Eval(context), [1.0, 2.0, 3.0, 4.0])
 
 
 def test_riccati_failure_keeps_the_last_gain_and_counts(model):
     c = NonlinearHinfController(model, law="paper")
     context = _context(c)
-    state = c.EvalUniquePeriodicDiscreteUpdate(context)
-    context.SetDiscreteState(state)
-    u_good = state.get_vector(0).get_value().copy()
+    context.SetDiscreteState(c.EvalUniquePeriodicDiscreteUpdate(context))
+    u_good = c.GetOutputPort("u").Eval(context).copy()
     c.solver.rho = c.solver.rho / 100  # make eq. (82) infeasible from now on
     c.solver.LLt_rho2 = c.solver.L @ c.solver.L.T / c.solver.rho**2
     c.solver.warm_start = False
@@ -99,22 +71,8 @@ def test_riccati_failure_keeps_the_last_gain_and_counts(model):
     assert np.all(np.isfinite(u))
 
 
-def test_nonfinite_estimate_never_gives_nonfinite_torque(model):
-    c = NonlinearHinfController(model)
-    x_bad = X_HAT.copy()
-    x_bad[3] = np.nan
-    u, V, stats = _updated(c, _context(c, x_hat=x_bad))
-    assert np.all(np.isfinite(u)) and np.isfinite(V)
-    assert stats["nonfinite_outputs"] == 1
 
 
-def test_torque_is_clamped_to_the_effort_limits(model):
-    c = NonlinearHinfController(model)
-    far = X_REF.copy()
-    far[0] += 1.5
-    u, _, stats = _updated(c, _context(c, x_hat=far))
-    assert np.all(np.abs(u) <= np.array(model.params.effort_limit))
-    assert stats["saturated_updates"] == 1
 
 
 def test_feasibility_check_reports_the_smallest_rho(model):
@@ -155,12 +113,12 @@ def test_feedforward_is_evaluated_at_the_middle_of_the_hold_interval(model):
     a_prev = A_REF.copy()
     a_now = A_REF + 0.01
     c.GetInputPort("a_ref").FixValue(context, a_now)
-    state = c.EvalUniquePeriodicDiscreteUpdate(context)
-    u = state.get_vector(0).get_value()
+    after = after_update(c, context)
+    u = c.GetOutputPort("u").Eval(after)
     q_d, v_d = split(X_REF)
     h = 0.5e-3
     u_ff = model.inverse_dynamics(q_d + h * v_d + 0.5 * h * h * a_now, v_d + h * a_now, a_now + 0.5 * (a_now - a_prev))
-    K = state.get_vector(2).get_value().reshape(4, 8)
+    K, _ = c.gain_and_solution(after)
     np.testing.assert_allclose(u, u_ff - K @ (X_HAT - X_REF), rtol=1e-10)
     c_plain = NonlinearHinfController(model, feedforward_midpoint=False)
     u_plain, _, _ = _updated(c_plain, _context(c_plain))
@@ -168,6 +126,6 @@ def test_feedforward_is_evaluated_at_the_middle_of_the_hold_interval(model):
 
 
 def test_feedforward_flag_selects_the_law(model):
-    assert NonlinearHinfController(model, feedforward=False).law == "paper"
-    assert NonlinearHinfController(model, feedforward=True).law == "feedforward"
-    assert NonlinearHinfController(model).law == "feedforward"
+    assert NonlinearHinfController(model, feedforward=False).law_name == "paper"
+    assert NonlinearHinfController(model, feedforward=True).law_name == "feedforward"
+    assert NonlinearHinfController(model).law_name == "feedforward"

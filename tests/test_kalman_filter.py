@@ -3,7 +3,6 @@
 import numpy as np
 import pytest
 
-from scara_drake import ScaraModel
 from scara_drake.systems.hinf_kalman_filter import (
     C_POSITIONS,
     KF_COUNTERS,
@@ -15,11 +14,6 @@ from scara_drake.systems.hinf_kalman_filter import (
 
 X0 = np.array([0.3, 0.2, 0.5, -0.1, 0.1, 0.05, 0.2, 0.3])
 U = np.array([2.0, 1.0, 25.0, 0.01])
-
-
-@pytest.fixture(scope="module")
-def model():
-    return ScaraModel()
 
 
 def _context(kf, y, u=U, steps=0):

@@ -23,11 +23,6 @@ N_STATES = 200
 
 
 @pytest.fixture(scope="module")
-def model():
-    return ScaraModel()
-
-
-@pytest.fixture(scope="module")
 def ref():
     return DrakeReference()
 
@@ -166,24 +161,16 @@ def test_bad_shapes_are_rejected(model):
         model.jacobians(np.zeros(8), np.zeros(3))
 
 
-def _cli(*args):
-    import subprocess
-    import sys
-
-    return subprocess.run([sys.executable, "-m", "scara_drake.cli", *args], capture_output=True, text=True,
-                          timeout=300)
-
-
-def test_check_model_cli_reports_every_quantity():
-    proc = _cli("check-model", "--states", "20", "--timing-repeats", "50")
-    assert proc.returncode == 0, proc.stderr
+def test_check_model_cli_reports_every_quantity(cli):
+    proc = cli("check-model", "--states", "20", "--timing-repeats", "50")
+    assert proc.code == 0, proc.err
     for name in TOLERANCES:
-        assert name in proc.stdout
-    assert "all checks passed" in proc.stdout and "Drake autodiff" in proc.stdout
+        assert name in proc.out
+    assert "all checks passed" in proc.out and "Drake autodiff" in proc.out
 
 
-def test_check_model_cli_bad_input(tmp_path):
-    proc = _cli("check-model", "--urdf", str(tmp_path / "none.urdf"))
-    assert proc.returncode == 2 and "URDF file not found" in proc.stderr and "Traceback" not in proc.stderr
-    proc = _cli("check-model", "--states", "0")
-    assert proc.returncode == 2 and "0 must be > 0" in proc.stderr
+def test_check_model_cli_bad_input(tmp_path, cli):
+    proc = cli("check-model", "--urdf", tmp_path / "none.urdf")
+    assert proc.code == 2 and "URDF file not found" in proc.err and "Traceback" not in proc.err
+    proc = cli("check-model", "--states", "0")
+    assert proc.code == 2 and "0 must be > 0" in proc.err

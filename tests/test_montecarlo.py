@@ -2,8 +2,6 @@
 
 import json
 import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -22,7 +20,7 @@ def test_draws_are_seeded_per_run_and_in_range():
 
 
 def test_summary_counts_runs_within_the_bound():
-    results = [{"spec": {"seed": i, "true_params": {}}, "metrics": {
+    results = [{"spec": {"seed": i, "scale": {}, "payload_kg": 0.0}, "metrics": {
         "rmse_second_half": {"x1": v, "x3": 0.0, "x5": 0.0, "x7": 0.0}, "finite": True, "counters": {}}}
         for i, v in enumerate([1e-4, 5e-3, 2e-2, 0.3])]
     s = summarize(results, bound=1e-2)
@@ -30,21 +28,21 @@ def test_summary_counts_runs_within_the_bound():
     assert [w["seed"] for w in s["worst_cases"][:2]] == [3, 2]
 
 
-def test_montecarlo_cli_is_resumable(tmp_path):
-    args = [sys.executable, "-m", "scara_drake.cli", "montecarlo", "--runs", "3", "--jobs", "2",
-            "--duration", "1.0", "--out", str(tmp_path)]
-    first = subprocess.run(args, capture_output=True, text=True, timeout=600)
-    assert first.returncode == 0, first.stderr[-2000:]
-    assert "[##########" in first.stdout  # a progress bar line per finished run
+def test_montecarlo_cli_is_resumable(tmp_path, cli_process):
+    args = ["montecarlo", "--runs", "3", "--jobs", "2", "--duration", "1.0", "--out", tmp_path]
+    first = cli_process(*args)
+    assert first.code == 0, first.err[-2000:]
+    assert "[##########" in first.out  # a progress bar line per finished run
     summary = json.loads((tmp_path / "montecarlo.json").read_text())
     assert summary["runs"] == 3 and 0.0 <= summary["fraction_within_bound"] <= 1.0
     assert (tmp_path / "montecarlo.md").read_text().startswith("# Monte Carlo")
-    again = subprocess.run(args[:5] + ["5"] + args[6:], capture_output=True, text=True, timeout=600)
-    assert again.returncode == 0
-    assert "3/5 runs already in the cache, 2 to run" in again.stdout  # the first three are reused
+    again = cli_process(*args[:2], 5, *args[3:])
+    assert again.code == 0
+    assert "3/5 runs already in the cache, 2 to run" in again.out  # the first three are reused
     assert json.loads((tmp_path / "montecarlo.json").read_text())["runs"] == 5
 
 
+@pytest.mark.dask
 def test_dask_cluster_gives_the_same_results_as_local_processes():
     try:
         from dask.distributed import LocalCluster
@@ -53,9 +51,10 @@ def test_dask_cluster_gives_the_same_results_as_local_processes():
             pytest.fail("dask[distributed] is a dev dependency: CI must have it")
         pytest.skip("dask[distributed] not installed (pip install 'scara_drake[dask]')")
     from scara_drake.executor import run_all
-    from scara_drake.experiments import RunSpec
+    from scara_drake.experiments import Run
+    from scara_drake.scenario import Scenario
 
-    specs = [RunSpec("hinf-ff", "setpoint1", duration=0.3), RunSpec("hinf-ff", "setpoint2", duration=0.3)]
+    specs = [Run.of(Scenario(reference=r, duration_s=0.3)) for r in ("setpoint1", "setpoint2")]
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
         remote = run_all(specs, scheduler=cluster.scheduler_address)
     local = run_all(specs, jobs=1)
@@ -64,10 +63,10 @@ def test_dask_cluster_gives_the_same_results_as_local_processes():
         np.testing.assert_array_equal(a["series"]["u"], b["series"]["u"])
 
 
-def test_bad_scheduler_address_is_a_clear_error(tmp_path):
+@pytest.mark.dask
+def test_bad_scheduler_address_is_a_clear_error(tmp_path, cli_process):
     pytest.importorskip("dask.distributed")
-    proc = subprocess.run([sys.executable, "-m", "scara_drake.cli", "montecarlo", "--runs", "1", "--out",
-                           str(tmp_path), "--scheduler", "tcp://127.0.0.1:1", "--duration", "0.2"],
-                          capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 2, proc.stderr[-1000:]
-    assert "scheduler" in proc.stderr and "Traceback" not in proc.stderr
+    proc = cli_process("montecarlo", "--runs", "1", "--out", tmp_path, "--scheduler", "tcp://127.0.0.1:1",
+                       "--duration", "0.2", timeout=120)
+    assert proc.code == 2, proc.err[-1000:]
+    assert "scheduler" in proc.err and "Traceback" not in proc.err

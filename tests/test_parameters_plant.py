@@ -147,9 +147,39 @@ def test_diagram_plant_can_be_perturbed():
     assert plant.GetBodyByName("arm2").get_mass(plant_context) == pytest.approx(8.0)
 
 
+def test_perturbed_robot_is_the_plants_default(params):
+    """make_plant(params=...) writes the perturbed robot into the URDF it parses, so every
+    default context simulates it: its dynamics equal the perturbed model's and the
+    context-parameter route's (apply_parameters) to round-off."""
+    real = params.with_m2_change(0.6).with_payload(1.5, 0.04).scaled(b2=1.5, m3=0.7)
+    plant = make_plant(params=real)
+    read = ScaraParameters.from_plant(plant)
+    for name in ("m", "I", "b", "l", "d"):
+        np.testing.assert_allclose(getattr(read, name), getattr(real, name), rtol=1e-14, atol=1e-15)
+    via_context = make_plant()
+    context = via_context.CreateDefaultContext()
+    apply_parameters(via_context, context, real)
+    default = plant.CreateDefaultContext()
+    xs, us = random_states(params, 10, seed=3)
+    for x, u in zip(xs, us):
+        for p, c in ((plant, default), (via_context, context)):
+            p.SetPositionsAndVelocities(c, drake_from_paper(x))
+            p.get_actuation_input_port().FixValue(c, u)
+        a = plant.EvalTimeDerivatives(default).CopyToVector()
+        b = via_context.EvalTimeDerivatives(context).CopyToVector()
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-12 * np.abs(b).max())
+        np.testing.assert_allclose(paper_from_drake(a), ScaraModel(real).xdot(x, u), rtol=0,
+                                   atol=1e-11 * np.abs(a).max())
+
+
+def test_perturbed_urdf_refuses_geometry_changes(params):
+    with pytest.raises(ValueError, match="geometry cannot be perturbed"):
+        make_plant(params=params.scaled(d2=1.2))
+
+
 def test_apply_parameters_refuses_geometry_changes():
     plant = make_plant()
-    with pytest.raises(ValueError, match="geometry cannot change"):
+    with pytest.raises(ValueError, match="geometry cannot be perturbed"):
         apply_parameters(plant, plant.CreateDefaultContext(), ScaraParameters.from_urdf().scaled(l1=1.1))
 
 

@@ -50,20 +50,16 @@ def test_fast_riccati_step_equals_the_reference_along_a_real_run():
 def test_closed_loop_is_unchanged_by_the_fast_path():
     """setpoint3, 3 s: the fast path against scipy's solver at every step. Measured: states
     within 9e-7, torques within 5e-6 N m (of 27); bounds 1e-5 and 1e-4."""
-    fast = simulate(reference="setpoint3", duration=3.0, noise_std=1e-5)
-    slow = simulate(reference="setpoint3", duration=3.0, noise_std=1e-5, controller_options={"warm_start": False})
+    fast = simulate("setpoint3", duration_s=3.0, noise_std=1e-5)
+    slow = simulate("setpoint3", duration_s=3.0, noise_std=1e-5, controller_options={"warm_start": False})
     assert np.abs(fast.x - slow.x).max() < 1e-5
     assert np.abs(fast.u - slow.u).max() < 1e-4
 
 
-def test_bench_quick_reports_figures_and_ratios_of_the_same_run(tmp_path):
-    import subprocess
-    import sys
-
+def test_bench_quick_reports_figures_and_ratios_of_the_same_run(tmp_path, cli_process):
     out = tmp_path / "bench.json"
-    proc = subprocess.run([sys.executable, "-m", "scara_drake.cli", "bench", "--quick", "--json", str(out)],
-                          capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, proc.stderr
+    proc = cli_process("bench", "--quick", "--json", out)
+    assert proc.code == 0, proc.err
     results = json.loads(out.read_text())
     update = results["controller_update"]
     fast = update["fast: analytic Jacobian + warm Newton-Kleinman + certificate"]
@@ -72,5 +68,5 @@ def test_bench_quick_reports_figures_and_ratios_of_the_same_run(tmp_path):
     assert results["ratios"]["speedup_vs_naive"] == pytest.approx(naive["median_us"] / fast["median_us"])
     assert results["closed_loop"]["H-inf + KF"]["realtime_factor"] > 0
     assert set(results["targets_met"]) == set(results["targets"])
-    assert "targets:" in proc.stdout and "x fast" in proc.stdout
-    assert format_table(results).splitlines()[0] == proc.stdout.splitlines()[0]
+    assert "targets:" in proc.out and "x fast" in proc.out
+    assert format_table(results).splitlines()[0] == proc.out.splitlines()[0]

@@ -1,8 +1,6 @@
 """Reliability (issue #7): faults injected at run time, safe degradation, clear
 configuration errors, Meshcat bound to localhost."""
 
-import subprocess
-import sys
 import warnings
 
 import numpy as np
@@ -36,7 +34,7 @@ def test_fault_round_trip():
 
 
 def _run(faults, reference="setpoint2", duration=3.0, **kw):
-    r = simulate(reference=reference, duration=duration, noise_std=1e-5, faults=faults, **kw)
+    r = simulate(reference, duration_s=duration, noise_std=1e-5, faults=list(faults), **kw)
     m = r.metrics()
     assert m["finite"]  # never NaN or Inf: not in the states, the estimate or the torques
     limits = np.array([105, 150, 0, 360]) * np.pi / 180
@@ -78,8 +76,7 @@ def test_wrist_actuator_failure():
 
 def test_saturation_is_reported():
     """An initial shoulder error of 1.8 rad asks for ~200 N m, above the 150 N m limit."""
-    x0 = np.array([-1.8, 0, 0.5, 0, 0.08, 0, 0, 0])
-    r, m = _run([], x0=x0, duration=2.0)
+    r, m = _run([], initial_q=[-1.8, 0.5, 0.08, 0.0], duration=2.0)
     assert m["saturation_time_s"] > 0.01
     assert np.abs(r.u[:, 0]).max() <= 150.0 + 1e-9
 
@@ -88,7 +85,7 @@ def test_quill_on_its_lower_stop():
     """The printed law u = -K e cannot hold the quill (ERRATA E20): it comes to rest on the
     lower stop, which JointLimitForces holds within 5 mm (measured 3 mm), and the time at
     the limit is reported."""
-    r, m = _run([], reference="setpoint1", controller_options={"law": "paper"})
+    r, m = _run([], reference="setpoint1", controller="hinf-printed")
     assert m["time_at_joint_limits_s"]["q3"] > 1.0
     assert r.x[:, 4].min() > -0.005
 
@@ -114,47 +111,42 @@ def test_riccati_failure_mid_run_keeps_the_last_gain(monkeypatch):
     assert np.abs(r.x - r.x_ref)[-100:, ::2].max() < 5e-4
 
 
-def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "scara_drake.cli", *args], capture_output=True, text=True,
-                          timeout=300)
-
-
 @pytest.mark.parametrize("args,message", [
     (["--fault", "sensor-nan:joint=9:t=1"], "joint=9 must be 1..4"),
-    (["--rho", "-1"], "rho = -1.0"),
+    (["--rho", "-1"], "-1.0 must be finite and > 0"),
     (["--rho", "1"], "the smallest feasible rho at the initial state is"),
-    (["--r", "0"], "r = 0.0: the input weight must be > 0"),
+    (["--r", "0"], "0.0 must be finite and > 0"),
     (["--r", "0.01"], "fastest closed-loop pole"),
     (["--kf-theta", "1e6"], "theta = 1e+06 is too large"),
-    (["--kf-theta", "-1"], "theta = -1.0"),
+    (["--kf-theta", "-1"], "-1.0 must be finite and >= 0"),
+    (["--controller", "pd", "--rho", "3"], "controller 'pd': unknown option(s) rho"),
     (["--urdf", "/nonexistent.urdf"], "URDF file not found"),
     (["--controller", "nope"], "invalid choice: 'nope'"),
     (["--ts", "0"], "0.0 must be finite and > 0"),
 ])
-def test_cli_configuration_errors(tmp_path, args, message):
-    proc = _cli("simulate", "--out", str(tmp_path / "o"), "--duration", "0.5", *args)
-    assert proc.returncode == 2, proc.stdout + proc.stderr
-    assert message in proc.stderr
-    assert "Traceback" not in proc.stderr
+def test_cli_configuration_errors(tmp_path, args, message, cli):
+    proc = cli("simulate", "--out", tmp_path / "o", "--duration", "0.5", *args)
+    assert proc.code == 2, proc.out + proc.err
+    assert message in proc.err
+    assert "Traceback" not in proc.err
 
 
-def test_cli_malformed_urdf(tmp_path):
+def test_cli_malformed_urdf(tmp_path, cli):
     bad = tmp_path / "bad.urdf"
     bad.write_text("<robot><link")
-    proc = _cli("simulate", "--out", str(tmp_path / "o"), "--duration", "0.5", "--urdf", str(bad))
-    assert proc.returncode == 2 and "could not be parsed" in proc.stderr
+    proc = cli("simulate", "--out", tmp_path / "o", "--duration", "0.5", "--urdf", bad)
+    assert proc.code == 2 and "could not be parsed" in proc.err
 
 
-def test_cli_fault_run(tmp_path):
-    proc = _cli("simulate", "--out", str(tmp_path / "o"), "--duration", "1.2", "--reference", "setpoint2",
-                "--fault", "dropout:t=0.5..0.7", "--fault", "spike:joint=1:t=1.0:value=0.1")
-    assert proc.returncode == 0, proc.stderr
-    assert "kf_dropouts = 201" in proc.stdout and "kf_gated_measurements = 1" in proc.stdout
+def test_cli_fault_run(tmp_path, cli):
+    proc = cli("simulate", "--out", tmp_path / "o", "--duration", "1.2", "--reference", "setpoint2",
+               "--fault", "dropout:t=0.5..0.7", "--fault", "spike:joint=1:t=1.0:value=0.1")
+    assert proc.code == 0, proc.err
+    assert "kf_dropouts = 201" in proc.out and "kf_gated_measurements = 1" in proc.out
 
 
 def test_meshcat_binds_localhost_and_warns_otherwise(monkeypatch):
-    import pydrake.geometry
-
+    from scara_drake import meshcat_utils
     from scara_drake.meshcat_utils import start_meshcat
 
     seen = {}
@@ -163,7 +155,7 @@ def test_meshcat_binds_localhost_and_warns_otherwise(monkeypatch):
         def __init__(self, params):
             seen["host"] = params.host
 
-    monkeypatch.setattr(pydrake.geometry, "Meshcat", FakeMeshcat)
+    monkeypatch.setattr(meshcat_utils, "Meshcat", FakeMeshcat)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         start_meshcat()

@@ -8,16 +8,17 @@ import sys
 import numpy as np
 import pytest
 
-from scara_drake.closed_loop import CONTROLLERS
-from scara_drake.reproduce import PAPER_TABLES
+from scara_drake.experiments import Run
+from scara_drake.paper_tables import PAPER_TABLES
+from scara_drake.scenario import RobotConfig, Scenario
 
-VARIANTS = ["hinf"] + (["flatness"] if "flatness" in CONTROLLERS else [])
+VARIANTS = ["hinf", "flatness", "hinf-printed"]
 
 
 @pytest.fixture(scope="module")
 def quick(tmp_path_factory):
     out = tmp_path_factory.mktemp("reproduce")
-    proc = subprocess.run([sys.executable, "-m", "scara_drake.cli", "reproduce", "--out", str(out), "--quick",
+    proc = subprocess.run([sys.executable, "-m", "scara_drake", "reproduce", "--out", str(out), "--quick",
                            "--jobs", "2", "--variants", ",".join(VARIANTS)],
                           capture_output=True, text=True, timeout=1800)
     assert proc.returncode == 0, proc.stderr[-2000:]
@@ -29,6 +30,7 @@ def _rows(path):
         return list(csv.DictReader(fh))
 
 
+@pytest.mark.slow
 def test_every_table_has_its_shape_units_and_sane_values(quick):
     out, _ = quick
     for fname, variant, kind, _, _ in PAPER_TABLES.values():
@@ -59,10 +61,11 @@ def test_every_table_has_its_shape_units_and_sane_values(quick):
             assert ours.max() <= 3.0  # a quick run lasts 3 s
     # units: RMSE is printed x 1e-3. Under the printed law the quill rests on its lower stop,
     # 0.05-0.18 m below the references: its RMSE must read 50-200 (measured median 119)
-    quill = [float(r["ours"]) for r in _rows(out / "tables" / "table01_hinf_rmse_nominal.csv") if r["column"] == "x5"]
+    quill = [float(r["ours"]) for r in _rows(out / "tables" / "hinf-printed_rmse.csv") if r["column"] == "x5"]
     assert 50 < np.median(quill) < 200
 
 
+@pytest.mark.slow
 def test_markdown_and_document(quick):
     out, proc = quick
     text = (out / "REPRODUCTION.md").read_text()
@@ -75,11 +78,12 @@ def test_markdown_and_document(quick):
     assert (out / "figures" / "hinf" / "setpoint1" / "states_x1_x3_x5_x7.png").is_file()
 
 
+@pytest.mark.slow
 def test_rerun_uses_the_cache_and_progress_lines(quick):
     out, proc = quick
     n = proc.stdout.count("] ")
     assert n >= 10 * len(VARIANTS)  # one progress line per finished run
-    again = subprocess.run([sys.executable, "-m", "scara_drake.cli", "reproduce", "--out", str(out), "--quick",
+    again = subprocess.run([sys.executable, "-m", "scara_drake", "reproduce", "--out", str(out), "--quick",
                             "--jobs", "2", "--variants", ",".join(VARIANTS), "--no-figures"],
                            capture_output=True, text=True, timeout=600)
     assert again.returncode == 0
@@ -91,10 +95,9 @@ def test_interrupted_sweep_resumes(tmp_path):
     is recomputed, not trusted."""
     from scara_drake.cache import ResultCache
     from scara_drake.executor import run_all
-    from scara_drake.experiments import RunSpec
 
     cache = ResultCache(tmp_path / "cache")
-    specs = [RunSpec("hinf-ff", "setpoint1", duration=0.2), RunSpec("hinf-ff", "setpoint2", duration=0.2)]
+    specs = [Run.of(Scenario(reference=r, duration_s=0.2)) for r in ("setpoint1", "setpoint2")]
     run_all(specs[:1], cache=cache)  # "interrupted" after the first run
     (tmp_path / "cache" / f"{specs[1].key()}.npz").write_bytes(b"half a file")  # a torn write without its .json
     lines = []
@@ -104,20 +107,20 @@ def test_interrupted_sweep_resumes(tmp_path):
     assert specs[1].key() in cache
 
 
-def test_bad_input(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "scara_drake.cli", "reproduce", "--out", str(tmp_path),
-                           "--variants", "hinf,nope"], capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 2 and "unknown variant(s) ['nope']" in proc.stderr
+def test_bad_input(tmp_path, cli):
+    proc = cli("reproduce", "--out", tmp_path, "--variants", "hinf,nope")
+    assert proc.code == 2 and "unknown controller(s) nope; choose from hinf" in proc.err
 
 
 def test_cache_key_follows_the_configuration_and_the_result_code():
-    from scara_drake.experiments import RunSpec
-
-    a = RunSpec("hinf-ff", "setpoint1")
-    assert a.key() == RunSpec("hinf-ff", "setpoint1").key()
-    assert a.key() != RunSpec("hinf-ff", "setpoint1", noise_std=2e-5).key()
-    assert a.key() != RunSpec("hinf-ff", "setpoint1", m2_change=0.1).key()
-    assert a.key() != RunSpec("flatness", "setpoint1").key()
+    base = Scenario(reference="setpoint1")
+    a = Run.of(base)
+    assert a.key() == Run.of(Scenario(reference="setpoint1")).key()
+    assert a.key() != Run.of(base.replace(noise_std=2e-5)).key()
+    assert a.key() != Run.of(base.replace(robot=RobotConfig(scale={"m2": 1.1}))).key()
+    assert a.key() != Run.of(base.replace(controller="flatness")).key()
+    assert a.key() != Run.of(base, decimate=2).key()
+    assert a.key() == Run.of(base, label="another label").key()  # the label only names the run
 
 
 def test_a_source_change_during_a_sweep_does_not_lose_results(tmp_path, monkeypatch):
@@ -130,8 +133,7 @@ def test_a_source_change_during_a_sweep_does_not_lose_results(tmp_path, monkeypa
     from scara_drake.executor import run_all
 
     counter = itertools.count()
-    monkeypatch.setattr(experiments, "_code_fingerprint", lambda: f"edit{next(counter)}")
-    specs = [experiments.RunSpec("hinf-ff", "setpoint1", duration=0.1),
-             experiments.RunSpec("hinf-ff", "setpoint2", duration=0.1)]
+    monkeypatch.setattr(experiments, "code_fingerprint", lambda: f"edit{next(counter)}")
+    specs = [Run.of(Scenario(reference=r, duration_s=0.1)) for r in ("setpoint1", "setpoint2")]
     results = run_all(specs, cache=ResultCache(tmp_path))
     assert [r["spec"]["reference"] for r in results] == ["setpoint1", "setpoint2"]

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from scara_drake import ScaraParameters
-from scara_drake.reference import ReferenceError, load_csv, resolve, setpoint, setpoint_names
+from scara_drake.errors import TrajectoryError
+from scara_drake.reference import load_csv, resolve, setpoint, setpoint_names
 from scara_drake.state import drake_from_paper, split
 from scara_drake.systems.reference_source import ReferenceSource
 from scara_drake.systems.sensor import PositionSensor
@@ -72,7 +73,7 @@ def test_eight_distinct_setpoints():
     names = setpoint_names()
     assert names == [f"setpoint{k}" for k in range(1, 9)]
     assert resolve("3").name == "setpoint3"
-    with pytest.raises(ReferenceError, match="unknown reference 'setpoint9'"):
+    with pytest.raises(TrajectoryError, match="unknown reference 'setpoint9'"):
         resolve("setpoint9")
 
 
@@ -117,14 +118,14 @@ def test_csv_trajectory(tmp_path):
     ("t,q1,q2,q3,q4\n0,0,0,0\n1,0,0,0,0\n2,0,0,0,0\n", "row 2 has 4 values"),
 ])
 def test_malformed_csv(tmp_path, text, message):
-    with pytest.raises(ReferenceError, match=message):
+    with pytest.raises(TrajectoryError, match=message):
         load_csv(_csv(tmp_path, text))
 
 
 def test_csv_outside_limits(tmp_path):
     path = _csv(tmp_path, "t,q1,q2,q3,q4\n0,0,0,0.1,0\n1,0,0,0.5,0\n2,0,0,0.1,0\n")
     message = r"joint 3 = 0.2105 at t = 0.346 s is outside the joint limits \[0, 0.21\]"
-    with pytest.raises(ReferenceError, match=message):
+    with pytest.raises(TrajectoryError, match=message):
         load_csv(path).check_limits(ScaraParameters.from_urdf())
 
 

@@ -194,7 +194,7 @@ def test_quit_button_and_realtime_pacing(clean):
 
 
 def test_session_rejects_bad_settings(clean):
-    with pytest.raises(ValueError, match="controller = 'mpc'"):
+    with pytest.raises(ValueError, match="unknown controller 'mpc'; choose one of hinf"):
         TeleopSession(clean, controller="mpc")
     with pytest.raises(ValueError, match="realtime_rate = -1"):
         TeleopSession(clean, realtime_rate=-1)
@@ -213,14 +213,13 @@ def test_cli_meshcat_runs_for_a_duration(capsys):
     (["--port", "70000"], "70000 must be a TCP port, 1..65535"),
     (["--duration", "-1"], "-1.0 must be finite and > 0"),
     (["--controller", "mpc"], "invalid choice: 'mpc'"),
-    (["--sliders", "polar"], "invalid choice: 'polar'"),
+    (["--sliders", "polar"], "--sliders 'polar': choose one of cartesian, joint"),
+    (["--elbow", "sideways"], "--elbow 'sideways': choose one of up, down"),
 ])
-def test_cli_meshcat_bad_input_is_exit_2(argv, words, capsys):
-    with pytest.raises(SystemExit) as exit_info:
-        main(["meshcat", *argv])
-    assert exit_info.value.code == 2
-    err = capsys.readouterr().err
-    assert words in err and "Traceback" not in err
+def test_cli_meshcat_bad_input_is_exit_2(argv, words, cli):
+    done = cli("meshcat", *argv)
+    assert done.code == 2
+    assert words in done.err and "Traceback" not in done.err
 
 
 def test_cli_meshcat_port_in_use_is_exit_2(meshcat, capsys):

@@ -13,7 +13,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from scara_drake import ScaraModel
 from scara_drake.crosscheck import DrakeReference, random_states
 from scara_drake.reference import setpoint
 from scara_drake.riccati import RiccatiError
@@ -26,11 +25,6 @@ import underactuated_wrist as uw  # noqa: E402
 DURATION = 4.0
 RUNS = [("setpoint1", "hinf-3-no-x7"), ("setpoint1", "ct-3-dropped"), ("setpoint1", "ct-3-collocated"),
         ("setpoint4", "hinf-3-no-x7"), ("setpoint4", "hinf-3-arm"), ("setpoint4", "ct-3-collocated")]
-
-
-@pytest.fixture(scope="module")
-def model():
-    return ScaraModel()
 
 
 @pytest.fixture(scope="module")

@@ -3,6 +3,7 @@
 import argparse
 
 from scara_drake.commands.args import nonnegative_float, positive_float
+from scara_drake.errors import ConfigError
 
 
 def port_number(text: str) -> int:
@@ -16,9 +17,7 @@ def port_number(text: str) -> int:
 
 
 def add_parser(sub):
-    from scara_drake.closed_loop import CONTROLLERS
-    from scara_drake.kinematics import ELBOWS
-    from scara_drake.teleop import SLIDER_MODES
+    from scara_drake import registry
 
     p = sub.add_parser(
         "meshcat", help="live Meshcat: sliders set the target, the controller tracks it in real time",
@@ -26,10 +25,10 @@ def add_parser(sub):
                     "yaw (or the four joints), the chosen controller tracks them in real time, a trail shows "
                     "the tool path, and buttons run the eight setpoint tests. Ctrl-C (or the page's quit "
                     "button) ends it.")
-    p.add_argument("--controller", default="hinf", choices=CONTROLLERS)
-    p.add_argument("--sliders", default="cartesian", choices=SLIDER_MODES,
+    p.add_argument("--controller", default="hinf", choices=registry.names())
+    p.add_argument("--sliders", default="cartesian",
                    help="cartesian: tool x, y, z, yaw through inverse kinematics (default); joint: theta1..4")
-    p.add_argument("--elbow", default="up", choices=ELBOWS,
+    p.add_argument("--elbow", default="up",
                    help="inverse kinematics branch: up = theta2 >= 0 (default), down = theta2 <= 0")
     p.add_argument("--duration", type=positive_float, default=None,
                    help="stop after this many simulated seconds (default: run until Ctrl-C)")
@@ -48,14 +47,21 @@ def add_parser(sub):
 
 
 def run(args) -> int:
+    from scara_drake.kinematics import ELBOWS
     from scara_drake.meshcat_utils import start_meshcat
-    from scara_drake.teleop import run_teleop
+    from scara_drake.teleop import SLIDER_MODES, run_teleop
+
+    # checked before a server starts (the library checks them too, naming the same choices)
+    if args.sliders not in SLIDER_MODES:
+        raise ConfigError(f"--sliders {args.sliders!r}: choose one of {', '.join(SLIDER_MODES)}")
+    if args.elbow not in ELBOWS:
+        raise ConfigError(f"--elbow {args.elbow!r}: choose one of {', '.join(ELBOWS)}")
 
     try:
         meshcat = start_meshcat(host=args.host, port=args.port)
     except RuntimeError as err:  # Drake: "Meshcat failed to open a websocket port."
         where = f"{args.host}:{args.port}" if args.port else f"{args.host}, ports 7000-7099"
-        raise ValueError(f"--host {args.host} --port {args.port}: Meshcat could not listen on {where} "
+        raise ConfigError(f"--host {args.host} --port {args.port}: Meshcat could not listen on {where} "
                          f"(in use, or not an address of this machine): {err}") from None
     print(f"Meshcat: {meshcat.web_url()}  (open it in a browser)", flush=True)
     print(f"{args.controller} controller; move the sliders ({args.sliders}), press 'run setpointN' (keys 1-8) "

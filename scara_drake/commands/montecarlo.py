@@ -1,20 +1,27 @@
 """``scara-drake montecarlo``: tracking of a perturbed real robot, many runs."""
 
-from scara_drake.commands.args import positive_float, positive_int
+from scara_drake.commands.args import nonnegative_float, positive_float, positive_int, scenario_overrides, seed_int
 
 
 def add_parser(sub):
-    from scara_drake.experiments import VARIANTS
+    from scara_drake import registry
 
-    p = sub.add_parser("montecarlo", help="robustness to perturbed masses, payload and friction (seeded, resumable)")
+    p = sub.add_parser("montecarlo", help="robustness to perturbed masses, payload and friction (seeded, resumable)",
+                       description="Runs a scenario (default: setpoint3, 5 s, the default controller) on N robots "
+                                   "drawn around its own: masses x U(0.4, 1.6), payload + U(0, 2) kg, friction x "
+                                   "U(0.5, 1.5); counts the runs whose worst 2nd-half position RMSE is within "
+                                   "--bound.")
     p.add_argument("--runs", type=positive_int, required=True)
     p.add_argument("--jobs", type=positive_int, default=1, help="local worker processes (default 1)")
-    p.add_argument("--scheduler", default=None, help="address of a Dask distributed scheduler (optional extra)")
+    p.add_argument("--scheduler", default=None, help="address of a trusted Dask distributed scheduler (optional extra)")
     p.add_argument("--out", required=True)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--controller", default="hinf-ff", choices=list(VARIANTS))
-    p.add_argument("--reference", default="setpoint3")
-    p.add_argument("--duration", type=positive_float, default=5.0)
+    p.add_argument("--seed", type=seed_int, default=0, help="seed of the robot draws; run i has noise seed SEED + i")
+    p.add_argument("--scenario", default=None, metavar="NAME|FILE.yaml[:NAME]",
+                   help="the scenario every run perturbs (default: setpoint3 for 5 s)")
+    p.add_argument("--controller", default=None, choices=registry.names())
+    p.add_argument("--reference", default=None)
+    p.add_argument("--duration", type=positive_float, default=None, help="seconds (default 5)")
+    p.add_argument("--noise", type=nonnegative_float, default=None)
     p.add_argument("--bound", type=positive_float, default=1e-2,
                    help="worst 2nd-half position RMSE [rad or m] that counts as tracking (default 1e-2)")
     p.set_defaults(func=run)
@@ -22,10 +29,14 @@ def add_parser(sub):
 
 def run(args) -> int:
     from scara_drake.montecarlo import run_montecarlo
+    from scara_drake.scenario import Scenario, resolve_scenario
 
+    base = resolve_scenario(args.scenario) if args.scenario else Scenario(reference="setpoint3", duration_s=5.0)
+    overrides = scenario_overrides(args, base)
+    overrides.pop("seed", None)  # --seed seeds the draws, not one run
+    base = base.replace(**overrides).validate()
     s = run_montecarlo(args.out, args.runs, jobs=args.jobs, scheduler=args.scheduler, seed=args.seed,
-                       variant=args.controller, reference=args.reference, duration=args.duration,
-                       bound=args.bound, progress=lambda line: print(line, flush=True))
+                       bound=args.bound, progress=lambda line: print(line, flush=True), base=base)
     worst = s["worst_cases"][0] if s["worst_cases"] else None
     print(f"scara-drake montecarlo: {s['runs']} runs, {s['fraction_within_bound']:.1%} within "
           f"{s['bound_rad_or_m']:g}; median worst RMSE {s['median_worst_position_rmse']:.3g}"

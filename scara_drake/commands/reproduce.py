@@ -4,33 +4,36 @@ from scara_drake.commands.args import positive_int
 
 
 def add_parser(sub):
+    from scara_drake import registry
+
     p = sub.add_parser("reproduce", help="regenerate the paper's Tables I-X and figures beside the printed values")
     p.add_argument("--out", required=True, help="output directory (tables/, figures/, cache/, REPRODUCTION.md)")
     p.add_argument("--quick", action="store_true", help="3 s runs and m2 changes 0, 30, 60 %% only (CI)")
     p.add_argument("--jobs", type=positive_int, default=1, help="local worker processes (default 1)")
-    p.add_argument("--scheduler", default=None, help="address of a Dask distributed scheduler (optional extra)")
+    p.add_argument("--scheduler", default=None, help="address of a trusted Dask distributed scheduler (optional extra)")
     p.add_argument("--variants", default=None,
-                   help="comma-separated subset of: hinf, hinf-ff, flatness, computed-torque, lqr, pd")
+                   help=f"comma-separated subset of the controllers: {', '.join(registry.names())}")
+    p.add_argument("--scenario", default=None, metavar="NAME|FILE.yaml[:NAME]",
+                   help="the scenario every run starts from (its robot, noise, seed; default: the defaults); "
+                        "each run sets its own reference, controller and duration")
     p.add_argument("--no-cache", action="store_true", help="recompute every run")
     p.add_argument("--doc", default=None, help="where to write REPRODUCTION.md (default OUT/REPRODUCTION.md)")
-    p.add_argument("--paper-tables", default=None, help="folder of the printed tables (default ../shared/reference)")
+    p.add_argument("--paper-tables", default=None,
+                   help="folder of the printed tables (default: the copy shipped with the package)")
     p.add_argument("--no-figures", action="store_true")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
-    import sys
-
     from scara_drake.reproduce import run_reproduce
+    from scara_drake.scenario import resolve_scenario
 
     variants = [v.strip() for v in args.variants.split(",")] if args.variants else None
-
-    def progress(line):
-        print(line, flush=True, file=sys.stdout)
-
+    base = resolve_scenario(args.scenario) if args.scenario else None
     summary = run_reproduce(args.out, quick=args.quick, jobs=args.jobs, scheduler=args.scheduler,
                             variants=variants, use_cache=not args.no_cache, reference_dir=args.paper_tables,
-                            doc=args.doc, progress=progress, figures=not args.no_figures)
+                            doc=args.doc, progress=lambda line: print(line, flush=True),
+                            figures=not args.no_figures, base=base)
     print(f"scara-drake reproduce: {summary['runs']} runs in {summary['wall_s']:.1f} s; "
           f"tables {', '.join(f'T{n}' for n in summary['tables'] if n == int(n))} in {summary['out'] / 'tables'}; "
           f"{summary['figures']} figures; {summary['doc']}")

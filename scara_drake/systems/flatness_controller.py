@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from scara_drake.state import POSITION_INDICES, VELOCITY_INDICES
-from scara_drake.systems.baselines import HeldTorqueController, _diagonal_gain
+from scara_drake.systems.held_torque import HeldTorqueController, diagonal_gain
 
 #: z = x[Z_FROM_X] (eq. 107): z1..z4 = x1, x3, x5, x7 (positions), z5..z8 = x2, x4, x6, x8.
 Z_FROM_X = np.concatenate([POSITION_INDICES, VELOCITY_INDICES])
@@ -55,8 +55,8 @@ class FlatnessController(HeldTorqueController):
     def __init__(self, model, *, K1=5.0, K2=20.0, **kwargs):
         kwargs.setdefault("name", "flatness_controller")
         super().__init__(model, **kwargs)
-        self.K1 = _diagonal_gain(K1, "K1")
-        self.K2 = _diagonal_gain(K2, "K2")
+        self.K1 = diagonal_gain(K1, "K1")
+        self.K2 = diagonal_gain(K2, "K2")
 
     # ---------------------------------------------------------------- the two loops
     def virtual_input(self, z14, z14_d, z14_d_dot):

@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import numpy as np
-from pydrake.systems.framework import LeafSystem
 
+from scara_drake.errors import ConfigError
 from scara_drake.riccati import (
     HinfRiccatiSolver,
     RiccatiError,
@@ -13,9 +13,7 @@ from scara_drake.riccati import (
     solve_hinf_riccati,
 )
 from scara_drake.state import split
-
-#: Counters kept in the controller's discrete state (reported in metrics.json).
-HINF_COUNTERS = ("updates", "riccati_failures", "nonfinite_outputs", "saturated_updates")
+from scara_drake.systems.held_torque import HeldTorqueController, check_sampled_pole
 
 
 def default_hinf_weights(model, omega: float = 10.0, q_position: float = 100.0, q_velocity: float = 1.0):
@@ -42,13 +40,13 @@ def default_hinf_weights(model, omega: float = 10.0, q_position: float = 100.0, 
     return Q, 0.5 * (R + R.T), rho
 
 
-class NonlinearHinfController(LeafSystem):
+class NonlinearHinfController(HeldTorqueController):
     """u = u_ff - K (x_hat - x_ref), K = R^-1 B^T P re-solved every sampling period.
 
     At every period Ts the model is linearized at the operating point
     (x_hat(t), u(t - Ts)) with ``ScaraModel.jacobians`` (eq. 16-17, section 4.2), the
     Riccati equation (82)/(90) is solved for P, and the torque is held until the next
-    update (zero-order hold; ``DeclareStateOutputPort``, so no direct feedthrough).
+    update (zero-order hold, :class:`~scara_drake.systems.held_torque.HeldTorqueController`).
 
     Control laws (``law``, or equivalently ``feedforward=True/False``):
         * ``"paper"``: u = -K e, eq. (81)/(91) exactly as printed;
@@ -70,33 +68,33 @@ class NonlinearHinfController(LeafSystem):
     no stabilizing P exists otherwise (docs/ERRATA.md E23).
 
     Run-time safety: if the Riccati equation has no valid solution the last valid gain is
-    kept and ``riccati_failures`` counted; a non-finite torque is replaced by the last
-    finite one and counted; torques are clamped to ``u_limit`` (default: the URDF effort
-    limits, which the plant enforces anyway) so the next linearization point is the
-    torque really applied.
+    kept and ``riccati_failures`` counted; the base class guards against non-finite torques
+    and clamps to ``u_limit`` (default: the URDF effort limits), so the next linearization
+    point is the torque really applied. The gain K and the solution P are the law's state
+    (:meth:`gain_and_solution`).
     """
+
+    COUNTERS = HeldTorqueController.COUNTERS + ("riccati_failures",)
 
     def __init__(self, model, *, Q=None, R=None, rho=None, L=None, Ts: float = 1e-3,
                  law: str = "feedforward", riccati_method: str = "scipy", warm_start: bool = True,
                  u_limit=None, u0=None, actuated=(True, True, True, True), tracked=(True,) * 8,
-                 feedforward_midpoint: bool = True, feedforward: bool | None = None):
-        super().__init__()
-        self.set_name("hinf_controller")
-        if not (np.isfinite(Ts) and Ts > 0):
-            raise ValueError(f"Ts = {Ts!r}: the sampling period must be > 0")
+                 feedforward_midpoint: bool = True, feedforward: bool | None = None,
+                 name: str = "hinf_controller"):
         if feedforward is not None:  # the boolean spelling: feedforward=False is the printed law
             law = "feedforward" if feedforward else "paper"
         if law not in ("paper", "feedforward"):
-            raise ValueError(f"law = {law!r}: must be 'paper' or 'feedforward'")
-        self.model = model
-        self.actuated = np.asarray(actuated, dtype=bool)
-        if self.actuated.shape != (4,) or not self.actuated.any():
-            raise ValueError(f"actuated = {actuated!r}: four booleans, at least one True")
-        m = int(self.actuated.sum())
+            raise ConfigError(f"law = {law!r}: must be 'paper' or 'feedforward'")
+        actuated_mask = np.asarray(actuated, dtype=bool)
+        if actuated_mask.shape != (4,) or not actuated_mask.any():
+            raise ConfigError(f"actuated = {actuated!r}: four booleans, at least one True")
         self.tracked = np.asarray(tracked, dtype=bool)
         if self.tracked.shape != (8,) or not self.tracked.any():
-            raise ValueError(f"tracked = {tracked!r}: eight booleans, at least one True")
-        n = int(self.tracked.sum())
+            raise ConfigError(f"tracked = {tracked!r}: eight booleans, at least one True")
+        self._n, self._m = int(self.tracked.sum()), int(actuated_mask.sum())
+        super().__init__(model, Ts=Ts, u_limit=u_limit, u0=u0, actuated=actuated, midpoint=feedforward_midpoint,
+                         name=name, law_state_size=self._n * self._m + self._n * self._n)
+        n, m = self._n, self._m
         dQ, dR, drho = default_hinf_weights(model)
         dR = dR[np.ix_(self.actuated, self.actuated)]
         dQ = dQ[self.tracked]
@@ -107,34 +105,17 @@ class NonlinearHinfController(LeafSystem):
                                         drho if rho is None else rho, L, n=n, m=m, fallback=riccati_method,
                                         warm_start=warm_start)
         self.Q, self.R, self.rho, self.L = self.solver.Q, self.solver.R, self.solver.rho, self.solver.L
-        self.Ts = float(Ts)
-        self.law = law
+        self.law_name = law
         self.riccati_method = riccati_method
-        limit = model.params.effort_limit if u_limit is None else u_limit
-        self.u_limit = np.broadcast_to(np.asarray(limit, dtype=float), (4,)).copy()
-
-        self._x_hat = self.DeclareVectorInputPort("x_hat", 8)
-        self._x_ref = self.DeclareVectorInputPort("x_ref", 8)
-        self._a_ref = self.DeclareVectorInputPort("a_ref", 4)
-        u0 = np.zeros(4) if u0 is None else np.asarray(u0, dtype=float)
-        self._u = self.DeclareDiscreteState(u0)
-        self._V = self.DeclareDiscreteState(1)
-        self._K = self.DeclareDiscreteState(n * m)
-        self._P = self.DeclareDiscreteState(n * n)
-        self._stats = self.DeclareDiscreteState(len(HINF_COUNTERS))
-        self._full = bool(self.tracked.all() and self.actuated.all())
         self.feedforward_midpoint = bool(feedforward_midpoint)
-        self._a_prev = self.DeclareDiscreteState(4)  # a_ref of the previous update
-        self.DeclareStateOutputPort("u", self._u)
-        self.DeclareStateOutputPort("V", self._V)
-        self.DeclarePeriodicDiscreteUpdateEvent(period_sec=self.Ts, offset_sec=0.0, update=self._update)
+        self._full = bool(self.tracked.all() and self.actuated.all())
 
     # ---------------------------------------------------------------- configuration
     def check_feasible(self, x, u=None, max_pole_ts: float = 0.5):
         """Raise a clear error if the controller cannot work at state ``x``.
 
         Raises :class:`RiccatiError` (with the smallest feasible rho) when eq. (82) has no
-        stabilizing solution, and ``ValueError`` when the fastest closed-loop pole p gives
+        stabilizing solution, and ``ConfigError`` when the fastest closed-loop pole p gives
         |p| Ts > ``max_pole_ts``: a loop sampled at Ts cannot follow it. Returns the
         fastest pole magnitude [rad/s].
         """
@@ -151,12 +132,8 @@ class NonlinearHinfController(LeafSystem):
             raise RiccatiError(f"{err}{hint}") from err
         K = hinf_gain(B, self.R, P)
         fastest = float(np.abs(np.linalg.eigvals(A - B @ K)).max())
-        if fastest * self.Ts > max_pole_ts:
-            raise ValueError(
-                f"the fastest closed-loop pole ({fastest:.4g} rad/s) times Ts = {self.Ts:g} s is "
-                f"{fastest * self.Ts:.3g} > {max_pole_ts}: the sampled loop would be unstable; "
-                "increase R (the input weight r), lower Q or shorten Ts")
-        return fastest
+        return check_sampled_pole(fastest, self.Ts, max_pole_ts,
+                                  "increase R (the input weight r), lower Q or shorten Ts")
 
     def _reduced(self, A, B):
         """A, B restricted to the tracked states and the existing actuators."""
@@ -165,10 +142,11 @@ class NonlinearHinfController(LeafSystem):
         t = self.tracked
         return A[np.ix_(t, t)], B[np.ix_(t, self.actuated)]
 
-    def counters(self, context) -> dict:
-        """The run-time counters from this system's (sub)context."""
-        values = context.get_discrete_state(self._stats).get_value()
-        return {name: int(v) for name, v in zip(HINF_COUNTERS, values)}
+    def gain_and_solution(self, context):
+        """(K, P) of the last update, from this system's (sub)context."""
+        n, m = self._n, self._m
+        law = self.law_state(context)
+        return law[:n * m].reshape(m, n), law[n * m:].reshape(n, n)
 
     def feedforward(self, x_ref, a_ref, a_prev=None):
         """u_ref = M(q_d) q_d'' + C(q_d, q_d') + G + d~(q_d') along the reference.
@@ -187,46 +165,28 @@ class NonlinearHinfController(LeafSystem):
         return self.model.inverse_dynamics(q_d + h * v_d + 0.5 * h * h * a_ref, v_d + h * a_ref, a_mid)
 
     # ---------------------------------------------------------------- the update
-    def _update(self, context, discrete_state):
-        x_hat = self._x_hat.Eval(context)
-        x_ref = self._x_ref.Eval(context)
-        u_prev = context.get_discrete_state(self._u).get_value()
-        stats = context.get_discrete_state(self._stats).get_value().copy()
-        stats[0] += 1
-        n = int(self.tracked.sum())
-        K = context.get_discrete_state(self._K).get_value().reshape(-1, n)
-        P = context.get_discrete_state(self._P).get_value().reshape(n, n)
+    def law(self, x_hat, x_ref, a_ref, a_prev, u_prev, law_state, counters):
+        """Relinearize at (x_hat, u_prev), solve eq. (82) warm-started from the last P, and
+        apply u = [u_ref] - K e (the error e at t_k, the feedforward at the midpoint)."""
+        n, m = self._n, self._m
+        K = law_state[:n * m].reshape(m, n)
+        P = law_state[n * m:].reshape(n, n)
         if np.all(np.isfinite(x_hat)):
             # operating point (x(t), u(t - Ts)); an absent actuator is an absent column of B
             A, B = self._reduced(*self.model.jacobians(x_hat, u_prev))
             try:
-                P = self.solver.solve(A, B, P if P.any() else None)
-                K = self.solver.gain(B, P)
+                P_new = self.solver.solve(A, B, P if P.any() else None)
+                K[:] = self.solver.gain(B, P_new)
+                P[:] = P_new
             except RiccatiError:
-                stats[1] += 1  # keep the last valid gain
+                counters.riccati_failures += 1  # keep the last valid gain
         else:
-            stats[1] += 1
+            counters.riccati_failures += 1
         e = (x_hat - x_ref)[self.tracked]
         u = np.zeros(4)
         u[self.actuated] = -K @ e
-        a_ref = self._a_ref.Eval(context)
-        if self.law == "feedforward":
-            a_prev = None
-            if self.feedforward_midpoint:
-                # the first update has no previous sample: take a constant acceleration
-                a_prev = context.get_discrete_state(self._a_prev).get_value() if stats[0] > 1 else a_ref
-            u[self.actuated] += self.feedforward(x_ref, a_ref, a_prev)[self.actuated]
-        if not np.all(np.isfinite(u)):
-            stats[2] += 1
-            u = u_prev.copy() if np.all(np.isfinite(u_prev)) else np.zeros(4)
-        clipped = np.clip(u, -self.u_limit, self.u_limit)
-        if np.any(clipped != u):
-            stats[3] += 1
-        with np.errstate(all="ignore"):  # a diverged estimate gives inf here; it is replaced below
-            V = 0.5 * e @ P @ e
-        discrete_state.get_mutable_vector(self._u).SetFromVector(clipped)
-        discrete_state.get_mutable_vector(self._V).SetFromVector([V if np.isfinite(V) else 0.0])
-        discrete_state.get_mutable_vector(self._K).SetFromVector(K.ravel())
-        discrete_state.get_mutable_vector(self._P).SetFromVector(P.ravel())
-        discrete_state.get_mutable_vector(self._stats).SetFromVector(stats)
-        discrete_state.get_mutable_vector(self._a_prev).SetFromVector(a_ref)
+        if self.law_name == "feedforward":
+            # the first update has no previous sample: a constant acceleration is assumed
+            a_mid = (a_ref if a_prev is None else a_prev) if self.feedforward_midpoint else None
+            u[self.actuated] += self.feedforward(x_ref, a_ref, a_mid)[self.actuated]
+        return u, 0.5 * e @ P @ e

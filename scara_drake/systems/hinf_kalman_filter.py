@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 from pydrake.systems.framework import BasicVector, LeafSystem
 
+from scara_drake.errors import ConfigError, ThetaTooLargeError
 from scara_drake.riccati import as_weight_matrix
 from scara_drake.state import POSITION_INDICES
 
@@ -15,9 +16,6 @@ KF_COUNTERS = ("updates", "rejected_measurements", "theta_violations", "gated_me
 #: C of eq. (79): the sensor measures theta1..theta4 = x1, x3, x5, x7.
 C_POSITIONS = np.eye(8)[POSITION_INDICES]
 
-
-class ThetaTooLargeError(ValueError):
-    """theta makes P^-(k)^-1 - theta W + C^T R^-1 C indefinite (section 5.2)."""
 
 
 def rk4_step(model, x, u, h: float):
@@ -81,9 +79,9 @@ class HinfKalmanFilter(LeafSystem):
         super().__init__()
         self.set_name("hinf_kalman_filter")
         if not (np.isfinite(Ts) and Ts > 0):
-            raise ValueError(f"Ts = {Ts!r}: the sampling period must be > 0")
+            raise ConfigError(f"Ts = {Ts!r}: the sampling period must be > 0")
         if not (np.isfinite(theta) and theta >= 0):
-            raise ValueError(f"theta = {theta!r}: must be finite and >= 0")
+            raise ConfigError(f"theta = {theta!r}: must be finite and >= 0")
         self.model = model
         self.Ts = float(Ts)
         self.theta = float(theta)
@@ -99,7 +97,7 @@ class HinfKalmanFilter(LeafSystem):
         x0 = np.zeros(8) if x0 is None else np.asarray(x0, dtype=float)
         self.P0 = as_weight_matrix(np.tile([1e-4, 1e-2], 4) if P0 is None else P0, 8, "P0")
         if not gate > 0:
-            raise ValueError(f"gate = {gate!r}: the innovation gate (in standard deviations) must be > 0")
+            raise ConfigError(f"gate = {gate!r}: the innovation gate (in standard deviations) must be > 0")
         self.gate = float(gate)
         self.resync_after = int(resync_after)
         self._cache_key = None

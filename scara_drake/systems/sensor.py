@@ -3,6 +3,7 @@
 import numpy as np
 from pydrake.systems.framework import BasicVector, LeafSystem
 
+from scara_drake.errors import ConfigError
 from scara_drake.faults import corrupt_measurement
 
 _BLOCK = 4096
@@ -24,9 +25,9 @@ class PositionSensor(LeafSystem):
         self.set_name("sensor")
         std = np.broadcast_to(np.asarray(noise_std, dtype=float), (4,)).copy()
         if not np.all(np.isfinite(std)) or np.any(std < 0):
-            raise ValueError(f"noise_std = {noise_std!r}: must be finite and >= 0")
+            raise ConfigError(f"noise_std = {noise_std!r}: must be finite and >= 0")
         if not Ts > 0:
-            raise ValueError(f"Ts = {Ts!r}: the sampling period must be > 0")
+            raise ConfigError(f"Ts = {Ts!r}: the sampling period must be > 0")
         self.noise_std = std
         self.seed = int(seed)
         self.Ts = float(Ts)

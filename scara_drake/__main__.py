@@ -1,0 +1,7 @@
+"""``python -m scara_drake``: the ``scara-drake`` command line."""
+
+import sys
+
+from scara_drake.cli import main
+
+sys.exit(main())

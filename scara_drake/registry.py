@@ -1,0 +1,141 @@
+"""The controller registry: one name -> one controller, the same everywhere.
+
+``simulate``, ``reproduce``, ``montecarlo``, ``meshcat``, ``bench`` and ``diagrams`` all look
+controllers up here, so a name means the same thing in every command, script and table.
+The module is light (standard library and :mod:`scara_drake.errors` only): the CLI reads the
+names for ``--help`` without importing pydrake; a factory is imported when a controller is
+built.
+
+Adding a controller is one file (a :class:`~scara_drake.systems.held_torque.HeldTorqueController`
+subclass) and one :func:`register` call, here for the package's own controllers or in a
+user's script (``examples/toy_controller.py``)::
+
+    register(ControllerEntry("my-pd", "my_package.my_pd:MyPd", "PD on the joints"))
+"""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+from dataclasses import dataclass, field
+
+from scara_drake.errors import ConfigError, ScenarioError
+
+
+@dataclass(frozen=True)
+class ControllerEntry:
+    """One registered controller.
+
+    Attributes:
+        name: the name used by scenarios, the CLI and the tables.
+        factory: ``"module:attribute"`` of a callable ``factory(model, *, Ts, **options)``
+            returning the controller LeafSystem (or the callable itself).
+        description: one line, shown by ``scara-drake simulate --help`` and in tables.
+        options: default options passed to the factory (a scenario's
+            ``controller_options`` update them).
+        estimator: defaults this controller implies for the scenario's ``estimator`` fields.
+        diagram: file stem of its drawing in ``diagrams/`` (None: not drawn).
+    """
+
+    name: str
+    factory: object
+    description: str
+    options: dict = field(default_factory=dict)
+    estimator: dict = field(default_factory=dict)
+    diagram: str | None = None
+
+    def resolve_factory(self):
+        if callable(self.factory):
+            return self.factory
+        module, _, attribute = str(self.factory).partition(":")
+        return getattr(importlib.import_module(module), attribute)
+
+    def create(self, model, Ts: float, options: dict | None = None):
+        """The controller LeafSystem with this entry's options updated by ``options``."""
+        factory = self.resolve_factory()
+        merged = {**self.options, **(options or {})}
+        accepted = accepted_options(factory)
+        if accepted is not None:
+            unknown = sorted(set(merged) - set(accepted))
+            if unknown:
+                raise ScenarioError(f"controller {self.name!r}: unknown option(s) {', '.join(unknown)}; "
+                                    f"it accepts {', '.join(accepted)}")
+        return factory(model, Ts=Ts, **merged)
+
+
+def accepted_options(factory) -> list[str] | None:
+    """The keyword options a factory takes (a class: its ``__init__`` and, through ``**kwargs``,
+    its bases'); None when it takes any (a function with ``**kwargs``, or no signature)."""
+    functions = [c.__init__ for c in factory.__mro__ if "__init__" in vars(c)] if inspect.isclass(factory) \
+        else [factory]
+    names = []
+    for function in functions:
+        try:
+            parameters = inspect.signature(function).parameters.values()
+        except (TypeError, ValueError):
+            return None
+        names += [p.name for p in parameters if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)
+                  and p.name not in ("self", "model", "Ts") and p.name not in names]
+        if not any(p.kind is p.VAR_KEYWORD for p in parameters):
+            return names
+    return None
+
+
+_REGISTRY: dict[str, ControllerEntry] = {}
+
+
+def register(entry: ControllerEntry, replace: bool = False) -> ControllerEntry:
+    """Add ``entry``; a second entry of the same name is refused unless ``replace``."""
+    if not entry.name or any(c.isspace() for c in entry.name):
+        raise ConfigError(f"controller name {entry.name!r}: must be non-empty, without spaces")
+    if entry.name in _REGISTRY and not replace:
+        raise ConfigError(f"controller {entry.name!r} is already registered (pass replace=True)")
+    _REGISTRY[entry.name] = entry
+    return entry
+
+
+def names() -> list[str]:
+    """Registered controller names, in registration order."""
+    return list(_REGISTRY)
+
+
+def get(name: str) -> ControllerEntry:
+    """The entry called ``name``; ScenarioError naming the choices otherwise."""
+    try:
+        return _REGISTRY[name]
+    except (KeyError, TypeError):
+        raise ScenarioError(f"unknown controller {name!r}; choose one of {', '.join(_REGISTRY)}") from None
+
+
+def create(name: str, model, Ts: float, options: dict | None = None):
+    """The controller LeafSystem registered as ``name``."""
+    return get(name).create(model, Ts, options)
+
+
+def describe() -> str:
+    """One line per controller: name and description."""
+    width = max(len(n) for n in _REGISTRY)
+    return "\n".join(f"{e.name:<{width}}  {e.description}" for e in _REGISTRY.values())
+
+
+_SYSTEMS = "scara_drake.systems"
+register(ControllerEntry(
+    "hinf", f"{_SYSTEMS}.hinf_controller:NonlinearHinfController",
+    "nonlinear H-infinity (eq. 82), relinearized every Ts, with the reference's feedforward u = u_ref - K e",
+    options={"law": "feedforward"}, diagram="hinf_closed_loop"))
+register(ControllerEntry(
+    "hinf-printed", f"{_SYSTEMS}.hinf_controller:NonlinearHinfController",
+    "the paper's printed H-infinity law u = -K e (eq. 81), no feedforward",
+    options={"law": "paper"}))
+register(ControllerEntry(
+    "flatness", f"{_SYSTEMS}.flatness_controller:FlatnessController",
+    "flatness-based control in successive loops (eq. 107-119, corrected)", diagram="flatness_closed_loop"))
+register(ControllerEntry(
+    "computed-torque", f"{_SYSTEMS}.baselines:ComputedTorqueController",
+    "computed torque u = M (q_d'' - Kd e' - Kp e) + C + G + d~", diagram="computed_torque_closed_loop"))
+register(ControllerEntry(
+    "lqr", f"{_SYSTEMS}.baselines:LqrController",
+    "fixed-gain LQR at mid-range plus gravity compensation"))
+register(ControllerEntry(
+    "pd", f"{_SYSTEMS}.baselines:PdGravityController",
+    "joint PD plus gravity compensation"))

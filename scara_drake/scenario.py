@@ -1,0 +1,396 @@
+"""Scenarios: everything that determines one closed-loop run, in one typed configuration.
+
+A :class:`Scenario` is read and written with Drake's own YAML
+(``pydrake.common.yaml.yaml_load_typed`` / ``yaml_dump_typed``) and holds Drake's
+``SimulatorConfig``, as RussTedrake/manipulation's ``Scenario`` and Drake's
+``examples/hardware_sim`` do. ``simulate``, ``reproduce``, ``montecarlo``, the CLI and
+scripts all take one, so each setting is spelled once, with one default::
+
+    reference: setpoint3            # a setpoint name or a CSV file (t,q1,q2,q3,q4)
+    duration_s: 5.0
+    controller: hinf                # a registry name (scara-drake simulate --help)
+    controller_options: {rho: 4.0}
+    noise_std: 1.0e-5
+    robot: {payload_kg: 2.0, scale: {m2: 1.6}}
+
+A file may hold several named scenarios (``load_scenario(filename, scenario_name=...)``,
+or ``FILE.yaml:NAME`` on the command line); the packaged ones are in
+``scara_drake/data/scenarios.yaml`` (``scara-drake scenarios`` lists them).
+
+Scenarios are frozen: change one with :meth:`Scenario.replace`. (Drake's loader assigns
+fields one by one, so the classes allow it only while :func:`load_scenario` runs.)
+"""
+
+# no "from __future__ import annotations": Drake's YAML loader reads the field types at run time
+
+import dataclasses
+import math
+import threading
+import types
+import typing
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
+from pydrake.systems.analysis import SimulatorConfig
+
+from scara_drake import registry
+from scara_drake.errors import ScaraError, ScenarioError
+from scara_drake.faults import parse_faults
+from scara_drake.parameters import ScaraParameters
+
+_PACKAGED = Path(__file__).resolve().parent / "data" / "scenarios.yaml"
+
+#: bounds that keep every number a run reads far from overflow (and from hours of waiting)
+MAX_DURATION_S = 24 * 3600.0
+MAX_PAYLOAD_KG = 50.0
+MAX_SCALE = 100.0
+MAX_SEED = 2**63 - 1
+TS_RANGE = (1e-5, 0.1)
+#: the parameters robot.scale may change (ScaraParameters.scaled keys; not geometry or gravity)
+SCALE_KEYS = ("m", "m1", "m2", "m3", "m4", "I", "I1", "I2", "I3", "I4", "b", "b1", "b2", "b3", "b4")
+
+_THAW = threading.local()
+
+
+@contextmanager
+def _thawed():
+    """Let Drake's YAML loader assign the fields of frozen scenario classes."""
+    _THAW.depth = getattr(_THAW, "depth", 0) + 1
+    try:
+        yield
+    finally:
+        _THAW.depth -= 1
+
+
+class _Frozen:
+    """Frozen after construction, except while :func:`_thawed` (dataclasses.replace works)."""
+
+    def __post_init__(self):
+        object.__setattr__(self, "_sealed", True)
+
+    def __setattr__(self, name, value):
+        if self.__dict__.get("_sealed") and not getattr(_THAW, "depth", 0):
+            raise dataclasses.FrozenInstanceError(f"cannot assign to field {name!r}: use .replace()")
+        object.__setattr__(self, name, value)
+
+    def __delattr__(self, name):
+        raise dataclasses.FrozenInstanceError(f"cannot delete field {name!r}")
+
+    def replace(self, **changes):
+        """A copy with ``changes`` (field names) applied."""
+        unknown = sorted(set(changes) - {f.name for f in dataclasses.fields(self)})
+        if unknown:
+            raise ScenarioError(f"{type(self).__name__} has no field(s) {', '.join(unknown)}")
+        return dataclasses.replace(self, **changes)
+
+
+@dataclass(eq=True)
+class RobotConfig(_Frozen):
+    """The simulated (true) robot; the controllers and the filter keep the nominal model.
+
+    Attributes:
+        urdf: the robot's URDF (None: the packaged ``scara_drake/models/scara.urdf``); it is
+            also the nominal model the controllers use.
+        payload_kg: a payload on the tool, centred on the wrist axis [kg].
+        payload_radius_m: its radius as a solid disk (0: a point mass) [m].
+        scale: factors on single parameters of the true robot, the keys of
+            ``ScaraParameters.scaled`` (``m1``..``m4``, ``I1``..``I4``, ``b1``..``b4``, ``m``, ``b``).
+    """
+
+    urdf: str | None = None
+    payload_kg: float = 0.0
+    payload_radius_m: float = 0.0
+    scale: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def perturbed(self) -> bool:
+        return bool(self.payload_kg or any(v != 1.0 for v in self.scale.values()))
+
+
+@dataclass(eq=True)
+class EstimatorConfig(_Frozen):
+    """The H-infinity Kalman filter (eq. 103-104) that estimates the state from y.
+
+    Attributes:
+        theta: the H-infinity parameter theta of eq. (103) (0: the standard Kalman filter).
+        R: measurement noise variance [rad^2, m^2] (None: noise_std^2, at least 1e-10).
+        gate: innovation gate in standard deviations of the innovation.
+        resync_after: a channel gated this many samples in a row is accepted again.
+    """
+
+    theta: float = 0.01
+    R: float | None = None
+    gate: float = 10.0
+    resync_after: int = 5
+
+
+def _default_simulator_config() -> SimulatorConfig:
+    # fixed-step RK3 at Ts/2: ~1e-10 rad against a 1e-12-accurate reference over 10 s
+    # (docs/DEVELOPERS.md "Integration"); the torque is constant between samples
+    return SimulatorConfig(integration_scheme="runge_kutta3", max_step_size=5e-4, accuracy=1e-6,
+                           use_error_control=False, publish_every_time_step=False)
+
+
+@dataclass(eq=True)
+class Scenario(_Frozen):
+    """One closed-loop run: reference, controller, estimator, sensor, robot and integrator.
+
+    Attributes:
+        description: one line, for listings.
+        reference: a packaged setpoint test (``setpoint1`` .. ``setpoint8``) or a CSV file
+            with header ``t,q1,q2,q3,q4`` (s; rad, rad, m, rad).
+        duration_s: seconds to simulate (None: the reference's own duration, else 10 s).
+        controller: a registry name (:mod:`scara_drake.registry`).
+        controller_options: keyword arguments of the controller (they update the registry
+            entry's defaults), e.g. ``{rho: 4.0}``.
+        estimator: the H-infinity Kalman filter.
+        noise_std: standard deviation of the position measurement noise [rad or m].
+        seed: noise seed; sample k of the noise is a pure function of (seed, k).
+        Ts: sampling period of sensor, filter and controller [s].
+        faults: injected faults (:mod:`scara_drake.faults`), e.g. ``sensor-nan:joint=2:t=3``.
+        robot: the simulated robot (payload, perturbed parameters, URDF).
+        initial_q: initial joint positions, at rest (None: the reference's own start).
+        joint_limits: enforce the URDF's joint limits on a continuous plant.
+        plant_time_step: > 0 makes the plant a discrete MultibodyPlant (SAP) instead.
+        simulator_config: Drake's integrator settings (default fixed-step RK3 at 0.5 ms).
+    """
+
+    description: str = ""
+    reference: str = "setpoint1"
+    duration_s: float | None = None
+    controller: str = "hinf"
+    controller_options: dict[str, list[float] | float | bool | int | str] = field(default_factory=dict)
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+    noise_std: float = 1e-5
+    seed: int = 0
+    Ts: float = 1e-3
+    faults: list[str] = field(default_factory=list)
+    robot: RobotConfig = field(default_factory=RobotConfig)
+    initial_q: list[float] | None = None
+    joint_limits: bool = True
+    plant_time_step: float = 0.0
+    simulator_config: SimulatorConfig = field(default_factory=_default_simulator_config)
+
+    def __post_init__(self):
+        # sequences given from Python (tuples, numpy arrays) become the lists YAML knows
+        options = {k: [float(x) for x in v] if isinstance(v, (tuple, list)) or hasattr(v, "tolist") and
+                   getattr(v, "ndim", 0) else v for k, v in self.controller_options.items()}
+        object.__setattr__(self, "controller_options", options)
+        super().__post_init__()
+
+    def __eq__(self, other):
+        # by the YAML: Drake's SimulatorConfig binding has no equality of its own
+        return isinstance(other, Scenario) and self.to_yaml() == other.to_yaml()
+
+    __hash__ = None
+
+    # ------------------------------------------------------------------ checks
+    def validate(self) -> "Scenario":
+        """Raise ScenarioError naming the field and the rule for any value that cannot run;
+        returns self."""
+
+        def bad(name, value, rule):
+            raise ScenarioError(f"scenario field {name} = {value!r}: {rule}")
+
+        if not isinstance(self.reference, str) or not self.reference.strip():
+            bad("reference", self.reference, "a setpoint name (setpoint1..setpoint8) or a CSV file")
+        if self.duration_s is not None and not (_finite(self.duration_s) and 0 < self.duration_s <= MAX_DURATION_S):
+            bad("duration_s", self.duration_s, f"must be > 0 and <= {MAX_DURATION_S:g} s")
+        registry.get(self.controller)
+        if not (_finite(self.Ts) and TS_RANGE[0] <= self.Ts <= TS_RANGE[1]):
+            bad("Ts", self.Ts, f"the sampling period must be within [{TS_RANGE[0]:g}, {TS_RANGE[1]:g}] s")
+        if self.duration_s is not None and self.Ts > self.duration_s:
+            bad("Ts", self.Ts, f"must not exceed duration_s = {self.duration_s:g} s")
+        if not (_finite(self.noise_std) and 0 <= self.noise_std <= 1.0):
+            bad("noise_std", self.noise_std, "must be finite, >= 0 and <= 1 (rad or m)")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed <= MAX_SEED:
+            bad("seed", self.seed, f"must be an integer in [0, {MAX_SEED}]")
+        e = self.estimator
+        if not (_finite(e.theta) and e.theta >= 0):
+            bad("estimator.theta", e.theta, "must be finite and >= 0")
+        if e.R is not None and not (_finite(e.R) and e.R > 0):
+            bad("estimator.R", e.R, "the measurement variance must be finite and > 0")
+        if not (_finite(e.gate) and e.gate > 0):
+            bad("estimator.gate", e.gate, "the innovation gate (standard deviations) must be finite and > 0")
+        if isinstance(e.resync_after, bool) or not isinstance(e.resync_after, int) or e.resync_after < 1:
+            bad("estimator.resync_after", e.resync_after, "must be an integer >= 1")
+        r = self.robot
+        if not (_finite(r.payload_kg) and 0 <= r.payload_kg <= MAX_PAYLOAD_KG):
+            bad("robot.payload_kg", r.payload_kg, f"must be within [0, {MAX_PAYLOAD_KG:g}] kg")
+        if not (_finite(r.payload_radius_m) and 0 <= r.payload_radius_m <= 1.0):
+            bad("robot.payload_radius_m", r.payload_radius_m, "must be within [0, 1] m")
+        for key, factor in r.scale.items():
+            if key not in SCALE_KEYS:
+                bad(f"robot.scale.{key}", factor, f"unknown parameter; scale one of {', '.join(SCALE_KEYS)} "
+                    "(geometry and gravity are the URDF's)")
+            if not (_finite(factor) and 0 < factor <= MAX_SCALE):
+                bad(f"robot.scale.{key}", factor, f"the factor must be > 0 and <= {MAX_SCALE:g}")
+        if self.initial_q is not None and (len(self.initial_q) != 4 or not all(map(_finite, self.initial_q))):
+            bad("initial_q", self.initial_q, "four finite joint positions (rad, rad, m, rad)")
+        if not (_finite(self.plant_time_step) and 0 <= self.plant_time_step <= TS_RANGE[1]):
+            bad("plant_time_step", self.plant_time_step, f"must be >= 0 (0 = continuous) and <= {TS_RANGE[1]:g} s")
+        c = self.simulator_config
+        if not (_finite(c.max_step_size) and 0 < c.max_step_size <= TS_RANGE[1]):
+            bad("simulator_config.max_step_size", c.max_step_size, f"must be > 0 and <= {TS_RANGE[1]:g} s")
+        if not (_finite(c.accuracy) and c.accuracy > 0):
+            bad("simulator_config.accuracy", c.accuracy, "must be finite and > 0")
+        parse_faults(self.faults)
+        return self
+
+    # ------------------------------------------------------------------ derived values
+    def true_params(self, nominal=None):
+        """The simulated robot's :class:`~scara_drake.parameters.ScaraParameters`: the URDF's
+        (or ``nominal``), scaled by ``robot.scale``, with ``robot.payload_kg``."""
+        params = nominal if nominal is not None else ScaraParameters.from_urdf(self.robot.urdf)
+        try:
+            if self.robot.scale:
+                params = params.scaled(**self.robot.scale)
+            if self.robot.payload_kg or self.robot.payload_radius_m:
+                params = params.with_payload(self.robot.payload_kg, self.robot.payload_radius_m)
+        except ScaraError as err:
+            raise ScenarioError(f"scenario field robot: {err}") from None
+        return params
+
+    def to_yaml(self) -> str:
+        """The scenario as Drake YAML (what :func:`load_scenario` reads back)."""
+        return yaml_dump_typed(self)
+
+    def to_dict(self) -> dict:
+        """The scenario as plain data (the YAML, parsed)."""
+        return yaml.safe_load(self.to_yaml()) or {}
+
+
+def _finite(value) -> bool:
+    try:
+        return math.isfinite(float(value))
+    except (TypeError, ValueError, OverflowError):
+        return False
+
+
+# ---------------------------------------------------------------------- loading
+def _read(filename) -> str:
+    path = Path(filename)
+    if not path.is_file():
+        raise ScenarioError(f"scenario file not found: {path}")
+    try:
+        return path.read_text(encoding="utf-8-sig")  # a spreadsheet's BOM is not an error
+    except UnicodeDecodeError as err:
+        raise ScenarioError(f"scenario file {path} is not UTF-8 text: {err.reason}") from None
+
+
+def _check_types(doc, schema, prefix: str = "") -> None:
+    """Name the field of a scalar of the wrong type (Drake's loader does not say which)."""
+    if not isinstance(doc, dict):
+        return
+    types = {f.name: f.type for f in dataclasses.fields(schema)}
+    for key, value in doc.items():
+        kind = types.get(key)
+        name = f"{prefix}{key}"
+        if dataclasses.is_dataclass(kind) and kind is not SimulatorConfig:
+            if not isinstance(value, dict):
+                raise ScenarioError(f"scenario field {name} = {value!r}: must be a mapping of {kind.__name__} fields")
+            _check_types(value, kind, f"{name}.")
+            continue
+        allowed = {float: (int, float), int: (int,), bool: (bool,), str: (str,)}.get(
+            kind if kind in (float, int, bool, str) else _optional_of(kind))
+        if allowed is None or value is None:
+            continue
+        if allowed == (int, float) and isinstance(value, str):
+            try:  # YAML 1.1 reads 1e308 (no dot) as a string; Drake's loader converts it
+                float(value)
+                continue
+            except ValueError:
+                pass
+        if isinstance(value, bool) and bool not in allowed or not isinstance(value, allowed):
+            expected = {(int, float): "a number", (int,): "an integer", (bool,): "true or false",
+                        (str,): "a string"}[allowed]
+            raise ScenarioError(f"scenario field {name} = {value!r}: must be {expected}")
+
+
+def _optional_of(kind):
+    """T of an Optional[T] (T | None); None for anything else."""
+    if typing.get_origin(kind) not in (typing.Union, types.UnionType):
+        return None
+    args = [a for a in typing.get_args(kind) if a is not type(None)]
+    return args[0] if len(args) == 1 else None
+
+
+def scenario_names_in(text: str, where: str = "scenario") -> list[str] | None:
+    """The named scenarios of a YAML document holding several (None: it is one scenario)."""
+    try:
+        doc = yaml.safe_load(text)
+    except yaml.YAMLError as err:
+        raise ScenarioError(f"{where}: not valid YAML: {str(err).splitlines()[0]}") from None
+    if doc is None:
+        return None
+    if not isinstance(doc, dict):
+        raise ScenarioError(f"{where}: a scenario is a YAML mapping, got {type(doc).__name__}")
+    fields = {f.name for f in dataclasses.fields(Scenario)}
+    if set(doc) <= fields:
+        return None
+    if all(isinstance(v, dict) for v in doc.values()):
+        return list(doc)
+    unknown = sorted(set(doc) - fields)
+    raise ScenarioError(f"{where}: unknown scenario field(s) {', '.join(map(str, unknown))}")
+
+
+def load_scenario(filename=None, data: str | None = None, scenario_name: str | None = None,
+                  defaults: Scenario | None = None) -> Scenario:
+    """A validated :class:`Scenario` from a YAML file or string.
+
+    ``scenario_name`` picks one scenario of a file that holds several (a mapping of names to
+    scenarios); a file of one scenario needs none. Fields not given keep ``defaults``
+    (default: ``Scenario()``). Raises ScenarioError naming the file, the field and the rule.
+    """
+    if filename is not None and data is not None:
+        raise ScenarioError("load_scenario: give filename or data, not both")
+    where = f"scenario file {filename}" if filename is not None else "scenario"
+    text = _read(filename) if filename is not None else (data or "")
+    names = scenario_names_in(text, where)
+    if scenario_name is not None and names is None:
+        raise ScenarioError(f"{where} holds one unnamed scenario, not {scenario_name!r}")
+    if scenario_name is None and names is not None:
+        if len(names) != 1:
+            raise ScenarioError(f"{where} holds {len(names)} scenarios ({', '.join(names)}): choose one "
+                                "with FILE.yaml:NAME")
+        scenario_name = names[0]
+    if scenario_name is not None and scenario_name not in names:
+        raise ScenarioError(f"{where} has no scenario {scenario_name!r}; it holds {', '.join(names)}")
+    doc = yaml.safe_load(text) or {}
+    _check_types(doc[scenario_name] if scenario_name is not None else doc, Scenario)
+    base = defaults if defaults is not None else Scenario()
+    try:
+        with _thawed():
+            scenario = yaml_load_typed(schema=Scenario, data=text or "{}", child_name=scenario_name,
+                                       defaults=base)
+    except (RuntimeError, ValueError, TypeError) as err:
+        message = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise ScenarioError(f"{where}" + (f":{scenario_name}" if scenario_name else "") + f": {message}") from None
+    return scenario.validate()
+
+
+def packaged_scenarios() -> dict[str, Scenario]:
+    """The scenarios shipped with the package (name -> Scenario), in file order."""
+    text = _read(_PACKAGED)
+    return {name: load_scenario(data=text, scenario_name=name) for name in scenario_names_in(text)}
+
+
+def resolve_scenario(spec) -> Scenario:
+    """A Scenario from a Scenario, a packaged name (``setpoint3``), ``FILE.yaml`` or
+    ``FILE.yaml:NAME``."""
+    if isinstance(spec, Scenario):
+        return spec.validate()
+    text = str(spec)
+    path, sep, name = text.rpartition(":")
+    if sep and Path(path).suffix.lower() in (".yaml", ".yml"):
+        return load_scenario(filename=path, scenario_name=name)
+    if Path(text).suffix.lower() in (".yaml", ".yml"):
+        return load_scenario(filename=text)
+    packaged = packaged_scenarios()
+    if text in packaged:
+        return packaged[text]
+    raise ScenarioError(f"unknown scenario {text!r}: not a packaged scenario ({', '.join(packaged)}) "
+                        "nor a YAML file")

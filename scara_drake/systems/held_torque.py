@@ -1,0 +1,190 @@
+"""The one base class of every controller: ports, zero-order hold, clamping, the non-finite
+guard and named counters.
+
+The H-infinity controller (sections 3-4), the flatness controller (section 6) and the
+baselines (computed torque, LQR, PD) all subclass :class:`HeldTorqueController`; the
+contract it implements is tested once, over the registry (tests/test_controller_contract.py).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pydrake.common.containers import namedview
+from pydrake.systems.framework import LeafSystem
+
+from scara_drake.errors import ConfigError
+from scara_drake.state import join, split
+
+#: Counters every controller keeps (subclasses append theirs with ``COUNTERS``).
+BASE_COUNTERS = ("updates", "nonfinite_outputs", "saturated_updates")
+
+
+def diagonal_gain(value, name: str) -> np.ndarray:
+    """A gain given as a scalar or 4 values -> 4 finite values > 0 (the diagonal)."""
+    k = np.broadcast_to(np.asarray(value, dtype=float), (4,)).copy()
+    if not np.all(np.isfinite(k)) or np.any(k <= 0):
+        raise ConfigError(f"{name} = {value!r}: the diagonal gains must be finite and > 0")
+    return k
+
+
+def mid_range_state(model) -> np.ndarray:
+    """x at the middle of the joint ranges, at rest (the nominal point of the default gains)."""
+    return join(model.params.q_mid, np.zeros(4))
+
+
+class HeldTorqueController(LeafSystem):
+    """A controller sampled every Ts whose torque is held until the next sample.
+
+    Input ports ``x_hat`` (8, paper order, eq. 11), ``x_ref`` (8), ``a_ref`` (4, reference
+    joint accelerations); output ports ``u`` (4) and ``V`` (1, the law's Lyapunov function),
+    both ``DeclareStateOutputPort``: the torque computed at t_k is held on [t_k, t_k + Ts), so
+    there is no direct feedthrough and no algebraic loop with the estimator.
+
+    Discrete state: ``u``, ``V`` and one ``memory`` vector [a_ref of the previous update (4),
+    the counters, the law's own state (``law_state_size`` values, e.g. the H-inf gain and
+    Riccati solution)]; :meth:`counters` names the counters (``COUNTERS``, a namedview).
+
+    Subclasses implement :meth:`control` ``(x_hat, x_ref, a_ref) -> (u, V)``, or override
+    :meth:`law` when they need more (the previous torque, their own state, counters).
+
+    Run-time safety: a non-finite torque is replaced by the last finite one (or zero) and
+    counted (``nonfinite_outputs``); a non-finite V keeps the last V; torques are clamped to
+    ``u_limit`` (default: the URDF effort limits, which the plant enforces anyway, so the
+    torque recorded is the torque applied) and a clamped update is counted
+    (``saturated_updates``). ``actuated`` zeroes the torques of absent actuators.
+
+    ``midpoint`` (default True): the torque computed at t_k is applied over [t_k, t_k + Ts),
+    so :meth:`law` evaluates :meth:`control` at the middle of that interval (:meth:`midpoint`):
+    the reference extrapolated with its derivatives, its acceleration linearly from the
+    previous sample, the estimate predicted by the model with the torque held over the last
+    period. Evaluated at t_k, the sampled loop lags by half a sample (measured on setpoint3
+    without noise, computed torque, 2nd-half RMSE of theta1: 5.2e-5 rad at t_k, 8.3e-7 rad at
+    the midpoint). The first update, which has no previous sample, is evaluated at t_0.
+    """
+
+    COUNTERS = BASE_COUNTERS
+
+    def __init__(self, model, *, Ts: float = 1e-3, u_limit=None, u0=None,
+                 actuated=(True, True, True, True), midpoint: bool = True,
+                 name: str = "controller", law_state_size: int = 0, law_state0=None):
+        super().__init__()
+        self.set_name(name)
+        if not (np.isfinite(Ts) and Ts > 0):
+            raise ConfigError(f"Ts = {Ts!r}: the sampling period must be finite and > 0")
+        self.model = model
+        self.Ts = float(Ts)
+        self.actuated = np.asarray(actuated, dtype=bool)
+        if self.actuated.shape != (4,) or not self.actuated.any():
+            raise ConfigError(f"actuated = {actuated!r}: four booleans, at least one True")
+        limit = model.params.effort_limit if u_limit is None else u_limit
+        self.u_limit = np.broadcast_to(np.asarray(limit, dtype=float), (4,)).copy()
+        if np.any(~(self.u_limit > 0)):
+            raise ConfigError(f"u_limit = {u_limit!r}: must be > 0")
+        self.use_midpoint = bool(midpoint)
+        u0 = np.zeros(4) if u0 is None else np.asarray(u0, dtype=float).reshape(4)
+
+        self._x_hat = self.DeclareVectorInputPort("x_hat", 8)
+        self._x_ref = self.DeclareVectorInputPort("x_ref", 8)
+        self._a_ref = self.DeclareVectorInputPort("a_ref", 4)
+        self._u = self.DeclareDiscreteState(u0)
+        self._V = self.DeclareDiscreteState(1)
+        self._nc = len(self.COUNTERS)
+        self.Counters = namedview(f"{type(self).__name__}Counters", self.COUNTERS)
+        law0 = np.zeros(law_state_size) if law_state0 is None else np.asarray(law_state0, float).ravel()
+        if law0.size != law_state_size:
+            raise ConfigError(f"law_state0 has {law0.size} values, law_state_size is {law_state_size}")
+        self._memory = self.DeclareDiscreteState(np.concatenate([np.zeros(4 + self._nc), law0]))
+        self.DeclareStateOutputPort("u", self._u)
+        self.DeclareStateOutputPort("V", self._V)
+        self.DeclarePeriodicDiscreteUpdateEvent(period_sec=self.Ts, offset_sec=0.0, update=self._update)
+
+    # ---------------------------------------------------------------- the law
+    def control(self, x_hat, x_ref, a_ref):  # pragma: no cover - interface
+        """(u, V): the torque (4) before masking and clamping, and the Lyapunov function."""
+        raise NotImplementedError
+
+    def law(self, x_hat, x_ref, a_ref, a_prev, u_prev, law_state, counters):
+        """(u, V) at t_k. ``a_prev`` is the previous update's a_ref (None at the first update),
+        ``u_prev`` the torque held until now, ``law_state`` this controller's own state
+        (a writable view, stored after the update), ``counters`` the writable named counters.
+        The default: :meth:`control` at the middle of the hold interval."""
+        if self.use_midpoint and a_prev is not None:
+            x_hat, x_ref, a_ref = self.midpoint(x_hat, x_ref, a_ref, a_prev, u_prev)
+        return self.control(x_hat, x_ref, a_ref)
+
+    def _update(self, context, discrete_state):
+        x_hat = self._x_hat.Eval(context)
+        x_ref = self._x_ref.Eval(context)
+        a_ref = self._a_ref.Eval(context)
+        state = context.get_discrete_state()
+        u_prev = state.get_vector(self._u).get_value()
+        V_prev = state.get_vector(self._V).get_value()[0]
+        memory = state.get_vector(self._memory).get_value().copy()
+        counters = self.Counters(memory[4:4 + self._nc])
+        counters.updates += 1
+        a_prev = None if counters.updates == 1 else memory[:4].copy()
+        with np.errstate(all="ignore"):  # a non-finite estimate is caught below, not warned about
+            u, V = self.law(x_hat, x_ref, a_ref, a_prev, u_prev, memory[4 + self._nc:], counters)
+        u = np.where(self.actuated, np.asarray(u, dtype=float), 0.0)
+        if not np.all(np.isfinite(u)):
+            counters.nonfinite_outputs += 1
+            u = u_prev.copy() if np.all(np.isfinite(u_prev)) else np.zeros(4)
+        clipped = np.clip(u, -self.u_limit, self.u_limit)
+        if np.any(clipped != u):
+            counters.saturated_updates += 1
+        V = float(V) if np.isfinite(V) else (V_prev if np.isfinite(V_prev) else 0.0)
+        memory[:4] = a_ref
+        discrete_state.get_mutable_vector(self._u).SetFromVector(clipped)
+        discrete_state.get_mutable_vector(self._V).SetFromVector([V])
+        discrete_state.get_mutable_vector(self._memory).SetFromVector(memory)
+
+    def midpoint(self, x_hat, x_ref, a_ref, a_prev, u_prev):
+        """(x, x_ref, a_ref) half a period ahead, at t_k + Ts/2: x + Ts/2 x'(x, u_prev) on the
+        model, the reference by its Taylor expansion, a_ref + (a_ref - a_prev) / 2."""
+        h = 0.5 * self.Ts
+        q_d, v_d = split(x_ref)
+        x_ref_mid = join(q_d + h * v_d + 0.5 * h * h * a_ref, v_d + h * a_ref)
+        x_mid = x_hat + h * self.model.xdot(x_hat, u_prev)
+        return x_mid, x_ref_mid, a_ref + 0.5 * (a_ref - a_prev)
+
+    # ---------------------------------------------------------------- inspection
+    def counters(self, context) -> dict:
+        """The run-time counters (name -> count) from this system's (sub)context."""
+        memory = context.get_discrete_state(self._memory).get_value()
+        return {name: int(v) for name, v in zip(self.COUNTERS, memory[4:4 + self._nc])}
+
+    def law_state(self, context) -> np.ndarray:
+        """This controller's own state (a copy) from its (sub)context."""
+        return context.get_discrete_state(self._memory).get_value()[4 + self._nc:].copy()
+
+    def closed_loop_jacobian(self, x, h: float = 1e-6) -> np.ndarray:
+        """d/dx of the continuous closed loop x' = f(x) + g(x) u(x, x_ref, 0) about the rest
+        point x_ref = (q, 0) of ``x``, on the model, by central differences (paper order)."""
+        x_ref = join(split(np.asarray(x, dtype=float))[0], np.zeros(4))
+
+        def rhs(xi):
+            u, _ = self.control(xi, x_ref, np.zeros(4))
+            return self.model.xdot(xi, np.where(self.actuated, u, 0.0))
+
+        J = np.empty((8, 8))
+        for i in range(8):
+            d = np.zeros(8)
+            d[i] = h
+            J[:, i] = (rhs(x_ref + d) - rhs(x_ref - d)) / (2 * h)
+        return J
+
+    def check_feasible(self, x, u=None, max_pole_ts: float = 0.5) -> float:
+        """Raise ``ConfigError`` if the fastest closed-loop pole p at rest at ``x`` gives
+        |p| Ts > ``max_pole_ts`` (a loop sampled at Ts cannot follow it); returns |p| [rad/s].
+        ``u`` is accepted for the H-inf controller's signature and ignored."""
+        poles = np.linalg.eigvals(self.closed_loop_jacobian(x))
+        return check_sampled_pole(float(np.abs(poles).max()), self.Ts, max_pole_ts, "lower the gains or shorten Ts")
+
+
+def check_sampled_pole(fastest: float, Ts: float, max_pole_ts: float, remedy: str) -> float:
+    """Raise ConfigError when the fastest closed-loop pole times Ts exceeds ``max_pole_ts``."""
+    if fastest * Ts > max_pole_ts:
+        raise ConfigError(
+            f"the fastest closed-loop pole ({fastest:.4g} rad/s) times Ts = {Ts:g} s is "
+            f"{fastest * Ts:.3g} > {max_pole_ts}: the sampled loop would be unstable; {remedy}")
+    return fastest

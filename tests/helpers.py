@@ -1,0 +1,33 @@
+"""Helpers shared by the controller tests (imported as ``helpers``: pytest puts tests/ on
+sys.path)."""
+
+import numpy as np
+
+X_HAT = np.array([0.31, 0.2, 0.52, -0.1, 0.11, 0.01, 0.21, 0.3])
+X_REF = np.array([0.30, 0.05, 0.50, 0.02, 0.10, -0.01, 0.20, 0.1])
+A_REF = np.array([0.1, -0.2, 0.05, 0.3])
+SETPOINTS = [f"setpoint{i}" for i in range(1, 9)]
+
+
+def fixed_context(controller, x_hat=X_HAT, x_ref=X_REF, a_ref=A_REF):
+    """The controller's default context with its three inputs fixed."""
+    context = controller.CreateDefaultContext()
+    controller.GetInputPort("x_hat").FixValue(context, x_hat)
+    controller.GetInputPort("x_ref").FixValue(context, x_ref)
+    controller.GetInputPort("a_ref").FixValue(context, a_ref)
+    return context
+
+
+def after_update(controller, context):
+    """A copy of ``context`` after one periodic update."""
+    after = context.Clone()
+    after.SetDiscreteState(controller.EvalUniquePeriodicDiscreteUpdate(context))
+    return after
+
+
+def one_update(controller, context):
+    """(u, V, counters) after one periodic update from ``context``, read through the ports and
+    the named counters."""
+    after = after_update(controller, context)
+    return (controller.GetOutputPort("u").Eval(after).copy(), controller.GetOutputPort("V").Eval(after)[0],
+            controller.counters(after))

@@ -1,0 +1,109 @@
+"""The contract every registered controller keeps, tested once over the registry (issue #12):
+named ports, zero-order hold, the non-finite guard, clamping, named counters, and that the
+one builder wires it with the filter."""
+
+import numpy as np
+import pytest
+from helpers import A_REF, X_HAT, X_REF, fixed_context, one_update
+
+from scara_drake import registry
+from scara_drake.closed_loop import build_closed_loop
+from scara_drake.errors import ScenarioError
+from scara_drake.systems.held_torque import BASE_COUNTERS, HeldTorqueController
+
+NAMES = registry.names()
+
+
+@pytest.fixture(params=NAMES)
+def controller(request, model):
+    return registry.create(request.param, model, Ts=1e-3, options={"u0": [1.0, 2.0, 24.0, 0.0]})
+
+
+def test_the_registry_lists_the_package_controllers():
+    assert NAMES[0] == "hinf"  # the default, first in every listing
+    assert {"hinf", "hinf-printed", "flatness", "computed-torque", "lqr", "pd"} <= set(NAMES)
+
+
+def test_ports_hold_and_period(controller):
+    assert isinstance(controller, HeldTorqueController)
+    inputs = [controller.get_input_port(i) for i in range(controller.num_input_ports())]
+    outputs = [controller.get_output_port(i) for i in range(controller.num_output_ports())]
+    assert [(p.get_name(), p.size()) for p in inputs] == [("x_hat", 8), ("x_ref", 8), ("a_ref", 4)]
+    assert [(p.get_name(), p.size()) for p in outputs] == [("u", 4), ("V", 1)]
+    # zero-order hold: u and V are states, so there is no direct feedthrough
+    assert not controller.HasAnyDirectFeedthrough()
+    period = controller.GetUniquePeriodicDiscreteUpdateAttribute()
+    assert period.period_sec() == 1e-3 and period.offset_sec() == 0.0
+    context = fixed_context(controller)
+    np.testing.assert_array_equal(controller.GetOutputPort("u").Eval(context), [1.0, 2.0, 24.0, 0.0])  # u0
+
+
+def test_one_update_counts_and_names_its_counters(controller):
+    u, V, counters = one_update(controller, fixed_context(controller))
+    assert set(BASE_COUNTERS) <= set(counters)
+    assert counters["updates"] == 1 and counters["nonfinite_outputs"] == 0
+    assert np.all(np.isfinite(u)) and np.isfinite(V)
+    assert not np.array_equal(u, [1.0, 2.0, 24.0, 0.0])  # the law acted
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_nonfinite_estimate_keeps_the_last_finite_torque(controller, bad):
+    x_bad = X_HAT.copy()
+    x_bad[3] = bad
+    u, V, counters = one_update(controller, fixed_context(controller, x_hat=x_bad))
+    np.testing.assert_array_equal(u, [1.0, 2.0, 24.0, 0.0])
+    assert np.isfinite(V) and counters["nonfinite_outputs"] == 1
+
+
+def test_torque_is_clamped_to_the_effort_limits(controller, model):
+    far = X_REF.copy()
+    far[0] += 3.0  # Kp e = 300 rad/s^2 on the shoulder: ~690 N m > 150 N m
+    far[4] += 0.2
+    u, _, counters = one_update(controller, fixed_context(controller, x_hat=far))
+    limit = np.array(model.params.effort_limit)
+    assert np.all(np.abs(u) <= limit) and np.isclose(np.abs(u) / limit, 1.0).any()
+    assert counters["saturated_updates"] == 1
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_the_builder_wires_it_with_the_filter(name):
+    loop = build_closed_loop(controller=name, log=False)
+    assert type(loop.controller) is registry.get(name).resolve_factory()
+    assert loop.estimator.get_name() == "hinf_kalman_filter"
+    simulator = loop.create_simulator()
+    simulator.AdvanceTo(0.0105)  # samples at 0, 1, ..., 10 ms
+    counters = loop.counters(simulator.get_context())
+    assert counters["controller_updates"] == 11 and counters["kf_updates"] == 11
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_unknown_option_is_named(name, model):
+    with pytest.raises(ScenarioError, match=f"controller '{name}': unknown option.*no_such_gain"):
+        registry.create(name, model, Ts=1e-3, options={"no_such_gain": 1.0})
+
+
+def test_unknown_controller_lists_the_choices():
+    with pytest.raises(ScenarioError, match="unknown controller 'nope'; choose one of hinf, "):
+        registry.get("nope")
+
+
+def test_a_controller_instance_is_accepted(model):
+    from scara_drake.systems.baselines import PdGravityController
+
+    mine = PdGravityController(model, omega=8.0, name="my_pd")
+    loop = build_closed_loop("setpoint1", controller=mine, log=False)
+    assert loop.controller is mine
+    with pytest.raises(ScenarioError, match="has no input port 'x_hat'"):
+        from pydrake.systems.primitives import ConstantVectorSource
+
+        build_closed_loop(controller=ConstantVectorSource(np.zeros(4)), log=False)
+
+
+def test_a_ref_is_an_input_of_every_law(controller):
+    """The reference acceleration enters every law with feedforward (the feedback-only LQR and
+    PD ignore it): changing it changes u, or the controller is one of those two."""
+    u1, _, _ = one_update(controller, fixed_context(controller))
+    u2, _, _ = one_update(controller, fixed_context(controller, a_ref=A_REF + 1.0))
+    feedback_only = type(controller).__name__ in ("LqrController", "PdGravityController") or \
+        getattr(controller, "law_name", "") == "paper"
+    assert feedback_only == np.array_equal(u1, u2)

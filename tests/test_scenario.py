@@ -1,0 +1,200 @@
+"""Scenarios (typed Drake YAML) and the composable station (issue #12).
+
+Every run is a Scenario: loaded and saved with Drake's yaml_load_typed/yaml_dump_typed,
+validated with messages that name the field and the rule, and its robot and initial state
+are the built diagram's defaults."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+from pydrake.systems.analysis import Simulator, SimulatorConfig
+from pydrake.systems.framework import DiagramBuilder
+
+from scara_drake import registry
+from scara_drake.closed_loop import build_closed_loop, connect_loop, make_estimator
+from scara_drake.errors import ScaraError, ScenarioError
+from scara_drake.reference import setpoint_names
+from scara_drake.scenario import (
+    RobotConfig,
+    Scenario,
+    load_scenario,
+    packaged_scenarios,
+    resolve_scenario,
+)
+from scara_drake.simulate import simulate
+from scara_drake.station import add_scara_station
+from scara_drake.systems.reference_source import ReferenceSource
+
+PERTURBED = """
+# a user's file: two named scenarios
+heavy:
+  description: arm 2 60 % heavier, 1.5 kg payload
+  reference: setpoint2
+  duration_s: 0.4
+  robot: {payload_kg: 1.5, scale: {m2: 1.6}}
+light:
+  reference: setpoint5
+  controller: computed-torque
+  controller_options: {omega: 12.0}
+"""
+
+
+def test_round_trip_through_drake_yaml():
+    scenario = Scenario(reference="setpoint4", duration_s=2.5, controller="flatness",
+                        controller_options={"K1": 4.0, "K2": [20.0, 20.0, 25.0, 20.0]}, noise_std=2e-5, seed=9,
+                        faults=["spike:joint=3:t=1.2:value=0.05"], robot=RobotConfig(payload_kg=0.5, scale={"b2": 1.3}),
+                        initial_q=[0.1, 0.2, 0.05, 0.0],
+                        simulator_config=SimulatorConfig(integration_scheme="runge_kutta3", max_step_size=1e-3,
+                                                         use_error_control=False))
+    again = load_scenario(data=scenario.to_yaml())
+    assert again == scenario
+    assert again.to_yaml() == scenario.to_yaml()
+
+
+def test_defaults_are_the_cli_defaults():
+    """One default per setting: the API's Scenario() is what the CLI runs (noise 1e-5...)."""
+    s = Scenario()
+    assert (s.controller, s.noise_std, s.seed, s.Ts) == ("hinf", 1e-5, 0, 1e-3)
+    assert s.simulator_config.max_step_size == 5e-4 and not s.simulator_config.use_error_control
+
+
+def test_packaged_scenarios_cover_the_paper_tests():
+    packaged = packaged_scenarios()
+    for name in setpoint_names():
+        assert packaged[name].reference == name and packaged[name].description
+    assert packaged["setpoint3_m2_plus60"].robot.scale == {"m2": 1.6}
+    assert resolve_scenario("setpoint3") == packaged["setpoint3"]
+
+
+def test_a_file_of_named_scenarios(tmp_path):
+    path = tmp_path / "mine.yaml"
+    path.write_text("\ufeff" + PERTURBED, encoding="utf-8")  # a spreadsheet's BOM is accepted
+    heavy = load_scenario(path, scenario_name="heavy")
+    assert heavy.robot == RobotConfig(payload_kg=1.5, scale={"m2": 1.6})
+    assert resolve_scenario(f"{path}:light").controller_options == {"omega": 12.0}
+    with pytest.raises(ScenarioError, match=r"holds 2 scenarios \(heavy, light\): choose one with FILE.yaml:NAME"):
+        load_scenario(path)
+    with pytest.raises(ScenarioError, match="has no scenario 'medium'; it holds heavy, light"):
+        load_scenario(path, scenario_name="medium")
+
+
+def test_scenarios_are_frozen():
+    s = Scenario()
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        s.seed = 3
+    assert s.replace(seed=3).seed == 3 and s.seed == 0
+    with pytest.raises(ScenarioError, match="has no field.*sede"):
+        s.replace(sede=3)
+
+
+@pytest.mark.parametrize("text,message", [
+    ("{duration_s: 1e308}", "scenario field duration_s = 1e+308: must be > 0 and <= 86400 s"),
+    ("{duration_s: -1}", "scenario field duration_s = -1.0: must be > 0"),
+    ("{Ts: abc}", "scenario field Ts = 'abc': must be a number"),
+    ("{Ts: 0}", "scenario field Ts = 0.0: the sampling period must be within"),
+    ("{noise_std: .nan}", "scenario field noise_std = nan: must be finite"),
+    ("{seed: -1}", "scenario field seed = -1: must be an integer in [0, "),
+    ("{seed: 1.5}", "scenario field seed = 1.5: must be an integer"),
+    ("{controller: nope}", "unknown controller 'nope'; choose one of hinf"),
+    ("{robot: {payload_kg: 1e30}}", "scenario field robot.payload_kg = 1e+30: must be within [0, 50] kg"),
+    ("{robot: {scale: {m2: 0}}}", "scenario field robot.scale.m2 = 0.0: the factor must be > 0"),
+    ("{robot: {scale: {l1: 1.1}}}", "scenario field robot.scale.l1 = 1.1: unknown parameter"),
+    ("{estimator: {gate: 0}}", "scenario field estimator.gate = 0.0: the innovation gate"),
+    ("{initial_q: [1, 2]}", "scenario field initial_q = [1.0, 2.0]: four finite joint positions"),
+    ("{faults: [sensor-nan]}", "fault 'sensor-nan': 'sensor-nan' needs joint=1..4"),
+    ("{bogus: 1}", "unknown scenario field(s) bogus"),
+    ("[1, 2]", "a scenario is a YAML mapping, got list"),
+    ("{reference: [1}", "not valid YAML"),
+    ("{simulator_config: {max_step_size: 0}}", "scenario field simulator_config.max_step_size = 0.0: must be > 0"),
+])
+def test_bad_scenarios_name_the_field_and_the_rule(text, message):
+    with pytest.raises(ScaraError) as err:
+        load_scenario(data=text)
+    assert message in str(err.value)
+
+
+def test_simulator_on_the_bare_diagram_simulates_the_scenario_robot():
+    """Simulator(loop.diagram) with Drake's own default context sees the perturbed robot and
+    the initial state (the plant's defaults), not the nominal robot at q = 0."""
+    scenario = load_scenario(data=PERTURBED, scenario_name="heavy")
+    loop = build_closed_loop(scenario)
+    simulator = Simulator(loop.diagram)
+    plant, context = loop.plant, loop.plant.GetMyContextFromRoot(simulator.get_context())
+    assert plant.GetBodyByName("arm2").get_mass(context) == pytest.approx(8.0)
+    assert plant.GetBodyByName("tool").get_mass(context) == pytest.approx(2.5)
+    np.testing.assert_array_equal(plant.GetPositions(context), loop.x0[0::2])
+    x_hat0 = loop.estimator.GetOutputPort("x_hat_latched").Eval(loop.estimator.GetMyContextFromRoot(
+        simulator.get_context()))
+    np.testing.assert_array_equal(x_hat0, loop.x0)
+    # the bare Simulator and the project's one integrate the same robot: they agree to the
+    # difference of their integrators (Drake's default RK3 with error control vs fixed steps)
+    simulator.AdvanceTo(0.2)
+    mine = loop.create_simulator()
+    mine.AdvanceTo(0.2)
+    q_bare = plant.GetPositions(plant.GetMyContextFromRoot(simulator.get_context()))
+    q_mine = plant.GetPositions(plant.GetMyContextFromRoot(mine.get_context()))
+    assert np.abs(q_bare - q_mine).max() < 1e-6  # measured 1e-8
+
+
+def test_scenario_yaml_beside_a_result_reruns_it_exactly(tmp_path):
+    scenario = load_scenario(data=PERTURBED, scenario_name="heavy").replace(noise_std=1e-4, seed=4)
+    first = simulate(scenario, out=tmp_path / "a", figures=False)
+    again = simulate(load_scenario(tmp_path / "a" / "scenario.yaml"), figures=False)
+    for name in ("x", "x_hat", "u", "V"):
+        np.testing.assert_array_equal(getattr(first, name), getattr(again, name))
+
+
+def test_a_perturbed_scenario_file_runs_through_every_command(tmp_path, cli):
+    """Issue #12's "done when": simulate --scenario, reproduce and montecarlo take the same file."""
+    path = tmp_path / "mine.yaml"
+    path.write_text(PERTURBED)
+    done = cli("simulate", "--scenario", f"{path}:heavy", "--out", tmp_path / "sim", "--duration", "0.2")
+    assert done.code == 0, done.err
+    saved = load_scenario(tmp_path / "sim" / "scenario.yaml")
+    assert saved.robot == RobotConfig(payload_kg=1.5, scale={"m2": 1.6}) and saved.duration_s == 0.2
+    done = cli("montecarlo", "--scenario", f"{path}:heavy", "--runs", "2", "--duration", "0.2",
+               "--out", tmp_path / "mc")
+    assert done.code == 0, done.err
+    summary = (tmp_path / "mc" / "montecarlo.json").read_text()
+    assert '"m2": 1.6' not in summary  # the draws multiply the scenario's m2: never exactly 1.6
+    done = cli("reproduce", "--scenario", f"{path}:heavy", "--quick", "--variants", "pd", "--no-figures",
+               "--out", tmp_path / "rep")
+    assert done.code == 0, done.err
+    cached = list((tmp_path / "rep" / "cache").glob("*.json"))
+    assert cached and all('"payload_kg": 1.5' in p.read_text() for p in cached)
+
+
+def test_the_station_composes_the_drake_way(model):
+    """A script wires its own loop around the station, as with manipulation's station."""
+    scenario = Scenario(reference="setpoint1", controller="pd")
+    builder = DiagramBuilder()
+    station = add_scara_station(builder, scenario, q0=[0.2, 0.5, 0.06, 0.3])
+    for name, size in (("y", 4), ("x", 8), ("plant_state", 8)):
+        assert station.GetOutputPort(name).size() == size
+    assert station.GetInputPort("u").size() == 4
+    x0 = np.array([0.2, 0, 0.5, 0, 0.06, 0, 0.3, 0])
+    estimator = builder.AddSystem(make_estimator(scenario, model, x0))
+    controller = builder.AddSystem(registry.create("pd", model, scenario.Ts))
+    from scara_drake.reference import setpoint
+
+    source = builder.AddSystem(ReferenceSource(setpoint(1)))
+    connect_loop(builder, station, estimator, controller, source)
+    diagram = builder.Build()
+    simulator = Simulator(diagram)
+    simulator.AdvanceTo(3.0)
+    x = station.GetOutputPort("x").Eval(station.diagram.GetMyContextFromRoot(simulator.get_context()))
+    np.testing.assert_allclose(x[0::2], [0.5, 0.8, 0.10, 0.6], atol=5e-3)  # PD settles near setpoint1
+
+
+def test_a_piecewise_polynomial_is_a_reference():
+    from pydrake.trajectories import PiecewisePolynomial
+
+    times = [0.0, 1.0, 2.0]
+    knots = np.array([[0.0, 0.5, 0.05, 0.0], [0.3, 0.8, 0.10, 0.4], [0.2, 0.7, 0.08, 0.2]]).T
+    pp = PiecewisePolynomial.CubicShapePreserving(times, knots, zero_end_point_derivatives=True)
+    loop = build_closed_loop(reference=pp, log=False)
+    assert loop.trajectory.duration == 2.0
+    np.testing.assert_allclose(loop.x0[0::2], knots[:, 0])
+    q, qd, _ = loop.trajectory.evaluate(1.0)
+    np.testing.assert_allclose(q, knots[:, 1])
