@@ -51,9 +51,11 @@ waypoint or segment and the rule it breaks):
    move is slowed down uniformly by the factor needed (``PlanReport.stretch``).
 4. **Result** (:class:`TaskTrajectory`, a :class:`~scara_drake.reference.Trajectory`): the
    moves and the dwells as one Drake ``PiecewisePolynomial`` of quintic Hermite pieces
-   through q, qd, qdd of the smoothed composition q(s(t)) every ``fit_dt`` (1 ms): C2 (q-ddot
-   continuous everywhere, also across moves and dwells, which start and end at rest with
-   zero acceleration). ``evaluate`` plays this polynomial, ``as_piecewise_polynomial``
+   through q, qd, qdd of the smoothed composition q(s(t)), with knots where the smoothed
+   s-ddot has kinks (Toppra's knots t_k and t_k + w) and at most ``fit_dt`` (2 ms) apart:
+   C2 (q-ddot continuous everywhere, also across moves and dwells, which start and end at
+   rest with zero acceleration); it matches the composition within 3e-4 rad/s^2 in q-ddot
+   (measured on the adept cycle, 2 kg). ``evaluate`` plays this polynomial, ``as_piecewise_polynomial``
    returns it for a ``TrajectorySource``. ``report`` holds the measured numbers, including
    ``time_optimal_bound_s``: Toppra's time at margin 1.0 (same formulation, no smoothing).
 
@@ -83,7 +85,7 @@ MIN_SMOOTHING_S = 1e-3
 DEFAULT_POSITION_TOL = 1e-5    # m: fitted path vs the straight line
 DEFAULT_SINGULAR_MARGIN = 0.1  # rad: |theta2| at least this far from the stretched arm
 DEFAULT_GRID_POINTS = 100      # Toppra gridpoints per move (at least)
-DEFAULT_FIT_DT = 1e-3          # s: knot spacing of the quintic Hermite fit
+DEFAULT_FIT_DT = 2e-3          # s: largest knot spacing of the quintic Hermite fit
 CHECK_DT = 2.5e-4              # s: spacing of the limit checks along the trajectory
 MAX_COORDINATE_M = 100.0       # sanity bounds of a waypoint (the robot's reach is checked later)
 MAX_YAW_RAD = 100.0
@@ -723,6 +725,20 @@ class _TimedMove:
     def duration(self) -> float:
         return (self.profile.T + self.width) * self.stretch
 
+    def knot_times(self, max_step):
+        """Local times where the smoothed s-ddot has kinks (Toppra's knots and the same + w,
+        stretched), filled so that no step exceeds ``max_step``; steps below 1e-6 s merged."""
+        kinks = np.concatenate([self.profile.t, self.profile.t + self.width]) * self.stretch
+        t = np.unique(np.clip(np.concatenate([kinks, [0.0, self.duration]]), 0.0, self.duration))
+        keep = np.concatenate([[True], np.diff(t) > 1e-6])
+        t = t[keep]
+        t[-1] = self.duration
+        out = [t[:1]]
+        for a, b in zip(t[:-1], t[1:]):
+            n = max(1, int(math.ceil((b - a) / max_step)))
+            out.append(np.linspace(a, b, n + 1)[1:])
+        return np.concatenate(out)
+
     def s_of_t(self, t):
         """(s, sd, sdd) at local times t in [0, duration]."""
         t = np.asarray(t, float) / self.stretch
@@ -763,7 +779,7 @@ def _stretch_to_limits(tm: _TimedMove, model, v_cap, tau_cap, iterations=12):
         g = np.abs(model.gravity(q))
         dyn = np.max((np.abs(tau) - g) / np.maximum(tau_cap - g, 1e-12))
         factor = max(rv.max(), math.sqrt(max(dyn, 1.0)), 1.0 + 1e-6)
-        tm.stretch *= factor * (1.0 + 1e-4)
+        tm.stretch = float(tm.stretch * factor * (1.0 + 1e-4))
     raise PlanningError(f"move {tm.move.start} -> {tm.move.end}: could not meet the limits by slowing down "
                         f"(worst ratio {worst:.4g} after {iterations} steps)")
 
@@ -1033,7 +1049,7 @@ def plan(task, *, payload_kg: float = 0.0, payload_radius_m: float = 0.0, margin
         planning_time_s=0.0, cycle_time_s=float(pp.end_time()),
         time_optimal_bound_s=None if bound is None else float(bound + dwell_total),
         toppra_time_s=float(toppra_time + dwell_total),
-        move_durations_s=tuple(float(tm.duration) for tm in timed), stretch=tuple(tm.stretch for tm in timed),
+        move_durations_s=tuple(float(tm.duration) for tm in timed), stretch=tuple(float(tm.stretch) for tm in timed),
         grid_points=tuple(grids), ik_samples=tuple(m.samples for m in jp.moves),
         max_path_deviation_m=float(max(m.max_deviation_m for m in jp.moves)),
         worst_velocity_ratio=check.worst_velocity_ratio, worst_torque_ratio=check.worst_torque_ratio,
@@ -1066,7 +1082,7 @@ def _timeline(wps, jp, timed):
 
 def _fit_polynomial(timeline, fit_dt):
     """One PiecewisePolynomial of quintic Hermite pieces through (q, qd, qdd) of every move
-    every ~fit_dt, and constant pieces for the dwells; also the largest jump of q-ddot
+    (knots: :meth:`_TimedMove.knot_times`), and constant pieces for the dwells; also the largest jump of q-ddot
     between adjacent pieces (from the coefficients: 0 up to rounding)."""
     from pydrake.polynomial import Polynomial
     from pydrake.trajectories import PiecewisePolynomial
@@ -1080,8 +1096,7 @@ def _fit_polynomial(timeline, fit_dt):
             coeffs.append(c)
             breaks.append(t0 + d)
             continue
-        n = max(16, int(math.ceil(d / fit_dt)))
-        t = np.linspace(0.0, d, n + 1)
+        t = tm.knot_times(fit_dt)
         q, qd, qdd = tm.q_of_t(t)
         # exact rest at the ends (the smoothed profile gives 0 up to rounding)
         qd[0] = qd[-1] = qdd[0] = qdd[-1] = 0.0
