@@ -95,6 +95,7 @@ _MIN_SAMPLES = 9
 _MAX_SAMPLES = 4097
 _JOINT_NAMES = ("theta1 (shoulder)", "theta2 (elbow)", "theta3 (quill)", "theta4 (wrist)")
 _UNITS = ("rad", "rad", "m", "rad")
+_EFFORT_UNITS = ("N m", "N m", "N", "N m")
 
 
 # ====================================================================== errors
@@ -492,8 +493,9 @@ def _wrist_turns(kin, arm_yaw, task):
         i = int(np.argmax(np.abs(arm_yaw - arm_yaw[0])))
         raise WorkspaceError(
             f"task path '{task.name}': the yaw sequence turns the wrist by {span:.4g} rad (up to "
-            f"{_wp_name(i, task.waypoints[i])}), more than its range [{lo:.4g}, {hi:.4g}] rad allows "
-            "(yaw is taken literally, not modulo 2 pi)")
+            f"{_wp_name(i, task.waypoints[i])}) and no k in theta4 = theta1 + theta2 - yaw + 2 pi k keeps "
+            f"theta4 inside its limits [{lo:.4g}, {hi:.4g}] rad at every waypoint (yaw is taken literally, "
+            "not modulo 2 pi)")
     return min(candidates, key=lambda k: np.max(np.abs(arm_yaw + 2 * np.pi * k)))
 
 
@@ -508,7 +510,9 @@ def _check_samples(kin, task, a, b, kind, s, q, elbow, singular_margin, points=N
     problem = _limit_problem(kin, q)
     if problem is not None:
         k, j = problem
-        where = f" (tool point ({points[k][0]:.4g}, {points[k][1]:.4g}, {points[k][2]:.4g}) m)" if points is not None else ""
+        where = ""
+        if points is not None:
+            where = f" (tool point ({points[k][0]:.4g}, {points[k][1]:.4g}, {points[k][2]:.4g}) m)"
         hint = ""
         if j == 1:
             hint = (f"; the line passes closer than {kin.reach[0]:.4g} m to the shoulder axis, the inner reach "
@@ -993,9 +997,9 @@ def plan(task, *, payload_kg: float = 0.0, payload_radius_m: float = 0.0, margin
         if np.any(tau_toppra <= g):
             j = int(np.argmax(tau_toppra - g <= 0))
             raise PlanningError(
-                f"payload {payload_kg:g} kg: {_JOINT_NAMES[j]} needs {g[j]:.4g} to hold it against gravity, "
-                f"more than the {tau_toppra[j]:.4g} left of margin {m:g} x effort limit {params.effort_limit[j]:g} "
-                f"after the friction reserve")
+                f"payload {payload_kg:g} kg: {_JOINT_NAMES[j]} needs {g[j]:.4g} {_EFFORT_UNITS[j]} to hold it "
+                f"against gravity, more than the {tau_toppra[j]:.4g} {_EFFORT_UNITS[j]} left of margin {m:g} x "
+                f"effort limit {params.effort_limit[j]:g} {_EFFORT_UNITS[j]} after the friction reserve")
         return v_cap, tau_cap, tau_toppra
 
     v_cap, tau_cap, tau_toppra = toppra_caps(margin)
