@@ -48,7 +48,9 @@ waypoint or segment and the rule it breaks):
    |delta s-ddot| / w, and lengthens the move by exactly w. The smoothed move is checked
    with :class:`~scara_drake.model.ScaraModel` (payload included, friction included) on a
    0.25 ms grid and, if a limit is exceeded (Toppra's discretization, the averaging), the
-   move is slowed down uniformly by the factor needed (``PlanReport.stretch``).
+   move is slowed down uniformly by the factor needed (``PlanReport.stretch``); the same
+   check on the fitted polynomial (below) slows a move down again if the fit added to a peak
+   (at most 3 more fits).
 4. **Result** (:class:`TaskTrajectory`, a :class:`~scara_drake.reference.Trajectory`): the
    moves and the dwells as one Drake ``PiecewisePolynomial`` of quintic Hermite pieces
    through q, qd, qdd of the smoothed composition q(s(t)), with knots where the smoothed
@@ -1035,19 +1037,20 @@ def plan(task, *, payload_kg: float = 0.0, payload_radius_m: float = 0.0, margin
     traj_name = name or jp.task.name
     description = (f"task-space path '{jp.task.name}': {len(wps)} waypoints, {len(timed)} moves, elbow {jp.elbow}, "
                    f"payload {payload_kg:g} kg, margin {margin:g}")
-    for _ in range(4):  # the polynomial fit can add a little to the exact composition's peaks
+    for attempt in range(4):  # the polynomial fit can add a little to the exact composition's peaks
         timeline = _timeline(wps, jp, timed)
         pp, jump = _fit_polynomial(timeline, fit_dt)
         traj = TaskTrajectory(traj_name, description, pp, timeline, jp, None)
         check = verify_limits(traj, payload_kg, margin, params, payload_radius_m)
-        worst = max(check.worst_velocity_ratio, check.worst_torque_ratio)
-        if worst <= 1.0:
+        if max(check.worst_velocity_ratio, check.worst_torque_ratio) <= 1.0 or attempt == 3:
             break
-        t_worst = check.velocity_time_s if check.worst_velocity_ratio >= check.worst_torque_ratio \
-            else check.torque_time_s
-        for (t0, tm, d, _) in timeline:
-            if tm is not None and t0 <= t_worst <= t0 + d:
-                tm.stretch *= math.sqrt(worst) * (1.0 + 1e-4)
+        for t0, tm, d, _ in timeline:  # slow down each move that exceeds a cap on the polynomial
+            if tm is not None:
+                t = np.linspace(t0, t0 + d, max(400, int(math.ceil(d / CHECK_DT)) + 1))
+                rv, rt, _ = _ratios(model, *traj.evaluate(t), v_cap, tau_cap)
+                factor = max(rv.max(), math.sqrt(rt.max()))
+                if factor > 1.0:
+                    tm.stretch = float(tm.stretch * factor * (1.0 + 1e-4))
     traj.report = PlanReport(
         margin=float(margin), payload_kg=float(payload_kg), elbow=jp.elbow, smoothing_s=float(smoothing_s),
         planning_time_s=0.0, cycle_time_s=float(pp.end_time()),
