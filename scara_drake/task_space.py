@@ -75,8 +75,19 @@ from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
+from pydrake.math import RigidTransform
+from pydrake.multibody.optimization import CalcGridPointsOptions, Toppra
+from pydrake.multibody.parsing import Parser
+from pydrake.multibody.plant import MultibodyPlant
+from pydrake.multibody.tree import RotationalInertia, SpatialInertia
+from pydrake.polynomial import Polynomial
+from pydrake.trajectories import PiecewisePolynomial
 
-from scara_drake.kinematics import ELBOWS, ScaraKinematics, UnreachableError
+from scara_drake.errors import ScaraError, UnreachableError
+from scara_drake.kinematics import ELBOWS, ScaraKinematics
+from scara_drake.model import ScaraModel
+from scara_drake.parameters import ModelStructureError, ScaraParameters, default_urdf_path
+from scara_drake.plant import scara_joints
 from scara_drake.reference import Trajectory
 from scara_drake.state import join
 
@@ -101,7 +112,7 @@ _EFFORT_UNITS = ("N m", "N m", "N", "N m")
 
 
 # ====================================================================== errors
-class TaskSpaceError(ValueError):
+class TaskSpaceError(ScaraError):
     """A task-space path that cannot be planned (the message names the item and the rule)."""
 
 
@@ -534,7 +545,6 @@ def _check_samples(kin, task, a, b, kind, s, q, elbow, singular_margin, points=N
 
 
 def _linear_move(kin, task, a, elbow, k_wrist, position_tol, singular_margin):
-    from pydrake.trajectories import PiecewisePolynomial
 
     b = a + 1
     wa, wb = task.waypoints[a], task.waypoints[b]
@@ -579,7 +589,6 @@ def _linear_move(kin, task, a, elbow, k_wrist, position_tol, singular_margin):
 
 
 def _joint_move(kin, task, a, b, q_wp, elbow, singular_margin, v_limit):
-    from pydrake.trajectories import PiecewisePolynomial
 
     q = q_wp[a:b + 1]
     if b == a + 1:
@@ -599,7 +608,6 @@ def _joint_move(kin, task, a, b, q_wp, elbow, singular_margin, v_limit):
 # ====================================================================== dynamics for Toppra
 @lru_cache(maxsize=8)
 def _default_params_for(urdf_key):
-    from scara_drake.parameters import ScaraParameters
 
     return ScaraParameters.from_urdf(urdf_key)
 
@@ -626,13 +634,7 @@ def toppra_plant(payload_kg: float = 0.0, payload_radius_m: float = 0.0, urdf=No
 
 
 def _build_toppra_plant(urdf, payload_kg, payload_radius_m):
-    from pydrake.math import RigidTransform
-    from pydrake.multibody.parsing import Parser
-    from pydrake.multibody.plant import MultibodyPlant
-    from pydrake.multibody.tree import RotationalInertia, SpatialInertia
 
-    from scara_drake.parameters import ModelStructureError, default_urdf_path
-    from scara_drake.plant import scara_joints
 
     path = Path(urdf) if urdf is not None else default_urdf_path()
     if not path.is_file():
@@ -927,7 +929,6 @@ def verify_limits(trajectory, payload_kg: float = 0.0, margin: float = DEFAULT_M
     """Sample ``trajectory`` every ``dt`` and compare |qd| with margin x v_limit and the
     torques of ``ScaraModel(params.with_payload(payload_kg))`` (friction included) with
     margin x effort_limit (``params``: the packaged URDF's)."""
-    from scara_drake.model import ScaraModel
 
     params = params or _default_params_for(None)
     model = ScaraModel(params.with_payload(payload_kg, payload_radius_m))
@@ -943,7 +944,6 @@ def verify_limits(trajectory, payload_kg: float = 0.0, margin: float = DEFAULT_M
 
 # ====================================================================== planning
 def _toppra_move(move: JointMove, plant, v_cap, tau_toppra, grid_points):
-    from pydrake.multibody.optimization import CalcGridPointsOptions, Toppra
 
     options = CalcGridPointsOptions(max_err=1e-3, max_iter=100, max_seg_length=0.05, min_points=grid_points)
     grid = Toppra.CalcGridPoints(move.path, options)
@@ -968,7 +968,6 @@ def plan(task, *, payload_kg: float = 0.0, payload_radius_m: float = 0.0, margin
     limits for the nominal model plus ``payload_kg``, smoothed to C2 (see the module
     docstring). ``compute_bound`` also runs Toppra at margin 1.0 for
     ``report.time_optimal_bound_s``."""
-    from scara_drake.model import ScaraModel
 
     start = time.perf_counter()
     if not (math.isfinite(margin) and 0 < margin <= 1):
@@ -1091,8 +1090,6 @@ def _fit_polynomial(timeline, fit_dt):
     """One PiecewisePolynomial of quintic Hermite pieces through (q, qd, qdd) of every move
     (knots: :meth:`_TimedMove.knot_times`), and constant pieces for the dwells; also the largest jump of q-ddot
     between adjacent pieces (from the coefficients: 0 up to rounding)."""
-    from pydrake.polynomial import Polynomial
-    from pydrake.trajectories import PiecewisePolynomial
 
     breaks = [0.0]
     coeffs = []  # (6, 4) per piece
