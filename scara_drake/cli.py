@@ -18,7 +18,7 @@ from scara_drake import __version__
 from scara_drake.errors import ScaraError
 
 #: subcommand modules under scara_drake.commands, in the order ``--help`` lists them
-COMMANDS = ("check_model", "scenarios", "simulate", "bench", "reproduce", "montecarlo", "diagrams", "meshcat")
+COMMANDS = ("check_model", "scenarios", "simulate", "cycle", "bench", "reproduce", "montecarlo", "diagrams", "meshcat")
 
 
 class CliError(ScaraError):

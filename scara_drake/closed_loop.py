@@ -38,11 +38,12 @@ from scara_drake.errors import ScenarioError
 from scara_drake.model import ScaraModel
 from scara_drake.parameters import ScaraParameters
 from scara_drake.reference import PolynomialTrajectory, Trajectory, resolve
-from scara_drake.scenario import Scenario, resolve_scenario
+from scara_drake.scenario import Scenario, TaskReference, resolve_scenario
 from scara_drake.state import join
 from scara_drake.station import Station, add_scara_station
 from scara_drake.systems.hinf_kalman_filter import HinfKalmanFilter
 from scara_drake.systems.reference_source import ReferenceSource
+from scara_drake.task_space import adept_cycle_path, load_waypoints, plan
 
 #: the ports a controller must have to be wired by :func:`connect_loop`
 CONTROLLER_INPUTS = {"x_hat": 8, "x_ref": 8, "a_ref": 4}
@@ -113,11 +114,26 @@ class ClosedLoop:
         return simulator
 
 
-def _trajectory(reference) -> Trajectory:
-    """A Trajectory from a name/CSV path, a Trajectory, or a Drake PiecewisePolynomial of the
-    four joint positions (its derivatives give the velocities and accelerations)."""
+def plan_task(task: TaskReference, scenario: Scenario) -> Trajectory:
+    """The joint reference of a task-space path: IK + Toppra (:mod:`scara_drake.task_space`)
+    for the nominal model plus the declared payload (default: the scenario robot's)."""
+    payload = task.payload_kg if task.payload_kg is not None else scenario.robot.payload_kg
+    if task.waypoints_file is not None:
+        path = load_waypoints(task.waypoints_file)
+    else:
+        path = adept_cycle_path(distance_m=task.distance_m, height_m=task.height_m, dwell_s=task.dwell_s)
+    return plan(path, payload_kg=payload, payload_radius_m=scenario.robot.payload_radius_m, margin=task.margin,
+                elbow=task.elbow, urdf=scenario.robot.urdf, name=task.name)
+
+
+def reference_trajectory(reference, scenario: Scenario) -> Trajectory:
+    """A Trajectory from a name/CSV path, a :class:`~scara_drake.scenario.TaskReference`, a
+    Trajectory, or a Drake PiecewisePolynomial of the four joint positions (its derivatives
+    give the velocities and accelerations)."""
     if isinstance(reference, PiecewisePolynomial):
         return PolynomialTrajectory.from_piecewise_polynomial(reference)
+    if isinstance(reference, TaskReference):
+        return plan_task(reference, scenario)
     return resolve(reference)
 
 
@@ -183,7 +199,7 @@ def build_closed_loop(scenario=None, *, controller=None, reference=None, referen
         scenario = scenario.replace(**overrides).validate()
     nominal = ScaraParameters.from_urdf(scenario.robot.urdf)
     model = ScaraModel(nominal)
-    trajectory = _trajectory(scenario.reference if reference is None else reference)
+    trajectory = reference_trajectory(scenario.reference if reference is None else reference, scenario)
     trajectory.check_limits(nominal)
     if scenario.initial_q is not None:
         x0 = join(scenario.initial_q, np.zeros(4))

@@ -59,7 +59,7 @@ class Run:
     def of(cls, scenario: Scenario, label: str = "", decimate: int = 5) -> "Run":
         if not (isinstance(decimate, int) and decimate >= 1):
             raise ConfigError(f"decimate = {decimate!r}: must be an integer >= 1")
-        return cls(scenario.validate().to_yaml(), label or scenario.description or scenario.reference, decimate)
+        return cls(scenario.validate().to_yaml(), label or scenario.description or scenario.reference_name, decimate)
 
     @property
     def scenario(self) -> Scenario:
@@ -80,7 +80,7 @@ class Run:
 def describe(scenario: Scenario) -> dict:
     """The fields tables and summaries select runs by (JSON-able)."""
     scale = dict(scenario.robot.scale)
-    return {"controller": scenario.controller, "reference": scenario.reference, "seed": scenario.seed,
+    return {"controller": scenario.controller, "reference": scenario.reference_name, "seed": scenario.seed,
             "noise_std": scenario.noise_std, "duration_s": scenario.duration_s,
             "m2_change": round(scale.get("m2", 1.0) - 1.0, 12), "scale": scale,
             "payload_kg": scenario.robot.payload_kg, "faults": list(scenario.faults)}

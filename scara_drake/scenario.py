@@ -127,6 +127,37 @@ class EstimatorConfig(_Frozen):
     resync_after: int = 5
 
 
+@dataclass(eq=True)
+class TaskReference(_Frozen):
+    """A tool path in Cartesian space, turned into a joint reference by the closed-form IK
+    and Drake's Toppra within ``margin`` x the URDF's velocity and effort limits
+    (:mod:`scara_drake.task_space`). In YAML: ``reference: {waypoints_file: path.csv}``, or
+    ``reference: {}`` for the standard cycle.
+
+    Attributes:
+        waypoints_file: a CSV of tool waypoints with header ``x,y,z,yaw`` (m, rad; optional
+            columns ``move`` = linear|joint and ``dwell_s``); None: the standard SCARA cycle
+            (up ``height_m``, across ``distance_m``, down, a ``dwell_s`` hold, and back).
+        distance_m, height_m, dwell_s: the standard cycle's stroke, lift and place dwell.
+        margin: the fraction of the velocity and effort limits the plan may use (the rest is
+            the feedback's headroom).
+        payload_kg: the payload declared to the planner (None: the robot's ``payload_kg``).
+        elbow: the arm's branch for the whole path: auto, up or down.
+    """
+
+    waypoints_file: str | None = None
+    distance_m: float = 0.305
+    height_m: float = 0.025
+    dwell_s: float = 0.05
+    margin: float = 0.8
+    payload_kg: float | None = None
+    elbow: str = "auto"
+
+    @property
+    def name(self) -> str:
+        return Path(self.waypoints_file).stem if self.waypoints_file else "standard_cycle"
+
+
 def _default_simulator_config() -> SimulatorConfig:
     # fixed-step RK3 at Ts/2: ~1e-10 rad against a 1e-12-accurate reference over 10 s
     # (docs/DEVELOPERS.md "Integration"); the torque is constant between samples
@@ -140,8 +171,9 @@ class Scenario(_Frozen):
 
     Attributes:
         description: one line, for listings.
-        reference: a packaged setpoint test (``setpoint1`` .. ``setpoint8``) or a CSV file
-            with header ``t,q1,q2,q3,q4`` (s; rad, rad, m, rad).
+        reference: a packaged setpoint test (``setpoint1`` .. ``setpoint8``), a CSV file
+            with header ``t,q1,q2,q3,q4`` (s; rad, rad, m, rad), or a :class:`TaskReference`
+            (a mapping: tool waypoints or the standard cycle, planned in task space).
         duration_s: seconds to simulate (None: the reference's own duration, else 10 s).
         controller: a registry name (:mod:`scara_drake.registry`).
         controller_options: keyword arguments of the controller (they update the registry
@@ -159,7 +191,7 @@ class Scenario(_Frozen):
     """
 
     description: str = ""
-    reference: str = "setpoint1"
+    reference: TaskReference | str = "setpoint1"
     duration_s: float | None = None
     controller: str = "hinf"
     controller_options: dict[str, list[float] | float | bool | int | str] = field(default_factory=dict)
@@ -195,8 +227,18 @@ class Scenario(_Frozen):
         def bad(name, value, rule):
             raise ScenarioError(f"scenario field {name} = {value!r}: {rule}")
 
-        if not isinstance(self.reference, str) or not self.reference.strip():
-            bad("reference", self.reference, "a setpoint name (setpoint1..setpoint8) or a CSV file")
+        if isinstance(self.reference, TaskReference):
+            t = self.reference
+            for name, value, lo, hi in (("distance_m", t.distance_m, 1e-3, 2.0), ("height_m", t.height_m, 0.0, 1.0),
+                                        ("dwell_s", t.dwell_s, 0.0, 3600.0), ("margin", t.margin, 1e-3, 1.0)):
+                if not (_finite(value) and lo <= value <= hi) or (name in ("distance_m", "margin") and value <= 0):
+                    bad(f"reference.{name}", value, f"must be within [{lo:g}, {hi:g}]")
+            if t.payload_kg is not None and not (_finite(t.payload_kg) and 0 <= t.payload_kg <= MAX_PAYLOAD_KG):
+                bad("reference.payload_kg", t.payload_kg, f"must be within [0, {MAX_PAYLOAD_KG:g}] kg")
+            if t.elbow not in ("auto", "up", "down"):
+                bad("reference.elbow", t.elbow, "choose one of auto, up, down")
+        elif not isinstance(self.reference, str) or not self.reference.strip():
+            bad("reference", self.reference, "a setpoint name (setpoint1..setpoint8), a CSV file or a task mapping")
         if self.duration_s is not None and not (_finite(self.duration_s) and 0 < self.duration_s <= MAX_DURATION_S):
             bad("duration_s", self.duration_s, f"must be > 0 and <= {MAX_DURATION_S:g} s")
         registry.get(self.controller)
@@ -241,6 +283,11 @@ class Scenario(_Frozen):
         return self
 
     # ------------------------------------------------------------------ derived values
+    @property
+    def reference_name(self) -> str:
+        """The reference as a name: the setpoint or CSV file, or the task path's name."""
+        return self.reference.name if isinstance(self.reference, TaskReference) else self.reference
+
     def true_params(self, nominal=None):
         """The simulated robot's :class:`~scara_drake.parameters.ScaraParameters`: the URDF's
         (or ``nominal``), scaled by ``robot.scale``, with ``robot.payload_kg``."""
@@ -289,6 +336,8 @@ def _check_types(doc, schema, prefix: str = "") -> None:
     for key, value in doc.items():
         kind = types.get(key)
         name = f"{prefix}{key}"
+        if key == "reference" and isinstance(value, dict):
+            kind = TaskReference
         if dataclasses.is_dataclass(kind) and kind is not SimulatorConfig:
             if not isinstance(value, dict):
                 raise ScenarioError(f"scenario field {name} = {value!r}: must be a mapping of {kind.__name__} fields")

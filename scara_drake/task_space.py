@@ -852,6 +852,7 @@ class TaskTrajectory(Trajectory):
         q0 = joint_path.q_waypoints[0]
         self.x0 = join(q0, np.zeros(4))
         self.move_intervals = tuple((t0, t0 + d) for t0, tm, d, _ in timeline if tm is not None)
+        self.dwell_intervals = tuple((t0, t0 + d) for t0, tm, d, _ in timeline if tm is None and d > 0)
 
     @property
     def task(self) -> TaskPath:

@@ -49,6 +49,7 @@ SLIDER_MODES = ("cartesian", "joint")
 JOINT_SLIDERS = ("theta1 shoulder [rad]", "theta2 elbow [rad]", "theta3 quill [m]", "theta4 wrist [rad]")
 CARTESIAN_SLIDERS = ("tool x [m]", "tool y [m]", "tool z [m]", "tool yaw [rad]")
 FLIP_BUTTON = "flip elbow"
+CYCLE_TEST = "cycle"  # the packaged standard pick-and-place cycle (button "run cycle", key C)
 QUIT_BUTTON = "quit"
 TRAIL_PATH = "/teleop/trail"
 TARGET_PATH = "/teleop/target"
@@ -210,12 +211,12 @@ class TeleopSession:
         self.loop.controller.check_feasible(self.loop.x0)  # as simulate() does: fail early, with a message
         self.loop.estimator.check_theta(self.loop.x0)
         self.simulator = self._simulator(self.loop)
-        self.tests_available = setpoint_names()
+        self.tests_available = setpoint_names() + [CYCLE_TEST]
         packaged = packaged_scenarios()
         self._test_scenarios = {name: packaged[name] for name in self.tests_available}
         self.test_buttons = {f"run {name}": name for name in self.tests_available}
         for i, button in enumerate(self.test_buttons, start=1):
-            meshcat.AddButton(button, f"Digit{i}" if i < 10 else "")
+            meshcat.AddButton(button, "KeyC" if button == f"run {CYCLE_TEST}" else f"Digit{i}" if i < 10 else "")
         meshcat.AddButton(FLIP_BUTTON, "KeyE")
         meshcat.AddButton(QUIT_BUTTON, "KeyQ")
         self._clicks = {b: 0 for b in (*self.test_buttons, FLIP_BUTTON, QUIT_BUTTON)}

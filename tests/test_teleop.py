@@ -180,6 +180,21 @@ def test_session_tracks_the_sliders_then_runs_a_test(clean, kin):
     assert len(session.trail) == 21 + 10  # cleared when the test started: its 20 steps + start, then 10
 
 
+def test_run_cycle_button_runs_the_standard_cycle(clean, kin):
+    """The "run cycle" button (key C) runs the packaged standard cycle as ``scara-drake cycle``
+    plans it, then hands the robot back where the cycle ended (its start point A)."""
+    session = TeleopSession(clean, controller="computed-torque", realtime_rate=0.0, noise_std=0.0)
+    assert "run cycle" in session.test_buttons
+    click(clean, "run cycle")
+    report = session.run(1.0)
+    assert report.tests == ["cycle"]
+    from scara_drake.task_space import adept_cycle_path
+
+    start = adept_cycle_path().waypoints[0]
+    np.testing.assert_allclose(report.target_tool, [start.x, start.y, start.z], atol=1e-9)
+    assert np.linalg.norm(report.tool - report.target_tool) < 1e-4  # measured 1.6e-6 m
+
+
 def test_quit_button_and_realtime_pacing(clean):
     session = TeleopSession(clean, controller="computed-torque", realtime_rate=1.0)
     start = time.perf_counter()

@@ -48,3 +48,11 @@ light_corner:
   reference: setpoint3
   duration_s: 5.0
   robot: {scale: {m1: 0.4, m2: 0.4, m3: 0.4, m4: 0.4, b1: 0.5, b2: 0.5, b3: 0.5, b4: 0.5}}
+# The standard SCARA cycle of datasheets, planned in task space (scara-drake cycle).
+cycle:
+  description: "the standard cycle: up 25 mm, across 305 mm, down 25 mm, a 50 ms place dwell, and back (Toppra at 0.8 of the limits)"
+  reference: {}
+cycle_payload_2kg:
+  description: "the standard cycle carrying a 2 kg payload, declared to the planner, unknown to the controller"
+  reference: {}
+  robot: {payload_kg: 2.0}

@@ -1,0 +1,113 @@
+"""scara-drake cycle (issue #15): the standard SCARA cycle and user waypoints planned in task
+space (IK + Toppra), tracked, and reported in cycle.json and cycle.png.
+
+Measured on the nominal robot with the default controller (hinf) and noise 1e-5: cycle
+0.704 s at margin 0.8 against a time-optimal bound of 0.576 s (x1.22); tool error max
+0.049 mm, RMS 0.021 mm, 0.018 mm at the place points; peak torque 0.84 of the quill's limit.
+"""
+
+import json
+
+import numpy as np
+import pytest
+
+from scara_drake.cycle import cycle_metrics, tool_errors_mm
+from scara_drake.scenario import TaskReference, load_scenario, packaged_scenarios
+
+FIELDS = ("cycle_time_s", "time_optimal_bound_s", "max_tool_error_mm", "rms_tool_error_mm", "peak_torque_fraction",
+          "saturated", "place_errors_mm")
+
+
+@pytest.fixture(scope="module")
+def nominal(tmp_path_factory):
+    from scara_drake.cycle import run_cycle
+
+    out = tmp_path_factory.mktemp("cycle")
+    return out, run_cycle(packaged_scenarios()["cycle"], out)
+
+
+def test_the_cycle_files(nominal):
+    out, metrics = nominal
+    stored = json.loads((out / "cycle.json").read_text())
+    assert stored == metrics and set(FIELDS) <= set(stored)
+    for name in ("result.npz", "metrics.json", "scenario.yaml", "cycle.png", "errors.png"):
+        assert (out / name).stat().st_size > 100, name
+    assert isinstance(load_scenario(out / "scenario.yaml").reference, TaskReference)
+
+
+def test_nominal_cycle_meets_the_targets(nominal):
+    """Issue #15: max tool error <= 0.1 mm over the whole cycle, no torque beyond its limit,
+    cycle time within 30 % of the time-optimal bound."""
+    _, m = nominal
+    assert m["finite"] and not m["saturated"]
+    assert m["max_tool_error_mm"] <= 0.1  # measured 0.049
+    assert max(m["peak_torque_fraction"].values()) < 1.0  # measured 0.84 (quill)
+    assert m["cycle_time_s"] <= 1.3 * m["time_optimal_bound_s"]  # measured x1.22
+    assert m["cycle_time_s"] > m["time_optimal_bound_s"]  # margin 0.8 is slower than the bound
+    assert len(m["place_errors_mm"]) == 2 and m["max_place_error_mm"] <= 0.1
+
+
+def test_cycle_metrics_by_hand():
+    """The tool error is |FK(x) - FK(x_ref)| in mm; the place errors sit at the dwell ends."""
+    from types import SimpleNamespace
+
+    from scara_drake.kinematics import ScaraKinematics
+
+    kin = ScaraKinematics.from_urdf()
+    t = np.arange(0, 1.0, 1e-3)
+    x_ref = np.zeros((len(t), 8))
+    x_ref[:, 2] = 1.0
+    x = x_ref.copy()
+    x[:, 4] += 1e-4  # the quill 0.1 mm above its reference
+    result = SimpleNamespace(t=t, x=x, x_ref=x_ref, u=np.tile([75.0, 0, 0, 0], (len(t), 1)), counters={},
+                             config={"controller": "pd", "robot": {"payload_kg": 0.0}})
+    np.testing.assert_allclose(tool_errors_mm(result, kin), 0.1, rtol=1e-9)
+    report = SimpleNamespace(time_optimal_bound_s=0.8, planning_time_s=0.1, margin=0.8, payload_kg=0.0,
+                             worst_velocity_ratio=1.0, worst_torque_ratio=1.0)
+    trajectory = SimpleNamespace(duration=1.0, report=report, dwell_intervals=((0.4, 0.45), (0.95, 1.0)))
+    m = cycle_metrics(result, trajectory, kin, [150.0, 80.0, 300.0, 10.0])
+    assert m["peak_torque_fraction"]["u1"] == pytest.approx(0.5) and not m["saturated"]
+    assert m["place_times_s"] == [0.45, 1.0] and m["max_place_error_mm"] == pytest.approx(0.1)
+    assert m["cycle_over_bound"] == pytest.approx(1.25)
+
+
+def test_cli_cycle_from_a_waypoint_file(tmp_path, cli):
+    path = tmp_path / "points.csv"
+    path.write_text("x,y,z,yaw,dwell_s\n0.40,-0.10,0.20,0.0,0\n0.40,0.10,0.20,0.0,0.05\n0.35,0.0,0.22,0.3,0\n")
+    done = cli("cycle", "--waypoints", path, "--controller", "computed-torque", "--out", tmp_path / "out")
+    assert done.code == 0, done.err
+    m = json.loads((tmp_path / "out" / "cycle.json").read_text())
+    assert m["controller"] == "computed-torque" and m["max_tool_error_mm"] < 0.5
+    assert "scara-drake cycle: computed-torque, payload 0 kg: cycle" in done.out
+
+
+@pytest.mark.parametrize("text,message", [
+    ("x,y,z\n0.4,0,0.2\n0.4,0.1,0.2\n", "header"),
+    ("x,y,z,yaw\n0.4,0,0.2,0\n", "at least 2"),
+    ("x,y,z,yaw\n0.4,0,0.2,0\n2.0,0,0.2,0\n", "reach"),
+    ("x,y,z,yaw\n0.4,0,0.2,0\n0.4,0.1,nan,0\n", "line 3"),
+])
+def test_cli_cycle_bad_waypoint_files_exit_2(tmp_path, cli, text, message):
+    path = tmp_path / "bad.csv"
+    path.write_text(text)
+    done = cli("cycle", "--waypoints", path, "--out", tmp_path / "out")
+    assert done.code == 2, done.out + done.err
+    assert done.err.startswith("scara-drake cycle: error: ") and message in done.err and "Traceback" not in done.err
+
+
+def test_cli_cycle_needs_a_task_reference(tmp_path, cli):
+    done = cli("cycle", "--scenario", "setpoint3", "--out", tmp_path)
+    assert done.code == 0  # a non-task scenario gets the standard cycle as its reference
+    done = cli("cycle", "--margin", "1.5", "--out", tmp_path)
+    assert done.code == 2 and "scenario field reference.margin = 1.5: must be within" in done.err
+
+
+def test_meshcat_replay_shows_the_path(tmp_path):
+    from scara_drake.cycle import PATH_LINE, run_cycle
+    from scara_drake.meshcat_utils import start_meshcat
+
+    meshcat = start_meshcat()
+    run_cycle(packaged_scenarios()["cycle"].replace(controller="computed-torque"), tmp_path, meshcat=meshcat,
+              figures=False)
+    assert meshcat.HasPath(PATH_LINE)
+    assert (tmp_path / "replay.html").stat().st_size > 1_000_000
