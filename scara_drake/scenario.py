@@ -24,6 +24,7 @@ fields one by one, so the classes allow it only while :func:`load_scenario` runs
 # no "from __future__ import annotations": Drake's YAML loader reads the field types at run time
 
 import dataclasses
+import functools
 import math
 import threading
 import types
@@ -421,10 +422,17 @@ def load_scenario(filename=None, data: str | None = None, scenario_name: str | N
     return scenario.validate()
 
 
-def packaged_scenarios() -> dict[str, Scenario]:
-    """The scenarios shipped with the package (name -> Scenario), in file order."""
+@functools.lru_cache(maxsize=1)
+def _packaged() -> dict:
     text = _read(_PACKAGED)
-    return {name: load_scenario(data=text, scenario_name=name) for name in scenario_names_in(text)}
+    return {name: load_scenario(data=yaml.safe_dump({name: doc}), scenario_name=name)
+            for name, doc in yaml.safe_load(text).items()}
+
+
+def packaged_scenarios() -> dict[str, Scenario]:
+    """The scenarios shipped with the package (name -> Scenario), in file order; read once per
+    process (scenarios are frozen, so they are shared)."""
+    return dict(_packaged())
 
 
 def resolve_scenario(spec) -> Scenario:

@@ -19,6 +19,7 @@ from scara_drake.errors import ScenarioError
 from scara_drake.io import atomic_savez, atomic_write_json, atomic_write_text, ensure_writable_dir
 from scara_drake.metrics import compute_metrics
 from scara_drake.plots import plot_result
+from scara_drake.systems.joint_limits import limit_counts
 
 
 @dataclass
@@ -132,11 +133,15 @@ def simulate(scenario=None, *, controller=None, reference=None, meshcat=None, ou
     _, x_ref = log("x_ref")
     _, u = log("u")
     _, V = log("V")
+    counters = loop.counters(context)
+    if loop.station.joint_limits is not None:
+        params = loop.station.nominal_params
+        counters.update(limit_counts(x[:n, 0::2], params.q_lower, params.q_upper))
     label = sc.controller if controller is None or isinstance(controller, str) else controller.get_name()
     config = {**sc.to_dict(), "controller": label, "reference": loop.trajectory.name, "duration_s": n * sc.Ts}
     result = SimulationResult(
         t=times[:n], x=x[:n], x_hat=x_hat[:n], x_ref=x_ref[:n], u=u[1:n + 1], V=V[1:n + 1, 0],
-        counters=loop.counters(context), wall_time_s=wall, config=config,
+        counters=counters, wall_time_s=wall, config=config,
         scenario_yaml=sc.replace(duration_s=n * sc.Ts).to_yaml())
     if out is not None:
         result.save(out, figures=figures)

@@ -100,7 +100,7 @@ def add_scara_station(builder, scenario, *, q0=None, meshcat=None, nominal_param
         inner.ExportInput(plant.get_actuation_input_port(), "u")
     limits = None
     if scenario.joint_limits and scenario.plant_time_step == 0:  # a discrete plant enforces them itself
-        limits = inner.AddSystem(JointLimitForces(ScaraModel(nominal), Ts=scenario.Ts))
+        limits = inner.AddSystem(JointLimitForces(ScaraModel(nominal)))
         inner.Connect(plant.get_state_output_port(), limits.GetInputPort("plant_state"))
         inner.Connect(limits.GetOutputPort("generalized_force"), plant.get_applied_generalized_force_input_port())
     visualizer = None
