@@ -218,7 +218,8 @@ def build_closed_loop(scenario=None, *, controller=None, reference=None, referen
         controller = registry.create(scenario.controller, model, scenario.Ts, scenario.controller_options)
     _check_controller(controller)
     builder.AddSystem(controller)
-    source = builder.AddSystem(reference_source if reference_source is not None else ReferenceSource(trajectory))
+    source = builder.AddSystem(reference_source if reference_source is not None
+                               else ReferenceSource(trajectory, scenario.Ts))
     connect_loop(builder, station, estimator, controller, source)
 
     loggers = {}

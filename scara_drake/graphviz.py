@@ -22,6 +22,8 @@ from scara_drake.closed_loop import build_closed_loop
 from scara_drake.io import atomic_write_text, ensure_writable_dir
 
 GRAPHVIZ_OPTIONS = {"scara_station/scara_plant/split": "I/O"}
+#: the loop, the station's and the reference's parts; the joint stops' primitives stay one box
+MAX_DEPTH = 2
 _IDS = re.compile(r"(?<=\bdigraph _)\d+|(?<=\bcluster)\d+|(?<=\bclusters)\d+(?=in\b|out\b)"
                   r"|(?<=\bs)\d+(?=in\b|out\b|\b)")
 
@@ -58,7 +60,7 @@ def normalize_dot(text: str) -> str:
 def closed_loop_dot(controller: str) -> str:
     """The normalized Graphviz text of the closed loop with ``controller``."""
     loop = build_closed_loop(controller=controller, log=False)
-    return normalize_dot(loop.diagram.GetGraphvizString(options=GRAPHVIZ_OPTIONS))
+    return normalize_dot(loop.diagram.GetGraphvizString(max_depth=MAX_DEPTH, options=GRAPHVIZ_OPTIONS))
 
 
 def available_diagrams() -> dict:

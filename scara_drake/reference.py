@@ -150,6 +150,11 @@ class Trajectory:
     def evaluate(self, t):  # pragma: no cover - interface
         raise NotImplementedError
 
+    def piecewise_polynomial(self):
+        """The positions as a Drake PiecewisePolynomial (4 x 1), if the reference is one (then
+        a C++ TrajectorySource plays it); None for an analytic reference."""
+        return None
+
     def state(self, t):
         """x_ref(t) in the paper's state order (eq. 11)."""
         q, qd, _ = self.evaluate(t)
@@ -215,9 +220,7 @@ class PolynomialTrajectory(Trajectory):
         order); velocities and accelerations are its derivatives, held at rest outside its span."""
         return cls(name, description=description or "a PiecewisePolynomial", polynomial=polynomial)
 
-    @property
-    def polynomial(self):
-        """The Drake ``PiecewisePolynomial`` of the positions."""
+    def piecewise_polynomial(self):
         return self._pp
 
     def evaluate(self, t):

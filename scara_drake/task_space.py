@@ -863,6 +863,8 @@ class TaskTrajectory(Trajectory):
         ``derivative(2)`` give qd, qdd), e.g. for a ``TrajectorySource``."""
         return self._pp
 
+    piecewise_polynomial = as_piecewise_polynomial
+
     def evaluate(self, t):
         if np.ndim(t) == 0:
             tc = min(max(float(t), 0.0), self.duration)

@@ -98,9 +98,10 @@ def test_hinf_diagram_is_the_papers_loop():
                  re.findall(r"^subgraph cluster(\d+)diagram \{.*?name=([\w-]+)", text, re.S | re.M)
                  for side in ("in", "out")})
     edges = set(re.findall(r"^(s\w+):\w+:e -> (s\w+):\w+:w", text, re.M))
-    plant_in, plant_out = sorted(set(re.findall(r"^(s\d+(?:in|out)) \[", text, re.M))
-                                 - {node["scara_station:in"], node["scara_station:out"]})
-    sensor, kf, ctrl, ref = (node[n] for n in ("sensor", "hinf_kalman_filter", "hinf_controller", "reference"))
+    diagram_ports = {node[f"{name}:{side}"] for name in ("scara_station", "reference") for side in ("in", "out")}
+    plant_in, plant_out = sorted(set(re.findall(r"^(s\d+(?:in|out)) \[", text, re.M)) - diagram_ports)
+    sensor, kf, ctrl = (node[n] for n in ("sensor", "hinf_kalman_filter", "hinf_controller"))
+    ref = node["reference:out"]  # the reference is a Diagram (a table or a TrajectorySource, split in C++)
     station_in, station_out = node["scara_station:in"], node["scara_station:out"]
     for src, dst in [(plant_out, sensor), (sensor, station_out), (station_out, kf), (kf, ctrl), (ctrl, station_in),
                      (station_in, plant_in), (ctrl, kf), (ref, ctrl)]:

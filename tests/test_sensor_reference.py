@@ -77,16 +77,33 @@ def test_eight_distinct_setpoints():
         resolve("setpoint9")
 
 
-def test_reference_source_outputs(tmp_path):
+@pytest.mark.parametrize("t", [0.0, 1.234, 1.2345, 9.0])  # on the 1 ms grid (the table) and off it
+def test_reference_source_outputs(t):
     traj = setpoint("setpoint4")
     source = ReferenceSource(traj)
+    assert [type(s).__name__ for s in source.GetSystems()][0] == "ReferenceTable"  # analytic: one Python table
     context = source.CreateDefaultContext()
-    context.SetTime(1.234)
-    q, qd, qdd = traj.evaluate(1.234)
+    context.SetTime(t)
+    q, qd, qdd = traj.evaluate(t)
     x_ref = source.GetOutputPort("x_ref").Eval(context)
-    np.testing.assert_array_equal(split(x_ref)[0], q)
-    np.testing.assert_array_equal(split(x_ref)[1], qd)
-    np.testing.assert_array_equal(source.GetOutputPort("a_ref").Eval(context), qdd)
+    # the table is the vectorized evaluation of the same formulas: equal to round-off
+    np.testing.assert_allclose(split(x_ref)[0], q, rtol=1e-14, atol=1e-15)
+    np.testing.assert_allclose(split(x_ref)[1], qd, rtol=1e-14, atol=1e-15)
+    np.testing.assert_allclose(source.GetOutputPort("a_ref").Eval(context), qdd, rtol=1e-13, atol=1e-14)
+
+
+def test_a_polynomial_reference_plays_in_cpp(tmp_path):
+    """A CSV (a Drake PiecewisePolynomial) plays through a TrajectorySource: no Python at all,
+    the same values, and at rest outside its span."""
+    traj = load_csv(_csv(tmp_path, "t,q1,q2,q3,q4\n0.5,0,0.5,0.1,0\n1,0.5,0.8,0.12,0.5\n2,0.2,0.6,0.08,1.0\n"))
+    source = ReferenceSource(traj)
+    assert {type(s).__module__ for s in source.GetSystems()} == {"pydrake.systems.primitives"}
+    context = source.CreateDefaultContext()
+    for t in (0.0, 0.7, 1.5, 2.0, 3.0):
+        context.SetTime(t)
+        q, qd, qdd = traj.evaluate(t)
+        np.testing.assert_allclose(source.GetOutputPort("reference").Eval(context), np.concatenate([q, qd, qdd]),
+                                   rtol=1e-12, atol=1e-12)
 
 
 def _csv(tmp_path, text):
