@@ -94,7 +94,8 @@ def run_one(run: dict) -> dict:
     result = simulate(scenario, figures=False)
     d = run.decimate
     return {
-        "spec": {"label": run.label, "scenario_yaml": run.scenario_yaml, "decimate": d, **describe(scenario)},
+        "spec": {"label": run.label, "scenario_yaml": run.scenario_yaml, "decimate": d, "events": list(result.events),
+                 **describe(scenario)},
         "metrics": result.metrics(),
         "series": {k: getattr(result, k)[::d] for k in ("t", "x", "x_hat", "x_ref", "u", "V")},
     }
@@ -106,4 +107,5 @@ def series_to_result(data: dict) -> SimulationResult:
     spec = data["spec"]
     return SimulationResult(t=np.asarray(s["t"]), x=np.asarray(s["x"]), x_hat=np.asarray(s["x_hat"]),
                             x_ref=np.asarray(s["x_ref"]), u=np.asarray(s["u"]), V=np.asarray(s["V"]),
-                            config={"controller": spec["controller"], "reference": spec["reference"]})
+                            config={"controller": spec["controller"], "reference": spec["reference"]},
+                            events=tuple(spec.get("events", ())))

@@ -155,6 +155,11 @@ class Trajectory:
         a C++ TrajectorySource plays it); None for an analytic reference."""
         return None
 
+    def events(self) -> tuple:
+        """Times at which the reference starts a step (a new motion after a hold), for the
+        settling metrics; () for a reference that moves continuously."""
+        return ()
+
     def state(self, t):
         """x_ref(t) in the paper's state order (eq. 11)."""
         q, qd, _ = self.evaluate(t)
@@ -185,6 +190,9 @@ class ProfileTrajectory(Trajectory):
             raise TrajectoryError(f"reference '{name}' needs 4 joint profiles, got {len(profiles)}")
         self.profiles = list(profiles)
         self.x0 = None if x0 is None else np.asarray(x0, dtype=float)
+
+    def events(self) -> tuple:
+        return tuple(sorted({float(t) for p in self.profiles if isinstance(p, Steps) for t in p.times}))
 
     def evaluate(self, t):
         if np.ndim(t) == 0:  # the simulation's case: one instant, plain floats

@@ -106,13 +106,17 @@ def table_rows(results, plan: Plan, variant: str, kind: str, scale: float):
         for change in plan.m2_changes:
             r = _lookup(results, variant, M2_TEST, change)
             if r:
-                rows[str(int(round(change * 100)))] = {k: v / scale for k, v in r["metrics"]["rmse"].items()}
+                rows[str(int(round(change * 100)))] = {k: _scaled(v, scale) for k, v in r["metrics"]["rmse"].items()}
         return rows
     for i, test in enumerate(plan.tests, start=1):
         r = _lookup(results, variant, test)
         if r:
-            rows[str(i)] = {k: v / scale for k, v in r["metrics"][kind].items()}
+            rows[str(i)] = {k: _scaled(v, scale) for k, v in r["metrics"][kind].items()}
     return rows
+
+
+def _scaled(v, scale):
+    return None if v is None else v / scale
 
 
 def _fmt(v):
@@ -136,8 +140,8 @@ def write_table(out_dir: Path, stem: str, caption: str, rows: dict, paper: dict 
         for c in columns:
             ours = values[c]
             printed = paper.get(label, {}).get(c) if paper else None
-            ratio = ours / printed if printed else None
-            w.writerow([label, c, f"{ours:.6g}", "" if printed is None else f"{printed:g}",
+            ratio = ours / printed if printed and ours is not None else None
+            w.writerow([label, c, "" if ours is None else f"{ours:.6g}", "" if printed is None else f"{printed:g}",
                         "" if ratio is None else f"{ratio:.4g}"])
             cells.append(_fmt(ours) if printed is None else f"{_fmt(ours)} / {_fmt(printed)} ({_fmt(ratio)}x)")
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
@@ -182,6 +186,11 @@ def write_tables(results, plan: Plan, out_dir: Path, reference_dir=None):
     return markdown, extra
 
 
+def _max_or_unsettled(rows):
+    values = [v for row in rows for v in row.values()]
+    return "unsettled" if any(v is None for v in values) else float(max(values))
+
+
 def comparison_rows(results, plan: Plan):
     """Per variant: the mean over the 8 tests of the position RMSE (whole run and second
     half), worst KF velocity RMSE, and max |u|."""
@@ -198,7 +207,7 @@ def comparison_rows(results, plan: Plan):
             "position RMSE, 2nd half (mean of tests)": float(np.mean([[r["metrics"]["rmse_second_half"][k]
                                                                      for k in pos] for r in runs])),
             "quill RMSE, 2nd half (max of tests)": float(max(r["metrics"]["rmse_second_half"]["x5"] for r in runs)),
-            "max convergence time [s]": float(max(max(r["metrics"]["convergence_time_s"].values()) for r in runs)),
+            "max convergence time [s]": _max_or_unsettled(r["metrics"]["convergence_time_s"] for r in runs),
             "max abs u1 [N m]": float(max(r["metrics"]["max_abs_u"]["u1"] for r in runs)),
             "saturated updates (sum)": int(sum(r["metrics"]["counters"].get("controller_saturated_updates", 0)
                                                for r in runs)),

@@ -41,9 +41,10 @@ class SimulationResult:
     config: dict = field(default_factory=dict)
     wall_time_s: float = 0.0
     scenario_yaml: str = ""
+    events: tuple = ()  # the reference's step times (Trajectory.events)
 
     def metrics(self) -> dict:
-        m = compute_metrics(self.t, self.x, self.x_hat, self.x_ref, self.u)
+        m = compute_metrics(self.t, self.x, self.x_hat, self.x_ref, self.u, self.events)
         m["counters"] = dict(self.counters)
         Ts = float(self.config.get("Ts", 1e-3))
         m["saturation_time_s"] = self.counters.get("controller_saturated_updates", 0) * Ts
@@ -142,7 +143,7 @@ def simulate(scenario=None, *, controller=None, reference=None, meshcat=None, ou
     result = SimulationResult(
         t=times[:n], x=x[:n], x_hat=x_hat[:n], x_ref=x_ref[:n], u=u[1:n + 1], V=V[1:n + 1, 0],
         counters=counters, wall_time_s=wall, config=config,
-        scenario_yaml=sc.replace(duration_s=n * sc.Ts).to_yaml())
+        scenario_yaml=sc.replace(duration_s=n * sc.Ts).to_yaml(), events=loop.trajectory.events())
     if out is not None:
         result.save(out, figures=figures)
         if meshcat is not None:

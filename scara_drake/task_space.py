@@ -865,6 +865,10 @@ class TaskTrajectory(Trajectory):
 
     piecewise_polynomial = as_piecewise_polynomial
 
+    def events(self) -> tuple:
+        """The start of every move after the first (each starts from rest)."""
+        return tuple(t0 for t0, _ in self.move_intervals if t0 > 0)
+
     def evaluate(self, t):
         if np.ndim(t) == 0:
             tc = min(max(float(t), 0.0), self.duration)

@@ -52,7 +52,8 @@ def print_metrics(metrics: dict) -> None:
     print(f"{'':<24}" + "".join(f"{n:>11}" for n in names))
     for key, label in (("rmse", "tracking RMSE"), ("rmse_second_half", "RMSE, 2nd half"),
                        ("estimation_rmse", "estimation RMSE"), ("convergence_time_s", "convergence [s]")):
-        print(f"{label:<24}" + "".join(f"{metrics[key][n]:>11.3e}" for n in names))
+        print(f"{label:<24}" + "".join(f"{metrics[key][n]:>11.3e}" if metrics[key][n] is not None
+                                       else f"{'unsettled':>11}" for n in names))
     inputs = list(metrics["energy_share_percent"])
     print(f"{'':<24}" + "".join(f"{n:>11}" for n in inputs))
     print(f"{'energy share [%]':<24}" + "".join(f"{metrics['energy_share_percent'][n]:>11.2f}" for n in inputs))
