@@ -147,10 +147,11 @@ def _table(name):
 
 
 def test_E25_printed_tables_disagree_with_themselves():
-    """Table II's 0 % row should be Table I's test 3 (same run, no change of m2), and Table
-    VII's 0 % row Table VI's test 3. Printed: x5 0.0617 vs 0.0547 (H-inf); x4 0.2354 vs
-    0.2554, x5 0.1898 vs 0.1896, x7 0.2381 vs 0.2781 (flatness). Table II's x1 column is also
-    not monotonic at 50 % (0.0295 between 0.0286 and 0.0284)."""
+    """The paper does not say which test Tables II and VII use; their 0 % rows equal test 3 of
+    Tables I and VI in most columns (6 of 8 and 5 of 8), not all. Printed: x3 0.0866 vs
+    0.0865, x5 0.0617 vs 0.0547 (H-inf); x4 0.2354 vs 0.2554, x5 0.1898 vs 0.1896, x7 0.2381 vs
+    0.2781 (flatness). Table II's x1 column is not monotonic at 50 % (0.0295 between 0.0286 and
+    0.0284)."""
     header, t1 = _table("paper_table01_hinf_rmse_nominal.csv")
     _, t2 = _table("paper_table02_hinf_rmse_m2_change.csv")
     _, t6 = _table("paper_table06_flat_rmse_nominal.csv")
@@ -158,7 +159,9 @@ def test_E25_printed_tables_disagree_with_themselves():
     states = header[1:]
     hinf_diff = [s for s, a, b in zip(states, t1["3"], t2["0"]) if a != b]
     flat_diff = [s for s, a, b in zip(states, t6["3"], t7["0"]) if a != b]
-    assert hinf_diff == ["x3", "x5"]
+    assert hinf_diff == ["x3", "x5"]  # the six others are equal: test 3 is the likeliest source
     assert flat_diff == ["x4", "x5", "x7"]
+    for other in ("1", "2", "4", "5", "6", "7", "8"):  # no other test matches that well
+        assert sum(a == b for a, b in zip(t1[other], t2["0"])) < 6
     x1 = [t2[k][0] for k in ["40", "50", "60"]]
     assert x1[1] > x1[0] > x1[2]
