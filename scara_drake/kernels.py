@@ -1132,6 +1132,17 @@ def _quasi_triangular_lyapunov(T, C, Y, start):
         for bj in range(bi, nb):
             j0, j1 = start[bj], start[bj + 1]
             sj = j1 - j0
+            if si == 1 and sj == 1:  # the scalar case, directly
+                s = C[i0, j0]
+                for k in range(i0):
+                    s -= T[k, i0] * Y[k, j0]
+                for k in range(j0):
+                    s -= Y[i0, k] * T[k, j0]
+                den = T[i0, i0] + T[j0, j0]
+                if den == 0.0:
+                    return False
+                Y[i0, j0] = Y[j0, i0] = s / den
+                continue
             for a in range(si):
                 ia = i0 + a
                 for c in range(sj):
@@ -1357,27 +1368,139 @@ def riccati_residual(A, S, Q, P):
 
 LYAP_SCHUR = 0
 LYAP_KRON = 1
+LYAP_AUTO = 2
+#: LYAP_AUTO solves a component of up to this many states by the Kronecker system, larger
+#: ones by the real Schur form (measured crossover: Kronecker 2.0 us against Schur 4.3 us
+#: at 6 states, 9.8 against 11.4 at 9, 16.6 against 14.5 at 10).
+KRON_MAX = 9
+
+
+@njit(**_JIT)
+def riccati_blocks(A, S, Q):
+    """(label (n,), count): the connected components of the coupling graph of (A, S, Q),
+    i ~ j when any of A_ij, A_ji, S_ij, S_ji, Q_ij, Q_ji is non-zero (NaN counts as
+    non-zero), labelled 0..count-1 in order of their smallest index.
+
+    A^T P + P A + Q - P S P = 0 then splits into one equation per component: each Newton
+    step is a Lyapunov equation per component, and the stabilizing P is zero between
+    components. The SCARA's quill decouples with the default weights (Q diagonal, R from
+    M^-1 and L = I): 8 = 6 + 2 states, and 12 = 9 + 3 with integral states."""
+    n = A.shape[0]
+    parent = np.arange(n)
+    for i in range(n):
+        for j in range(i + 1, n):
+            if A[i, j] != 0.0 or A[j, i] != 0.0 or S[i, j] != 0.0 or S[j, i] != 0.0 \
+                    or Q[i, j] != 0.0 or Q[j, i] != 0.0:
+                ri = i
+                while parent[ri] != ri:
+                    ri = parent[ri]
+                rj = j
+                while parent[rj] != rj:
+                    rj = parent[rj]
+                if ri != rj:
+                    parent[max(ri, rj)] = min(ri, rj)
+    label = np.empty(n, np.int64)
+    count = 0
+    for i in range(n):
+        r = i
+        while parent[r] != r:
+            r = parent[r]
+        if r == i:
+            label[i] = count
+            count += 1
+        else:
+            label[i] = label[r]
+    return label, count
+
+
+@njit(**_JIT)
+def _block_order(label, count):
+    """(order, start): the indices grouped by component (ascending within each) and the
+    component boundaries in order."""
+    n = label.shape[0]
+    order = np.empty(n, np.int64)
+    start = np.zeros(count + 1, np.int64)
+    k = 0
+    for b in range(count):
+        start[b] = k
+        for i in range(n):
+            if label[i] == b:
+                order[k] = i
+                k += 1
+    start[count] = n
+    return order, start
+
+
+@njit(**_JIT)
+def _lyapunov_blocks_into(F, C, X, order, start, count, method, buf, ibuf):
+    """X with F^T X + X F = (C + C^T) / 2 component by component (F, C zero between the
+    components), X zero between them. buf: floats for the largest component (see
+    newton_kleinman), ibuf: ints."""
+    n = F.shape[0]
+    for i in range(n):
+        for j in range(n):
+            X[i, j] = 0.0
+    for b in range(count):
+        i0 = start[b]
+        nb = start[b + 1] - i0
+        sq = nb * nb
+        Fb = buf[0:sq].reshape((nb, nb))
+        Cb = buf[sq:2 * sq].reshape((nb, nb))
+        Xb = buf[2 * sq:3 * sq].reshape((nb, nb))
+        for a in range(nb):
+            ia = order[i0 + a]
+            for c in range(nb):
+                ic = order[i0 + c]
+                Fb[a, c] = F[ia, ic]
+                Cb[a, c] = C[ia, ic]
+        if method == LYAP_KRON or (method == LYAP_AUTO and nb <= KRON_MAX):
+            m = nb * (nb + 1) // 2
+            Kb = buf[3 * sq:3 * sq + m * m].reshape((m, m))
+            rhs = buf[3 * sq + m * m:3 * sq + m * m + 2 * m]
+            ok = _lyapunov_kron_into(Fb, Cb, Xb, Kb, rhs, ibuf[0:m])
+        else:
+            Wb = buf[3 * sq:7 * sq].reshape((4 * nb, nb))
+            ok = _lyapunov_schur_into(Fb, Cb, Xb, Wb, ibuf[0:nb + 1])
+        if not ok:
+            return False
+        for a in range(nb):
+            ia = order[i0 + a]
+            for c in range(nb):
+                X[ia, order[i0 + c]] = Xb[a, c]
+    return True
 
 
 @njit(**_JIT)
 def newton_kleinman(A, S, Q, Q_norm, P0, tol, max_iter, method):
     """HinfRiccatiSolver._newton: Newton-Kleinman from P0, at least one step, each
     (A - S P)^T P' + P' (A - S P) = -Q - P S P, stopping when the Frobenius residual is
-    <= tol (2 |A^T P| + Q_norm + |P S P|). method: LYAP_SCHUR (0) or LYAP_KRON (1).
+    <= tol (2 |A^T P| + Q_norm + |P S P|). method: LYAP_SCHUR (0), LYAP_KRON (1) or
+    LYAP_AUTO (2, the faster of the two for each component's size, see KRON_MAX).
+
+    The Lyapunov equations are solved per component of :func:`riccati_blocks` (P0's
+    entries between components, rounding noise of the solver that produced it, are
+    dropped): the same iterates in exact arithmetic, a third of the work for the SCARA.
 
     Returns (P, converged, iterations, ok); ok False where the Lyapunov solver fails."""
     n = A.shape[0]
-    P = P0.copy()
+    label, count = riccati_blocks(A, S, Q)
+    order, start = _block_order(label, count)
+    nmax = 0
+    for b in range(count):
+        nmax = max(nmax, start[b + 1] - start[b])
+    m = nmax * (nmax + 1) // 2
+    buf = np.empty(3 * nmax * nmax + max(m * m + 2 * m, 4 * nmax * nmax))
+    ibuf = np.empty(max(m, nmax + 1), np.int64)
+    P = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            P[i, j] = P0[i, j] if label[i] == label[j] else 0.0
     PSP = np.empty((n, n))
     AtP = np.empty((n, n))
     tmp = np.empty((n, n))
     F = np.empty((n, n))
     Cm = np.empty((n, n))
     X = np.empty((n, n))
-    m = n * (n + 1) // 2 if method == LYAP_KRON else 1
-    Kw = np.empty((m, m)) if method == LYAP_KRON else np.empty((4 * n, n))
-    rhs = np.empty(2 * m)
-    piv = np.empty(max(m, n + 1), np.int64)
     _matmul_into(P, S, tmp)
     _matmul_into(tmp, P, PSP)
     for it in range(max_iter):
@@ -1386,11 +1509,7 @@ def newton_kleinman(A, S, Q, Q_norm, P0, tol, max_iter, method):
             for j in range(n):
                 F[i, j] = A[i, j] - tmp[i, j]
                 Cm[i, j] = -Q[i, j] - PSP[i, j]
-        if method == LYAP_KRON:
-            ok = _lyapunov_kron_into(F, Cm, X, Kw, rhs, piv)
-        else:
-            ok = _lyapunov_schur_into(F, Cm, X, Kw, piv)
-        if not ok:
+        if not _lyapunov_blocks_into(F, Cm, X, order, start, count, method, buf, ibuf):
             return P, False, it + 1, False
         for i in range(n):
             for j in range(n):
@@ -1461,7 +1580,7 @@ def riccati_warm(A, B, Rinv, LLt_rho2, Q, Q_norm, P_guess, tol, max_newton, meth
     return P, K, status, iters
 
 
-def riccati_solve(solver, A, B, P_guess=None, method=LYAP_SCHUR):
+def riccati_solve(solver, A, B, P_guess=None, method=LYAP_AUTO):
     """HinfRiccatiSolver.solve(A, B, P_guess) with the warm-started path compiled.
 
     ``solver`` is a :class:`scara_drake.riccati.HinfRiccatiSolver` (its validated weights,

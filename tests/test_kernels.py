@@ -377,38 +377,57 @@ def _integral_problem(A, B, Q, q_int=10.0):
     A12[:8, :8] = A
     A12[8 + np.arange(4), [0, 2, 4, 6]] = 1.0
     B12 = np.vstack([B, np.zeros((4, 4))])
-    Q12 = np.diag(np.r_[np.diag(Q), np.full(4, q_int)])
+    Q12 = np.zeros((12, 12))
+    Q12[:8, :8] = Q
+    Q12[8:, 8:] = q_int * np.eye(4)
     return A12, B12, Q12
 
 
-def _riccati_path(n, count=30, seed=11):
+def _riccati_path(n, count=30, seed=11, coupled=False):
     """(solver, [(A, B, P_guess)]): linearizations along a path, each warm-started from the
-    scipy solution at the previous point, as in the controller."""
+    scipy solution at the previous point, as in the controller. ``coupled``: a Q that
+    couples the quill to the arm, so that the equation does not split (one component)."""
     model = ScaraModel()
     Q, R, rho = default_hinf_weights(model)
     rng = np.random.default_rng(seed)
     x = np.r_[0.3, 0.5, 0.8, -0.3, 0.15, 0.05, 0.5, 2.0]
     u = np.array([3.0, 1.0, 25.0, 0.05])
-    Qd = np.diag(Q)
+    Qd = np.asarray(Q, float)  # the diagonal
     problems = []
     prev = None
     for k in range(count):
         x = x + rng.normal(0, 0.02, 8)  # ~20 samples of motion apart: a harder warm start
         A, B = model.jacobians(x, u)
-        Qk = Qd
+        Qk = np.diag(Qd)
+        if coupled:
+            Qk = Qk + 0.5 * np.sqrt(np.outer(Qd, Qd)) * (np.arange(8)[:, None] % 2 == np.arange(8) % 2)
         if n == 12:
-            A, B, Qk = _integral_problem(A, B, Qd)
+            A, B, Qk = _integral_problem(A, B, Qk)
         P = solve_hinf_riccati(A, B, Qk, R, rho)
         if prev is not None:
             problems.append((A, B, prev))
         prev = P
-    solver = HinfRiccatiSolver(np.diag(Qk) if n == 12 else Qd, R, rho, n=n)
+    solver = HinfRiccatiSolver(Qk, R, rho, n=n)
     return solver, problems
 
 
-@pytest.fixture(scope="module", params=[8, 12])
+@pytest.fixture(scope="module", params=["8", "12", "8 coupled"])
 def riccati_path(request):
-    return _riccati_path(request.param)
+    return _riccati_path(int(request.param.split()[0]), coupled="coupled" in request.param)
+
+
+def test_riccati_blocks(riccati_path):
+    """The quill decouples with the default weights; a coupling Q joins everything."""
+    solver, problems = riccati_path
+    A, B, _ = problems[0]
+    label, count = K.riccati_blocks(A, solver.quadratic_term(B), solver.Q)
+    n = len(A)
+    if not np.all(solver.Q == np.diag(np.diag(solver.Q))):
+        assert count == 1
+    elif n == 8:
+        assert count == 2 and list(label) == [0, 0, 0, 0, 1, 1, 0, 0]
+    else:
+        assert count == 2 and list(label) == [0, 0, 0, 0, 1, 1, 0, 0, 0, 0, 1, 0]
 
 
 def test_quadratic_term_and_gain(riccati_path):
@@ -436,7 +455,7 @@ def test_lyapunov_solvers_equal_lapack(riccati_path):
     assert max(worst.values()) <= TOL, worst
 
 
-@pytest.mark.parametrize("method", [K.LYAP_SCHUR, K.LYAP_KRON])
+@pytest.mark.parametrize("method", [K.LYAP_SCHUR, K.LYAP_KRON, K.LYAP_AUTO])
 def test_newton_kleinman_equals_the_solver(riccati_path, method):
     solver, problems = riccati_path
     worst = 0.0
@@ -466,7 +485,7 @@ def test_newton_iterations_stop_as_the_solver(riccati_path):
     finally:
         solver.max_newton = 6
     P, conv, iters, ok = K.newton_kleinman(A, S, solver.Q, solver._Q_norm, 1.5 * P_guess, solver.newton_tol, 1,
-                                           K.LYAP_SCHUR)
+                                           K.LYAP_AUTO)
     assert not conv and not conv_ref and iters == 1 and _rel(P, P_ref) <= TOL
 
 
@@ -486,13 +505,13 @@ def test_warm_solve_equals_the_solver(riccati_path):
     for A, B, P_guess in problems:
         P_ref = solver.solve(A, B, P_guess)
         P, Kk, status, iters = K.riccati_warm(A, B, solver.Rinv, solver.LLt_rho2, solver.Q, solver._Q_norm,
-                                              P_guess, solver.newton_tol, solver.max_newton, K.LYAP_SCHUR)
+                                              P_guess, solver.newton_tol, solver.max_newton, K.LYAP_AUTO)
         statuses.add(int(status))
         assert status == K.RICCATI_ACCEPTED  # this path's warm starts are all good
         worst = max(worst, _rel(P, P_ref), _rel(Kk, solver.gain(B, P_ref)))
     assert worst <= TOL
     assert K.riccati_warm(A, B, solver.Rinv, solver.LLt_rho2, solver.Q, solver._Q_norm, -P_guess,
-                          solver.newton_tol, solver.max_newton, K.LYAP_SCHUR)[2] == K.RICCATI_FALLBACK
+                          solver.newton_tol, solver.max_newton, K.LYAP_AUTO)[2] == K.RICCATI_FALLBACK
 
 
 def test_riccati_solve_is_a_drop_in_for_the_solver(riccati_path):
@@ -556,7 +575,7 @@ def test_controller_update_equals_the_leaf_system(controller):
 
         A, B, P, Kk, status, _ = K.controller_linearize_solve(x_hat, u_prev, P_prev, theta, g, s.Rinv,
                                                              s.LLt_rho2, s.Q, s._Q_norm, s.newton_tol,
-                                                             s.max_newton, K.LYAP_SCHUR)
+                                                             s.max_newton, K.LYAP_AUTO)
         statuses.add(int(status))
         if status != K.RICCATI_ACCEPTED:  # the Python decisions of HinfRiccatiSolver.solve
             P, Kk = K.riccati_solve(s, A, B, P_prev)
