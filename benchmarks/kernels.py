@@ -168,7 +168,17 @@ def run_timings(data, repeats: int, n_items: int):
 
     st = [(it[0], it[1], it[2], it[3]) for it in kfi]
     acc = max(max(_rel(a, b) for a, b in zip(kf_kernel(*s)[:2], kf_numpy(*s)[:2])) for s in st)
-    kf_row = row("filter", "KF sample: numpy time+screen+measurement vs kf_step", kf_numpy, kf_kernel, st, acc)
+    row("filter", "KF sample: numpy time+screen+measurement vs kf_step", kf_numpy, kf_kernel, st, acc)
+    kcfg = K.kf_config(Ts, kf.theta, kf.gate, kf.resync_after, kf.Qn, kf.Rn, kf.W, kf.P0, theta, g)
+    kout, kx, kP, _, _ = K.kf_out(8)
+
+    def kf_hot(x, P, u, y):
+        K.kf_step_into(kcfg, x, P, u, y, zeros4, False, kout)
+        return kx, kP
+
+    acc = max(max(_rel(a, b) for a, b in zip(kf_hot(*s), kf_numpy(*s)[:2])) for s in st)
+    kf_row = row("filter", "KF sample: numpy vs kf_step_into (packed constants, output buffer)", kf_numpy, kf_hot,
+                 st, acc)
     for nd, npar in ((1, 0), (0, 1), (1, 1)):
         n = K.augmented_size(nd, npar)
         Qa = np.eye(n) * 1e-6
@@ -286,8 +296,22 @@ def run_timings(data, repeats: int, n_items: int):
         return u, V, P
 
     acc = max(max(_rel(a, b) for a, b in zip(ctrl_kernel(*c), ctrl_numpy(*c))) for c in cu)
-    ctrl_row = row("controller", "controller update: numpy (jacobians+solve+gain+ff) vs kernels", ctrl_numpy,
-                   ctrl_kernel, cu, acc)
+    row("controller", "controller update: numpy (jacobians+solve+gain+ff) vs 2 kernels", ctrl_numpy, ctrl_kernel,
+        cu, acc)
+    step = K.ControllerStep(s, theta, g, Ts, ctrl.u_limit)
+    K_prev = np.zeros((4, 8))
+
+    def ctrl_hot(x_hat, u_prev, x_ref, a_ref, a_prev, P):
+        u, V, _, P, _, _, _ = step.step(x_hat, x_ref, a_ref, a_prev, u_prev, P, K_prev)
+        return u, V, P
+
+    acc = max(max(_rel(a, b) for a, b in zip(ctrl_hot(*c), ctrl_numpy(*c))) for c in cu)
+    ctrl_row = row("controller", "controller update: numpy vs ControllerStep (controller_step_into)", ctrl_numpy,
+                   ctrl_hot, cu, acc)
+    cfg, out = step.cfg, step.out
+    row("controller", "controller_step_into alone (no Python wrapper)", None,
+        lambda x_hat, u_prev, x_ref, a_ref, a_prev, P: K.controller_step_into(cfg, x_hat, x_ref, a_ref, a_prev,
+                                                                              u_prev, P, K_prev, out), cu)
     total = {"section": "total", "name": "KF + controller per sample",
              "numpy_us": kf_row["numpy_us"] + ctrl_row["numpy_us"],
              "kernel_us": kf_row["kernel_us"] + ctrl_row["kernel_us"]}
@@ -326,6 +350,7 @@ calls = {
                                                                        np.eye(8), 1.0, 1e-6, 6, K.LYAP_AUTO),
     "controller_output": lambda: K.controller_output(x, x, u, u, u, np.ones((4, 8)), P8, th, 9.81, 1e-3, u, True,
                                                      True),
+    "warm_up (kf_step_into, controller_step_into, controller_output_into; writeable + read-only)": K.warm_up,
 }
 first = {}
 for name, fn in calls.items():
@@ -370,11 +395,13 @@ def format_rows(rows):
 def format_first(fc):
     names = list(next(iter(fc.values()))["first_calls_s"])
     lines = [f"{'first call [ms]':<32}" + "".join(f"{label:>24}" for label in fc)]
+    names = [n for n in names if not n.startswith("warm_up")] + [n for n in names if n.startswith("warm_up")]
     for key, label in (("import_scara_drake_s", "import scara_drake"), ("import_numba_s", "import numba"),
                        ("import_kernels_s", "import scara_drake.kernels")):
         lines.append(f"{label:<32}" + "".join(f"{v[key] * 1e3:>24.1f}" for v in fc.values()))
     for name in names:
-        lines.append(f"{name:<32}" + "".join(f"{v['first_calls_s'][name] * 1e3:>24.1f}" for v in fc.values()))
+        label = "warm_up() (hot path)" if name.startswith("warm_up") else name
+        lines.append(f"{label:<32}" + "".join(f"{v['first_calls_s'][name] * 1e3:>24.1f}" for v in fc.values()))
     lines.append(f"{'all first calls':<32}" + "".join(f"{v['all_first_calls_s'] * 1e3:>24.1f}" for v in fc.values()))
     return "\n".join(lines)
 

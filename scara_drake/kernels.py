@@ -607,6 +607,36 @@ def inv(M):
     return out, ok
 
 
+@njit(**_JIT)
+def _inv_from_cholesky(L, out, Li):
+    """out = (L L^T)^-1 = L^-T L^-1 from the lower factor L (exactly symmetric). Li: work."""
+    n = L.shape[0]
+    for j in range(n):
+        Li[j, j] = 1.0 / L[j, j]
+        for i in range(j + 1, n):
+            s = 0.0
+            for k in range(j, i):
+                s -= L[i, k] * Li[k, j]
+            Li[i, j] = s / L[i, i]
+    for i in range(n):
+        for j in range(i, n):
+            s = 0.0
+            for k in range(j, n):
+                s += Li[k, i] * Li[k, j]
+            out[i, j] = s
+            out[j, i] = s
+
+
+@njit(**_JIT)
+def _inv_spd_into(M, out, L, Li, piv):
+    """out = M^-1 by Cholesky when M is positive definite (half the work of LU), else by LU
+    as numpy.linalg.inv; False if M is exactly singular (numpy's LinAlgError)."""
+    if _cholesky_ok(M, L):
+        _inv_from_cholesky(L, out, Li)
+        return True
+    return _inv_into(M, out, Li, piv)
+
+
 # ============================================================================ Kalman filter
 @njit(**_JIT)
 def _discretize_into(A, Ts, Phi, At):
@@ -695,49 +725,51 @@ def kf_screen(x_prior, P_prior, y, Rn, gate, gated_run, resync_after):
 
 @njit(**_JIT)
 def _measurement_update_into(x_prior, P_prior, y, use, Rn, W, theta, x_out, P_out, work, piv):
-    """Information-form update into x_out, P_out. work: (4 n + 12) x n floats at least.
+    """Information-form update into x_out, P_out. work: (5 n) x n floats at least, piv n ints.
     Returns (theta_ok, ok): ok False where numpy.linalg.inv would raise."""
     n = x_prior.shape[0]
     info = work[0:n]
     M = work[n:2 * n]
-    LU = work[2 * n:3 * n]
-    L = work[3 * n:4 * n]
+    L = work[2 * n:3 * n]
+    Li = work[3 * n:4 * n]
+    small = work[4 * n:5 * n]  # R of the used channels, its LU, R^-1, the innovations
     ch = np.empty(4, np.int64)
     m = 0
     for c in range(4):
         if use[c]:
             ch[m] = c
             m += 1
-    # R^-1 of the used channels
-    Rs = np.empty((m, m))
+    flat = small.reshape(n * n)  # n >= 8: room for three 4x4 and a 4-vector
+    Rs = flat[0:m * m].reshape((m, m))
+    Rw = flat[16:16 + m * m].reshape((m, m))
+    Rinv = flat[32:32 + m * m].reshape((m, m))
+    innov = flat[48:48 + m]
     for a in range(m):
         for b in range(m):
             Rs[a, b] = Rn[ch[a], ch[b]]
-    Rinv = np.empty((m, m))
-    if not _inv_into(Rs, Rinv, np.empty((m, m)), piv):
+    lu_piv = piv
+    if not _inv_into(Rs, Rinv, Rw, lu_piv):
         return True, False
-    if not _inv_into(P_prior, info, LU, piv):
+    if not _inv_spd_into(P_prior, info, L, Li, lu_piv):
         return True, False
     for a in range(m):
         for b in range(m):
             info[2 * ch[a], 2 * ch[b]] += Rinv[a, b]
     theta_ok = True
-    src = info
+    done = False
     if theta > 0:
         for i in range(n):
             for j in range(n):
                 M[i, j] = info[i, j] - theta * W[i, j]
-        if _cholesky_ok(M, L):
-            src = M
+        if _cholesky_ok(M, L):  # the positivity check of section 5.2; its factor gives M^-1
+            _inv_from_cholesky(L, P_out, Li)
+            done = True
         else:
             theta_ok = False
-    if not _inv_into(src, LU, L, piv):
+    if not done and not _inv_spd_into(info, P_out, L, Li, lu_piv):
         return theta_ok, False
-    for i in range(n):
-        for j in range(n):
-            P_out[i, j] = 0.5 * (LU[i, j] + LU[j, i])
+    # P_out is symmetric by construction: 0.5 (P + P^T) of the numpy path is a no-op here
     # x = x^- + (P C^T R^-1) (y - C x^-)
-    innov = np.empty(m)
     for a in range(m):
         innov[a] = y[ch[a]] - x_prior[2 * ch[a]]
     for i in range(n):
@@ -762,8 +794,47 @@ def kf_measurement_update(x_prior, P_prior, y, use, Rn, W, theta):
     x = np.empty(n)
     P = np.empty((n, n))
     theta_ok, ok = _measurement_update_into(x_prior, P_prior, y, use, Rn, W, theta, x, P,
-                                            np.empty((4 * n, n)), np.empty(n, np.int64))
+                                            np.empty((5 * n, n)), np.empty(n, np.int64))
     return x, P, theta_ok, ok
+
+
+@njit(**_JIT)
+def _kf_step_core(x, P, u, y, gated_run, first, theta_model, g, Ts, Qn, Rn, W, theta, gate, resync_after, P0,
+                  nd, npar, x_out, P_out, inc, run):
+    """kf_step into x_out (n), P_out (n, n), inc (7), run (4)."""
+    n = x.shape[0]
+    if first:
+        xp = x.copy()
+        Pp = P.copy()
+    else:
+        xp, Pp = kf_time_update_augmented(x, P, u, theta_model, g, Ts, Qn, nd, npar)
+    use, nonfinite, gated, resync, S = kf_screen(xp, Pp, y, Rn, gate, gated_run, resync_after)
+    theta_ok, ok = True, True
+    if use.any():
+        theta_ok, ok = _measurement_update_into(xp, Pp, y, use, Rn, W, theta, x_out, P_out,
+                                                np.empty((5 * n, n)), np.empty(n, np.int64))
+    else:
+        x_out[:] = xp
+        P_out[:, :] = Pp
+    reset = not (ok and np.all(np.isfinite(x_out)) and np.all(np.isfinite(P_out)))
+    if reset:  # restart from the measured positions with P0
+        if np.all(np.isfinite(x)):
+            x_out[:] = x
+        else:
+            x_out[:] = 0.0
+        for c in range(4):
+            if np.isfinite(y[c]):
+                x_out[2 * c] = y[c]
+        P_out[:, :] = P0
+    inc[0] = 1.0
+    inc[1] = 1.0 if nonfinite.any() else 0.0
+    inc[2] = 0.0 if theta_ok else 1.0
+    inc[3] = 1.0 if gated.any() else 0.0
+    inc[4] = 1.0 if nonfinite.all() else 0.0
+    inc[5] = 1.0 if resync.any() else 0.0
+    inc[6] = 1.0 if reset else 0.0
+    for c in range(4):
+        run[c] = gated_run[c] + 1.0 if gated[c] else 0.0
 
 
 @njit(**_JIT)
@@ -778,40 +849,57 @@ def kf_step(x, P, u, y, gated_run, first, theta_model, g, Ts, Qn, Rn, W, theta, 
     Returns (x (n), P (n, n), increments (7) of KF_COUNTERS, gated_run (4)).
     """
     n = x.shape[0]
-    if first:
-        xp = x.copy()
-        Pp = P.copy()
-    else:
-        xp, Pp = kf_time_update_augmented(x, P, u, theta_model, g, Ts, Qn, nd, npar)
-    use, nonfinite, gated, resync, S = kf_screen(xp, Pp, y, Rn, gate, gated_run, resync_after)
-    theta_ok, ok = True, True
-    x_new = xp
-    P_new = Pp
-    if use.any():
-        x_new = np.empty(n)
-        P_new = np.empty((n, n))
-        theta_ok, ok = _measurement_update_into(xp, Pp, y, use, Rn, W, theta, x_new, P_new,
-                                                np.empty((4 * n, n)), np.empty(n, np.int64))
-    finite = ok and np.all(np.isfinite(x_new)) and np.all(np.isfinite(P_new))
-    reset = not finite
-    if reset:
-        x_new = x.copy() if np.all(np.isfinite(x)) else np.zeros(n)
-        for c in range(4):
-            if np.isfinite(y[c]):
-                x_new[2 * c] = y[c]
-        P_new = P0.copy()
-    inc = np.zeros(7)
-    inc[0] = 1.0
-    inc[1] = 1.0 if nonfinite.any() else 0.0
-    inc[2] = 0.0 if theta_ok else 1.0
-    inc[3] = 1.0 if gated.any() else 0.0
-    inc[4] = 1.0 if nonfinite.all() else 0.0
-    inc[5] = 1.0 if resync.any() else 0.0
-    inc[6] = 1.0 if reset else 0.0
+    x_out = np.empty(n)
+    P_out = np.empty((n, n))
+    inc = np.empty(7)
     run = np.empty(4)
-    for c in range(4):
-        run[c] = gated_run[c] + 1.0 if gated[c] else 0.0
-    return x_new, P_new, inc, run
+    _kf_step_core(x, P, u, y, gated_run, first, theta_model, g, Ts, Qn, Rn, W, theta, gate, resync_after, P0,
+                  nd, npar, x_out, P_out, inc, run)
+    return x_out, P_out, inc, run
+
+
+#: kf_config layout: n, nd, npar, g, Ts, theta, gate, resync_after, theta_model (9), then
+#: Qn (n*n), Rn (16), W (n*n), P0 (n*n)
+_KF_HEAD = 17
+
+
+def kf_config(Ts, theta, gate, resync_after, Qn, Rn, W, P0, theta_model, g, nd=0, npar=0) -> np.ndarray:
+    """The filter's constants packed in one float64 vector for :func:`kf_step_into` (one
+    argument to type-check instead of twelve)."""
+    n = 8 + (N_DIST if nd else 0) + (N_THETA if npar else 0)
+    mats = [np.asarray(M, float).reshape(-1) for M in (Qn, Rn, W, P0)]
+    if [m.size for m in mats] != [n * n, 16, n * n, n * n]:
+        raise ValueError(f"kf_config: Qn, W, P0 must be {n}x{n} and Rn 4x4")
+    head = [n, int(bool(nd)), int(bool(npar)), g, Ts, theta, gate, resync_after]
+    return np.concatenate([np.array(head, float), np.asarray(theta_model, float).reshape(9)] + mats)
+
+
+def kf_out(n: int):
+    """(out, x, P, inc, run): an output buffer for :func:`kf_step_into` and views of it."""
+    out = np.zeros(n + n * n + 11)
+    return out, out[:n], out[n:n + n * n].reshape(n, n), out[n + n * n:n + n * n + 7], out[n + n * n + 7:]
+
+
+@njit(**_JIT)
+def kf_step_into(cfg, x, P, u, y, gated_run, first, out):
+    """:func:`kf_step` with the constants from :func:`kf_config` and the results written to
+    out = [x (n), P (n*n), increments (7), gated_run (4)] (:func:`kf_out`): the hot path."""
+    n = int(cfg[0])
+    nd, npar = int(cfg[1]), int(cfg[2])
+    o = _KF_HEAD
+    Qn = cfg[o:o + n * n].reshape((n, n))
+    o += n * n
+    Rn = cfg[o:o + 16].reshape((4, 4))
+    o += 16
+    W = cfg[o:o + n * n].reshape((n, n))
+    o += n * n
+    P0 = cfg[o:o + n * n].reshape((n, n))
+    x_out = out[0:n]
+    P_out = out[n:n + n * n].reshape((n, n))
+    inc = out[n + n * n:n + n * n + 7]
+    run = out[n + n * n + 7:n + n * n + 11]
+    _kf_step_core(x, P, u, y, gated_run, first, cfg[8:17], cfg[3], cfg[4], Qn, Rn, W, cfg[5], cfg[6], cfg[7], P0,
+                  nd, npar, x_out, P_out, inc, run)
 
 
 # ============================================================================ Riccati
@@ -1580,6 +1668,27 @@ def riccati_warm(A, B, Rinv, LLt_rho2, Q, Q_norm, P_guess, tol, max_newton, meth
     return P, K, status, iters
 
 
+def _riccati_decide(solver, A, B, P, K, status, iters):
+    """The Python half of HinfRiccatiSolver.solve after :func:`riccati_warm` (status and
+    iterations from it; status RICCATI_FALLBACK without a warm start): validation or the
+    reference solver, and the solver's ``stats``. Returns (P, K); raises RiccatiError."""
+    from scara_drake.riccati import RiccatiError, solve_hinf_riccati, validate_hinf_solution
+
+    solver.stats["newton_iterations"] += int(iters)
+    if status == RICCATI_VALIDATE:
+        try:
+            validate_hinf_solution(A, B, solver.Q, solver.R, solver.rho, solver.L, P)
+            status = RICCATI_ACCEPTED
+        except RiccatiError:
+            status = RICCATI_FALLBACK
+    if status == RICCATI_ACCEPTED:
+        solver.stats["newton"] += 1
+        return P, K
+    P = solve_hinf_riccati(A, B, solver.Q, solver.R, solver.rho, solver.L, method=solver.fallback)
+    solver.stats["fallback"] += 1
+    return P, hinf_gain(B, solver.Rinv, P)
+
+
 def riccati_solve(solver, A, B, P_guess=None, method=LYAP_AUTO):
     """HinfRiccatiSolver.solve(A, B, P_guess) with the warm-started path compiled.
 
@@ -1588,24 +1697,11 @@ def riccati_solve(solver, A, B, P_guess=None, method=LYAP_AUTO):
     eigenvalues (validate_hinf_solution when P moved more than 10 %) and the reference
     solver stay in Python. Returns (P, K) with K = R^-1 B^T P; raises RiccatiError as
     ``solver.solve``."""
-    from scara_drake.riccati import RiccatiError, solve_hinf_riccati, validate_hinf_solution
-
     if solver.warm_start and P_guess is not None and np.all(np.isfinite(P_guess)):
         P, K, status, iters = riccati_warm(A, B, solver.Rinv, solver.LLt_rho2, solver.Q, solver._Q_norm,
                                            P_guess, solver.newton_tol, solver.max_newton, method)
-        solver.stats["newton_iterations"] += int(iters)
-        if status == RICCATI_VALIDATE:
-            try:
-                validate_hinf_solution(A, B, solver.Q, solver.R, solver.rho, solver.L, P)
-                status = RICCATI_ACCEPTED
-            except RiccatiError:
-                status = RICCATI_FALLBACK
-        if status == RICCATI_ACCEPTED:
-            solver.stats["newton"] += 1
-            return P, K
-    P = solve_hinf_riccati(A, B, solver.Q, solver.R, solver.rho, solver.L, method=solver.fallback)
-    solver.stats["fallback"] += 1
-    return P, hinf_gain(B, solver.Rinv, P)
+        return _riccati_decide(solver, A, B, P, K, status, iters)
+    return _riccati_decide(solver, A, B, None, None, RICCATI_FALLBACK, 0)
 
 
 # ============================================================================ controller
@@ -1649,17 +1745,13 @@ def controller_linearize_solve(x_hat, u_prev, P_prev, theta, g, Rinv, LLt_rho2, 
 
 
 @njit(**_JIT)
-def controller_output(x_hat, x_ref, a_ref, a_prev, u_prev, K, P, theta, g, Ts, u_limit, use_ff,
-                      midpoint):
-    """The torque of NonlinearHinfController._update (all states tracked, all inputs
-    actuated) from the gain K (4, 8) and P (8, 8): u = u_ff - K e, a non-finite u replaced
-    by u_prev, clipped to u_limit. a_prev: the previous a_ref (a_ref itself on the first
-    update). Returns (u (4), V, nonfinite, saturated)."""
+def _controller_output_core(x_hat, x_ref, a_ref, a_prev, u_prev, K, P, theta, g, Ts, u_limit, use_ff, midpoint,
+                            u):
+    """controller_output into u (4); returns (V, nonfinite, saturated)."""
     n = 8
     e = np.empty(n)
     for i in range(n):
         e[i] = x_hat[i] - x_ref[i]
-    u = np.empty(4)
     for r in range(4):
         s = 0.0
         for j in range(n):
@@ -1689,4 +1781,181 @@ def controller_output(x_hat, x_ref, a_ref, a_prev, u_prev, K, P, theta, g, Ts, u
         V += s * e[i]
     if not np.isfinite(V):
         V = 0.0
+    return V, nonfinite, saturated
+
+
+@njit(**_JIT)
+def controller_output(x_hat, x_ref, a_ref, a_prev, u_prev, K, P, theta, g, Ts, u_limit, use_ff,
+                      midpoint):
+    """The torque of NonlinearHinfController._update (all states tracked, all inputs
+    actuated) from the gain K (4, 8) and P (8, 8): u = u_ff - K e, a non-finite u replaced
+    by u_prev, clipped to u_limit. a_prev: the previous a_ref (a_ref itself on the first
+    update). Returns (u (4), V, nonfinite, saturated)."""
+    u = np.empty(4)
+    V, nonfinite, saturated = _controller_output_core(x_hat, x_ref, a_ref, a_prev, u_prev, K, P, theta, g, Ts,
+                                                      u_limit, use_ff, midpoint, u)
     return u, V, nonfinite, saturated
+
+
+#: controller_step_into status: x_hat is not finite; the last K, P are kept and u computed
+#: with them (NonlinearHinfController counts a riccati failure)
+CONTROLLER_NONFINITE_STATE = 3
+#: controller_config layout: n, m, method, tol, Q_norm, max_newton, g, Ts, feedforward,
+#: midpoint, theta (9), u_limit (4), then R^-1 (m*m), L L^T / rho^2 (n*n), Q (n*n)
+_CTRL_HEAD = 23
+#: controller_out layout: u (4), V, nonfinite, saturated, Newton iterations, K (4*8),
+#: P (8*8), A (8*8), B (8*4)
+_CTRL_OUT = 8 + 32 + 64 + 64 + 32
+
+
+def controller_config(solver, theta_model, g, Ts, u_limit, feedforward=True, midpoint=True,
+                      method=LYAP_AUTO) -> np.ndarray:
+    """The controller's constants packed in one float64 vector for
+    :func:`controller_step_into`; ``solver`` is the HinfRiccatiSolver (8 states, 4 inputs)
+    whose validated weights and tolerances are used."""
+    if solver.Q.shape != (8, 8) or solver.R.shape != (4, 4):
+        raise ValueError("controller_config: all 8 states tracked and all 4 inputs actuated only")
+    head = [8, 4, method, solver.newton_tol, solver._Q_norm, solver.max_newton, g, Ts, float(bool(feedforward)),
+            float(bool(midpoint))]
+    parts = [np.array(head, float), np.asarray(theta_model, float).reshape(9),
+             np.broadcast_to(np.asarray(u_limit, float), (4,))]
+    parts += [np.asarray(M, float).reshape(-1) for M in (solver.Rinv, solver.LLt_rho2, solver.Q)]
+    return np.concatenate(parts)
+
+
+def controller_out():
+    """(out, views): an output buffer for :func:`controller_step_into` and a dict of views
+    u (4), K (4, 8), P (8, 8), A (8, 8), B (8, 4) into it (V, the flags and the Newton
+    iterations are out[4], out[5:7], out[7])."""
+    out = np.zeros(_CTRL_OUT)
+    views = {"u": out[0:4], "K": out[8:40].reshape(4, 8), "P": out[40:104].reshape(8, 8),
+             "A": out[104:168].reshape(8, 8), "B": out[168:200].reshape(8, 4)}
+    return out, views
+
+
+@njit(**_JIT)
+def _controller_views(cfg, out):
+    Rinv = cfg[_CTRL_HEAD:_CTRL_HEAD + 16].reshape((4, 4))
+    LLt = cfg[_CTRL_HEAD + 16:_CTRL_HEAD + 80].reshape((8, 8))
+    Q = cfg[_CTRL_HEAD + 80:_CTRL_HEAD + 144].reshape((8, 8))
+    K = out[8:40].reshape((4, 8))
+    P = out[40:104].reshape((8, 8))
+    A = out[104:168].reshape((8, 8))
+    B = out[168:200].reshape((8, 4))
+    return Rinv, LLt, Q, K, P, A, B
+
+
+@njit(**_JIT)
+def controller_output_into(cfg, x_hat, x_ref, a_ref, a_prev, u_prev, out):
+    """The torque, V and flags into out from the K and P already in out (after the Python
+    fallback wrote them there, see :func:`controller_step_into`)."""
+    _, _, _, K, P, _, _ = _controller_views(cfg, out)
+    V, nonfinite, saturated = _controller_output_core(x_hat, x_ref, a_ref, a_prev, u_prev, K, P, cfg[10:19],
+                                                      cfg[6], cfg[7], cfg[19:23], cfg[8] != 0.0, cfg[9] != 0.0,
+                                                      out[0:4])
+    out[4] = V
+    out[5] = 1.0 if nonfinite else 0.0
+    out[6] = 1.0 if saturated else 0.0
+
+
+@njit(**_JIT)
+def controller_step_into(cfg, x_hat, x_ref, a_ref, a_prev, u_prev, P_prev, K_prev, out):
+    """One NonlinearHinfController._update (all states tracked, all inputs actuated) with
+    the constants of :func:`controller_config`, into out (:func:`controller_out`): the hot
+    path. a_prev: the previous a_ref (a_ref itself on the first update); P_prev, K_prev: the
+    last valid solution (P_prev all zero: none yet).
+
+    Returns the status: RICCATI_ACCEPTED (0): K, P, u, V and the flags are in out;
+    RICCATI_VALIDATE (1) or RICCATI_FALLBACK (2): the warm start needs the Python decisions
+    (A, B and the Newton P are in out; then write K, P, or K_prev, P_prev on a RiccatiError,
+    into out and call :func:`controller_output_into`); CONTROLLER_NONFINITE_STATE (3):
+    x_hat is not finite, out holds K_prev, P_prev and the torque computed with them."""
+    Rinv, LLt, Q, K, P, A, B = _controller_views(cfg, out)
+    A[:, :] = 0.0
+    B[:, :] = 0.0
+    out[7] = 0.0
+    if not np.all(np.isfinite(x_hat)):
+        K[:, :] = K_prev
+        P[:, :] = P_prev
+        controller_output_into(cfg, x_hat, x_ref, a_ref, a_prev, u_prev, out)
+        return CONTROLLER_NONFINITE_STATE
+    _jacobians_into(x_hat, u_prev, _ZERO4, cfg[10:19], cfg[6], A, B)
+    if not (np.all(np.isfinite(P_prev)) and np.any(P_prev != 0.0)):
+        P[:, :] = P_prev
+        return RICCATI_FALLBACK
+    Pn, Kn, status, iters = riccati_warm(A, B, Rinv, LLt, Q, cfg[4], P_prev, cfg[3], int(cfg[5]), int(cfg[2]))
+    P[:, :] = Pn
+    K[:, :] = Kn
+    out[7] = iters
+    if status == RICCATI_ACCEPTED:
+        controller_output_into(cfg, x_hat, x_ref, a_ref, a_prev, u_prev, out)
+    return status
+
+
+class ControllerStep:
+    """NonlinearHinfController._update's arithmetic as one call (all states tracked, all
+    inputs actuated): :func:`controller_step_into`, and in the rare case the Python
+    decisions of HinfRiccatiSolver.solve (``solver.stats`` updated as by ``solve``).
+
+    ``step(x_hat, x_ref, a_ref, a_prev, u_prev, P_prev, K_prev)`` returns
+    (u, V, K, P, riccati_failed, nonfinite, saturated); u, K, P are views of one buffer,
+    overwritten by the next call."""
+
+    def __init__(self, solver, theta_model, g, Ts, u_limit, feedforward=True, midpoint=True, method=LYAP_AUTO):
+        self.solver = solver
+        self.cfg = controller_config(solver, theta_model, g, Ts, u_limit, feedforward, midpoint, method)
+        self.out, self.views = controller_out()
+
+    def step(self, x_hat, x_ref, a_ref, a_prev, u_prev, P_prev, K_prev):
+        from scara_drake.riccati import RiccatiError
+
+        out, v = self.out, self.views
+        status = controller_step_into(self.cfg, x_hat, x_ref, a_ref, a_prev, u_prev, P_prev, K_prev, out)
+        failed = status == CONTROLLER_NONFINITE_STATE
+        if status == RICCATI_ACCEPTED:
+            self.solver.stats["newton"] += 1
+            self.solver.stats["newton_iterations"] += int(out[7])
+        elif not failed:
+            try:
+                P, K = _riccati_decide(self.solver, v["A"], v["B"], v["P"].copy(), v["K"].copy(), status, out[7])
+            except RiccatiError:
+                P, K, failed = P_prev, K_prev, True
+            v["P"][:] = P
+            v["K"][:] = K
+            controller_output_into(self.cfg, x_hat, x_ref, a_ref, a_prev, u_prev, out)
+        return v["u"], out[4], v["K"], v["P"], failed, out[5] != 0.0, out[6] != 0.0
+
+
+def warm_up(readonly: bool = True) -> float:
+    """Compile, or load from the on-disk cache, the hot-path kernels (kf_step_into,
+    controller_step_into, controller_output_into) for the argument types the systems use:
+    writeable arrays and, with ``readonly``, the read-only views that Drake's
+    ``get_value()`` returns (numba compiles a separate specialization for those). Call it
+    once before starting worker processes, so that they load the cache instead of all
+    compiling it at once. Returns the seconds it took."""
+    import time
+
+    t0 = time.perf_counter()
+    th = np.array([1.4, 0.9, 0.3, 2.5, 1.25e-3, 1.0, 0.5, 2.0, 0.01])
+    eye8 = np.eye(8)
+    for ro in ((False, True) if readonly else (False,)):
+        def arr(a, ro=ro):
+            a = np.array(a, dtype=float)
+            a.flags.writeable = not ro
+            return a
+
+        x, P = arr(np.full(8, 0.1)), arr(1e-3 * eye8)
+        cfg = kf_config(1e-3, 0.01, 10.0, 5, 1e-6 * eye8, 1e-8 * np.eye(4), eye8, 1e-3 * eye8, th, 9.81)
+        out = kf_out(8)[0]
+        kf_step_into(cfg, x, P, np.zeros(4), np.full(4, 0.1), arr(np.zeros(4)), False, out)
+
+        class _Solver:  # the fields controller_config reads
+            Q, R, Rinv, LLt_rho2 = eye8, np.eye(4), np.eye(4), eye8 / 400.0
+            newton_tol, _Q_norm, max_newton = 1e-6, 8.0 ** 0.5, 6
+
+        ccfg = controller_config(_Solver, th, 9.81, 1e-3, np.full(4, 100.0))
+        cout = controller_out()[0]
+        z4 = np.zeros(4)
+        controller_step_into(ccfg, np.full(8, 0.1), np.zeros(8), z4, z4, arr(z4), P, arr(np.zeros((4, 8))), cout)
+        controller_output_into(ccfg, np.full(8, 0.1), np.zeros(8), z4, z4, arr(z4), cout)
+    return time.perf_counter() - t0

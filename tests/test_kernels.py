@@ -324,6 +324,24 @@ def test_kf_step_equals_the_filter_estimate(kf_run):
     assert seen == {"updates", "rejected_measurements", "gated_measurements", "dropouts", "gate_resyncs", "resets"}
 
 
+def test_kf_step_into_equals_kf_step(kf_run):
+    """The packed hot path writes what kf_step returns."""
+    model, kf, steps = kf_run
+    theta, g = K.theta_from_params(model.params), model.params.g
+    cfg = K.kf_config(kf.Ts, kf.theta, kf.gate, kf.resync_after, kf.Qn, kf.Rn, kf.W, kf.P0, theta, g)
+    out, x_o, P_o, inc_o, run_o = K.kf_out(8)
+    for i, (x, P, u, y, _, _) in enumerate(steps[::25]):
+        y = y.copy()
+        if i % 3 == 1:
+            y[1] = np.nan
+        gated_run = np.array([0.0, 0.0, 3.0, 0.0])
+        ref = K.kf_step(x, P, u, y, gated_run, i == 0, theta, g, kf.Ts, kf.Qn, kf.Rn, kf.W, kf.theta, kf.gate,
+                        kf.resync_after, kf.P0, 0, 0)
+        K.kf_step_into(cfg, x, P, u, y, gated_run, i == 0, out)
+        for a, b in zip((x_o, P_o, inc_o, run_o), ref):
+            assert np.array_equal(a, b)
+
+
 def _numpy_info_update(x_prior, P_prior, y, use, Rn, W, theta):
     """The information-form update of HinfKalmanFilter.measurement_update for any n."""
     n = len(x_prior)
@@ -587,6 +605,53 @@ def test_controller_update_equals_the_leaf_system(controller):
         assert (stats[2], stats[3]) == (float(nonfinite), float(saturated))
         u_prev, P_prev = u_ref, P_ref
     assert K.RICCATI_ACCEPTED in statuses
+
+
+def _controller_update(ctrl, x_hat, x_ref, a_ref, a_prev, u_prev, P_prev, K_prev, updates=5):
+    context = ctrl.CreateDefaultContext()
+    ctrl.GetInputPort("x_hat").FixValue(context, x_hat)
+    ctrl.GetInputPort("x_ref").FixValue(context, x_ref)
+    ctrl.GetInputPort("a_ref").FixValue(context, a_ref)
+    context.SetDiscreteState(0, u_prev)
+    context.SetDiscreteState(2, K_prev.ravel())
+    context.SetDiscreteState(3, P_prev.ravel())
+    context.SetDiscreteState(4, [updates, 0, 0, 0])
+    context.SetDiscreteState(5, a_prev)
+    out = context.get_discrete_state().Clone()
+    ctrl._update(context, out)
+    return ([out.get_vector(i).get_value().copy() for i in range(5)])
+
+
+def test_controller_step_equals_the_leaf_system():
+    """ControllerStep (controller_step_into + the Python fallback) = NonlinearHinfController
+    along a path: the first update (no P yet: the reference solver), warm starts, a jump
+    (validation), a non-finite estimate (a riccati failure, K and P kept)."""
+    model = ScaraModel()
+    ctrl = NonlinearHinfController(model)
+    twin = NonlinearHinfController(model)  # its solver's stats follow the kernel path
+    theta, g = K.theta_from_params(model.params), model.params.g
+    step = K.ControllerStep(twin.solver, theta, g, ctrl.Ts, ctrl.u_limit)
+    rng = np.random.default_rng(12)
+    x_hat = np.r_[0.3, 0.5, 0.8, -0.3, 0.15, 0.05, 0.5, 2.0]
+    u_prev = np.array([3.0, 1.0, 25.0, 0.05])
+    P_prev, K_prev = np.zeros((8, 8)), np.zeros((4, 8))
+    failures = 0
+    for k in range(25):
+        x_hat = x_hat + rng.normal(0, 0.3 if k == 10 else 0.002, 8)
+        x_in = np.full(8, np.nan) if k == 15 else x_hat
+        x_ref = x_hat + rng.normal(0, 0.01, 8)
+        a_ref, a_prev = rng.normal(0, 3, 4), rng.normal(0, 3, 4)
+        u_ref, V_ref, K_ref, P_ref, stats = _controller_update(ctrl, x_in, x_ref, a_ref, a_prev, u_prev, P_prev,
+                                                                  K_prev)
+        u, V, Kk, Pk, failed, nonfinite, saturated = step.step(x_in, x_ref, a_ref, a_prev, u_prev, P_prev, K_prev)
+        assert _rel(u, u_ref) <= TOL and abs(V - V_ref[0]) <= TOL * max(abs(V_ref[0]), 1e-300)
+        assert _rel(Kk, K_ref.reshape(4, 8)) <= TOL and _rel(Pk, P_ref.reshape(8, 8)) <= TOL
+        assert (failed, nonfinite, saturated) == (bool(stats[1]), bool(stats[2]), bool(stats[3]))
+        failures += failed
+        u_prev, P_prev, K_prev = u.copy(), Pk.copy(), Kk.copy()
+    assert failures == 1
+    assert twin.solver.stats == ctrl.solver.stats
+    assert twin.solver.stats["fallback"] >= 2 and twin.solver.stats["newton"] >= 15
 
 
 def test_controller_output_replaces_nonfinite_and_clips():
