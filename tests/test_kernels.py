@@ -342,6 +342,38 @@ def test_kf_step_into_equals_kf_step(kf_run):
             assert np.array_equal(a, b)
 
 
+def test_recursions_stay_equal_over_many_samples():
+    """Filter and warm-started Riccati solver run on their own outputs for 400 samples: the
+    kernel chains stay within 1e-12 of the numpy chains (measured ~7e-14 over 1000), with
+    the same Newton iteration counts."""
+    model = ScaraModel()
+    theta, g = K.theta_from_params(model.params), model.params.g
+    kf = HinfKalmanFilter(model)
+    cfg = K.kf_config(kf.Ts, kf.theta, kf.gate, kf.resync_after, kf.Qn, kf.Rn, kf.W, kf.P0, theta, g)
+    out, x_o, P_o, _, _ = K.kf_out(8)
+    xs, us, ys = _trajectory(model, 400, seed=5)
+    Q, R, rho = default_hinf_weights(model)
+    s_np, s_k = HinfRiccatiSolver(Q, R, rho), HinfRiccatiSolver(Q, R, rho)
+    x_np, P_np = np.r_[xs[0]], kf.P0.copy()
+    x_k, P_k = x_np.copy(), P_np.copy()
+    Pc_np = Pc_k = None
+    worst_kf = worst_ric = 0.0
+    zero = np.zeros(4)
+    for u, y in zip(us, ys):
+        xp, Pp = kf.time_update(x_np, P_np, u)
+        use, *_ = kf.screen(xp, Pp, y, zero)
+        x_np, P_np, _ = kf.measurement_update(xp, Pp, y, channels=use)
+        K.kf_step_into(cfg, x_k, P_k, u, y, zero, False, out)
+        x_k, P_k = x_o.copy(), P_o.copy()
+        worst_kf = max(worst_kf, _rel(x_k, x_np), _rel(P_k, P_np))
+        A, B = model.jacobians(x_np, u)
+        Pc_np = s_np.solve(A, B, Pc_np)
+        Pc_k, _ = K.riccati_solve(s_k, A, B, Pc_k)
+        worst_ric = max(worst_ric, _rel(Pc_k, Pc_np))
+    assert worst_kf <= TOL and worst_ric <= TOL, (worst_kf, worst_ric)
+    assert s_k.stats == s_np.stats and s_k.stats["newton"] >= 390
+
+
 def _numpy_info_update(x_prior, P_prior, y, use, Rn, W, theta):
     """The information-form update of HinfKalmanFilter.measurement_update for any n."""
     n = len(x_prior)
@@ -471,6 +503,46 @@ def test_lyapunov_solvers_equal_lapack(riccati_path):
         assert ok
         worst["lapack"] = max(worst["lapack"], _rel(Xl, X))
     assert max(worst.values()) <= TOL, worst
+
+
+def _structured(n=8, seed=13):
+    rng = np.random.default_rng(seed)
+    Q, _ = np.linalg.qr(rng.normal(size=(n, n)))
+    jordan = -np.eye(n) + np.diag(np.ones(n - 1), 1)
+    pairs = np.kron(np.eye(n // 2), [[-1.0, 5.0], [-5.0, -1.0]])
+    c = np.poly(-np.arange(1.0, n + 1))
+    companion = np.zeros((n, n))
+    companion[0], companion[1:, :-1] = -c[1:], np.eye(n - 1)
+    unstable = rng.normal(size=(n, n))
+    unstable -= (np.linalg.eigvals(unstable).real.max() - 3) * np.eye(n)
+    return {"diagonal": np.diag(-np.arange(1.0, n + 1)), "Jordan block": jordan, "rotated Jordan": Q @ jordan @ Q.T,
+            "repeated complex pairs": pairs, "rotated pairs": Q @ pairs @ Q.T, "companion": companion,
+            "unstable but solvable": unstable, "triangular": -np.triu(rng.random((n, n))) - np.eye(n),
+            "scaled 1e6": 1e6 * rng.normal(size=(n, n)) - 1e7 * np.eye(n), "1x1": -np.eye(1) * 3.0,
+            "2x2": np.array([[-1.0, 3.0], [-2.0, -0.5]]), "3x3": Q[:3, :3] - 2 * np.eye(3)}
+
+
+@pytest.mark.parametrize("name", list(_structured()))
+def test_lyapunov_solvers_on_structured_matrices(name):
+    """Defective, repeated, very non-normal and unstable-but-solvable F: the QR iteration
+    converges and both solvers equal LAPACK's."""
+    F = _structured()[name]
+    n = len(F)
+    C = np.random.default_rng(14).normal(size=(n, n))
+    C = C + C.T
+    X = lyapunov(F, C)
+    for fn in (K.lyapunov_schur, K.lyapunov_kron):
+        Xk, ok = fn(F, C)
+        assert ok and _rel(Xk, X) <= TOL
+
+
+def test_lyapunov_solvers_refuse_a_singular_equation():
+    """F = 0 (lambda_i + lambda_j = 0): no solution, ok False instead of garbage."""
+    for fn in (K.lyapunov_schur, K.lyapunov_kron):
+        assert not fn(np.zeros((8, 8)), np.eye(8))[1]
+    A = np.full((8, 8), np.nan)  # NaN: not converged, no hang, the caller falls back
+    P, conv, _, _ = K.newton_kleinman(A, np.eye(8), np.eye(8), 1.0, np.eye(8), 1e-6, 6, K.LYAP_AUTO)
+    assert not conv
 
 
 @pytest.mark.parametrize("method", [K.LYAP_SCHUR, K.LYAP_KRON, K.LYAP_AUTO])
