@@ -609,22 +609,31 @@ def inv(M):
 
 @njit(**_JIT)
 def _inv_from_cholesky(L, out, Li):
-    """out = (L L^T)^-1 = L^-T L^-1 from the lower factor L (exactly symmetric). Li: work."""
+    """out = (L L^T)^-1 = L^-T L^-1 from the lower factor L (exactly symmetric). Li: work.
+    Row-oriented loops (contiguous, vectorizable)."""
     n = L.shape[0]
-    for j in range(n):
-        Li[j, j] = 1.0 / L[j, j]
-        for i in range(j + 1, n):
-            s = 0.0
-            for k in range(j, i):
-                s -= L[i, k] * Li[k, j]
-            Li[i, j] = s / L[i, i]
+    for i in range(n):  # Li = L^-1 row by row: row i = (e_i - sum_k L_ik Li[k]) / L_ii
+        for j in range(n):
+            Li[i, j] = 0.0
+        Li[i, i] = 1.0
+        for k in range(i):
+            a = L[i, k]
+            for j in range(k + 1):
+                Li[i, j] -= a * Li[k, j]
+        d = 1.0 / L[i, i]
+        for j in range(i + 1):
+            Li[i, j] *= d
     for i in range(n):
-        for j in range(i, n):
-            s = 0.0
-            for k in range(j, n):
-                s += Li[k, i] * Li[k, j]
-            out[i, j] = s
-            out[j, i] = s
+        for j in range(n):
+            out[i, j] = 0.0
+    for k in range(n):  # out = sum_k Li[k]^T Li[k], upper triangle
+        for i in range(k + 1):
+            a = Li[k, i]
+            for j in range(i, k + 1):
+                out[i, j] += a * Li[k, j]
+    for i in range(n):
+        for j in range(i):
+            out[i, j] = out[j, i]
 
 
 @njit(**_JIT)
@@ -639,17 +648,37 @@ def _inv_spd_into(M, out, L, Li, piv):
 
 # ============================================================================ Kalman filter
 @njit(**_JIT)
-def _discretize_into(A, Ts, Phi, At):
+def _matmul_skip_into(A, B, out):
+    """out = A @ B, skipping the zero entries of A: exact when B is finite (0 * b = 0), and
+    the filter's Phi and A are mostly zeros (the SCARA's A: 20 non-zeros of 64; the rows of
+    the augmented states are zero)."""
+    n, k = A.shape
+    m = B.shape[1]
+    for i in range(n):
+        for j in range(m):
+            out[i, j] = 0.0
+        for p in range(k):
+            a = A[i, p]
+            if a == 0.0:
+                continue
+            for j in range(m):
+                out[i, j] += a * B[p, j]
+
+
+@njit(**_JIT)
+def _discretize_into(A, Ts, Phi, At, sparse):
     """Phi = I + A Ts + (A Ts)^2 / 2 (hinf_kalman_filter.discretize)."""
     n = A.shape[0]
     for i in range(n):
         for j in range(n):
             At[i, j] = A[i, j] * Ts
-    _matmul_into(At, At, Phi)  # (A Ts)^2
+    if sparse:
+        _matmul_skip_into(At, At, Phi)  # (A Ts)^2
+    else:
+        _matmul_into(At, At, Phi)
     for i in range(n):
         for j in range(n):
-            Phi[i, j] = At[i, j] + 0.5 * Phi[i, j]
-        Phi[i, i] += 1.0
+            Phi[i, j] = ((1.0 if i == j else 0.0) + At[i, j]) + 0.5 * Phi[i, j]
 
 
 @njit(**_JIT)
@@ -657,19 +686,32 @@ def discretize(A, Ts):
     """Phi (n, n) = I + A Ts + (A Ts)^2 / 2."""
     n = A.shape[0]
     Phi = np.empty((n, n))
-    _discretize_into(A, Ts, Phi, np.empty((n, n)))
+    _discretize_into(A, Ts, Phi, np.empty((n, n)), False)
     return Phi
 
 
 @njit(**_JIT)
 def _covariance_update_into(P, A, Qn, Ts, out, Phi, work):
-    _discretize_into(A, Ts, Phi, work)
-    _matmul_into(Phi, P, work)
-    _matmul_nt_into(work, Phi, out)
+    """out = Phi P Phi^T + Qn. With A and P finite the zeros of Phi are skipped (exact);
+    otherwise dense, so that NaN and Inf propagate as in numpy."""
     n = P.shape[0]
-    for i in range(n):
-        for j in range(n):
-            out[i, j] += Qn[i, j]
+    sparse = np.all(np.isfinite(A)) and np.all(np.isfinite(P))
+    _discretize_into(A, Ts, Phi, work, sparse)
+    if sparse:
+        _matmul_skip_into(Phi, P, work)  # work = Phi P
+        for i in range(n):               # out = (Phi P)^T, then Phi (Phi P)^T = (Phi P Phi^T)^T
+            for j in range(n):
+                out[i, j] = work[j, i]
+        _matmul_skip_into(Phi, out, work)
+        for i in range(n):
+            for j in range(n):
+                out[i, j] = work[j, i] + Qn[i, j]
+    else:
+        _matmul_into(Phi, P, work)
+        _matmul_nt_into(work, Phi, out)
+        for i in range(n):
+            for j in range(n):
+                out[i, j] += Qn[i, j]
 
 
 @njit(**_JIT)
