@@ -133,6 +133,27 @@ def test_rk4_step_equals_the_filter_propagation(case):
     assert worst <= TOL
 
 
+def test_joint_limit_force_equals_the_system():
+    from scara_drake.systems.joint_limits import JointLimitForces
+
+    model = ScaraModel()
+    jl = JointLimitForces(model)
+    rng = np.random.default_rng(15)
+    span = jl.upper - jl.lower
+    out = np.empty(4)
+    seen_force = 0
+    for _ in range(500):
+        q = rng.uniform(jl.lower - 0.2 * span, jl.upper + 0.2 * span)
+        v = rng.normal(0, 1, 4)
+        if rng.random() < 0.05:
+            q[rng.integers(4)] = np.nan
+        K.joint_limit_force_into(np.r_[q, v], jl.lower, jl.upper, jl.k, jl.c, out)
+        ref = jl.force(q, v)
+        assert np.array_equal(out, ref)
+        seen_force += np.any(ref != 0)
+    assert seen_force > 100
+
+
 @pytest.mark.parametrize("nd,npar", [(0, 0), (1, 0), (0, 1), (1, 1)])
 def test_augmented_model(nd, npar):
     params = PARAMS["nominal"]
