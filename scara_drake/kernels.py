@@ -38,9 +38,11 @@ whole of HinfKalmanFilter._estimate).
 
 Riccati (A^T P + P A + Q - P S P = 0, S symmetric, possibly indefinite), any n (used with
 8, and 12 = 8 error states + 4 integral states): ``hinf_quadratic_term``, ``hinf_gain``,
+``riccati_blocks`` (the decoupled components: the quill with the default weights),
 ``lyapunov_schur`` (Bartels-Stewart on a real Schur form computed in numba: Householder
 Hessenberg reduction + LAPACK dlahqr's double-shift QR, ported), ``lyapunov_kron`` (the
-n(n+1)/2 symmetric Kronecker system by LU), ``riccati_residual``, ``newton_kleinman``,
+n(n+1)/2 symmetric Kronecker system by LU), ``riccati_residual``, ``newton_kleinman``
+(per component; method LYAP_AUTO: Kronecker up to KRON_MAX states, Schur above),
 ``riccati_certified``, ``riccati_warm`` (the warm-started path of HinfRiccatiSolver.solve);
 ``riccati_solve`` is a Python drop-in for HinfRiccatiSolver.solve around it (the scipy
 fallback and the eigenvalue validation stay in Python). ``lyapunov_lapack`` (scipy's LAPACK
@@ -49,6 +51,13 @@ dgees + dtrsyl called from numba) is for comparison only.
 Controller: ``feedforward`` (the midpoint feedforward), ``controller_linearize_solve``
 and ``controller_output`` (NonlinearHinfController._update for all states tracked and all
 inputs actuated, split where the scipy fallback may have to run).
+
+Hot path (one call per system and sample; numba's dispatch costs ~50 ns per array
+argument and ~350 ns per returned array, so the constants are packed in one vector and
+the results written into one preallocated buffer): ``kf_config`` / ``kf_out`` /
+``kf_step_into``; ``controller_config`` / ``controller_out`` / ``controller_step_into`` /
+``controller_output_into``, and ``ControllerStep`` around them with the Python fallback.
+``warm_up()`` compiles or loads them (call it once before starting worker processes).
 
 Importing this module only defines the kernels (numba compiles, or loads from the on-disk
 cache, each one on its first call); import it lazily where numba's import time matters.
