@@ -240,11 +240,11 @@ def run_timings(data, repeats: int, n_items: int):
         acc_s = max(_rel(K.lyapunov_schur(F, C)[0], 0.5 * (X + X.T)) for (F, C), X in zip(items, ref))
         acc_k = max(_rel(K.lyapunov_kron(F, C)[0], 0.5 * (X + X.T)) for (F, C), X in zip(items, ref))
         acc_l = max(_rel(K.lyapunov_lapack(F, C)[0], X) for (F, C), X in zip(items, ref))
-        lyap[n] = [row("riccati", f"lyapunov n = {n}: riccati.lyapunov vs own real Schur (chosen)",
+        lyap[n] = [row("riccati", f"lyapunov n = {n} (whole): riccati.lyapunov vs own real Schur (> 9 states)",
                        lyapunov, K.lyapunov_schur, items, acc_s),
-                   row("riccati", f"lyapunov n = {n}: riccati.lyapunov vs Kronecker LU ({n * (n + 1) // 2} unknowns)",
+                   row("riccati", f"lyapunov n = {n} (whole): riccati.lyapunov vs Kronecker LU ({n * (n + 1) // 2} unknowns)",
                        lyapunov, K.lyapunov_kron, items, acc_k),
-                   row("riccati", f"lyapunov n = {n}: riccati.lyapunov vs LAPACK dgees+dtrsyl in numba",
+                   row("riccati", f"lyapunov n = {n} (whole): riccati.lyapunov vs LAPACK dgees+dtrsyl in numba",
                        lyapunov, K.lyapunov_lapack, items, acc_l)]
         if n == 12:
             nk = []
@@ -269,9 +269,19 @@ def run_timings(data, repeats: int, n_items: int):
     nkS = [(A, s.quadratic_term(B), P) for A, B, P in nk]
     acc = max(_rel(K.newton_kleinman(A, S, s.Q, s._Q_norm, P, s.newton_tol, s.max_newton, K.LYAP_AUTO)[0],
                    s._newton(A, S, P)[0]) for A, S, P in nkS)
-    row("riccati", "Newton-Kleinman n = 8 (warm): _newton vs newton_kleinman", lambda A, S, P: s._newton(A, S, P),
+    row("riccati", "Newton-Kleinman n = 8 (warm): _newton vs newton_kleinman (6 + 2, AUTO)",
+        lambda A, S, P: s._newton(A, S, P),
         lambda A, S, P: K.newton_kleinman(A, S, s.Q, s._Q_norm, P, s.newton_tol, s.max_newton, K.LYAP_AUTO),
         nkS, acc)
+    for method, label in ((K.LYAP_SCHUR, "Schur"), (K.LYAP_KRON, "Kronecker")):
+        acc = max(_rel(K.newton_kleinman(A, S, s.Q, s._Q_norm, P, s.newton_tol, s.max_newton, method)[0],
+                       s._newton(A, S, P)[0]) for A, S, P in nkS)
+        row("riccati", f"  the same, every component by {label}", None,
+            lambda A, S, P, method=method: K.newton_kleinman(A, S, s.Q, s._Q_norm, P, s.newton_tol, s.max_newton,
+                                                             method), nkS, acc)
+    its = [int(K.newton_kleinman(A, S, s.Q, s._Q_norm, P, s.newton_tol, s.max_newton, K.LYAP_AUTO)[2])
+           for A, S, P in nkS]
+    newton_iterations = {int(k): its.count(k) for k in sorted(set(its))}
     row("riccati", "certificate (2 Cholesky): _certified vs riccati_certified", lambda A, B, P: s._certified(A, B, P),
         lambda A, B, P: K.riccati_certified(A, B, s.Rinv, P), nk, 0.0)
 
@@ -331,12 +341,9 @@ def run_timings(data, repeats: int, n_items: int):
     row("controller", "controller_step_into alone (no Python wrapper)", None,
         lambda x_hat, u_prev, x_ref, a_ref, a_prev, P: K.controller_step_into(cfg, x_hat, x_ref, a_ref, a_prev,
                                                                               u_prev, P, K_prev, out), cu)
-    total = {"section": "total", "name": "KF + controller per sample",
-             "numpy_us": kf_row["numpy_us"] + ctrl_row["numpy_us"],
-             "kernel_us": kf_row["kernel_us"] + ctrl_row["kernel_us"]}
-    total["ratio"] = total["numpy_us"] / total["kernel_us"]
-    rows.append(total)
-    return rows, {"riccati_warm_status_counts": statuses}
+    kf_row["in_total"] = ctrl_row["in_total"] = True
+    rows.append(total_row(rows))
+    return rows, {"riccati_warm_status_counts": statuses, "newton_iterations_per_solve": newton_iterations}
 
 
 # ------------------------------------------------------------------------------ first calls
@@ -397,17 +404,47 @@ def first_calls():
 
 
 # ------------------------------------------------------------------------------ main
+def total_row(rows):
+    parts = [r for r in rows if r.get("in_total")]
+    total = {"section": "total", "name": "KF + controller per sample (the two hot-path rows)",
+             "numpy_us": sum(r["numpy_us"] for r in parts), "kernel_us": sum(r["kernel_us"] for r in parts)}
+    total["ratio"] = total["numpy_us"] / total["kernel_us"]
+    return total
+
+
+def combine(passes):
+    """Per row: the smallest median over the passes (and the largest, for the spread)."""
+    rows = []
+    for versions in zip(*passes):
+        if versions[0]["section"] == "total":
+            rows.append(total_row(rows))
+            continue
+        r = dict(versions[0])
+        for key in ("numpy_us", "kernel_us"):
+            vals = [v[key] for v in versions if v[key] is not None]
+            r[key] = min(vals) if vals else None
+            r[key + "_max"] = max(vals) if vals else None
+        r["ratio"] = None if r["numpy_us"] is None else r["numpy_us"] / r["kernel_us"]
+        rows.append(r)
+    return rows
+
+
 def format_rows(rows):
-    lines = [f"{'kernel':<72}{'numpy us':>10}{'kernel us':>11}{'ratio':>8}{'max rel diff':>14}"]
+    lines = [f"{'kernel':<72}{'numpy us':>18}{'kernel us':>18}{'ratio':>8}{'max rel diff':>14}"]
     section = None
     for r in rows:
         if r["section"] != section:
             section = r["section"]
             lines.append(f"-- {section}")
-        numpy_us = "-" if r["numpy_us"] is None else f"{r['numpy_us']:.2f}"
+        def cell(key):
+            if r[key] is None:
+                return "-"
+            top = r.get(key + "_max")
+            return f"{r[key]:.2f}" + (f" [{top:.1f}]" if top is not None else "")
+
         ratio = "-" if r["ratio"] is None else f"{r['ratio']:.1f}x"
         acc = f"{r['max_rel_diff']:.1e}" if "max_rel_diff" in r else "-"
-        lines.append(f"{r['name']:<72}{numpy_us:>10}{r['kernel_us']:>11.2f}{ratio:>8}{acc:>14}")
+        lines.append(f"{r['name']:<72}{cell('numpy_us'):>18}{cell('kernel_us'):>18}{ratio:>8}{acc:>14}")
     return "\n".join(lines)
 
 
@@ -429,6 +466,9 @@ def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--quick", action="store_true", help="fewer samples and repeats")
     parser.add_argument("--duration", type=float, default=None, help="closed-loop seconds to record")
+    parser.add_argument("--runs", type=int, default=3,
+                        help="timing passes; each row reports the smallest median over the passes (the least "
+                             "disturbed one on a shared machine) and the largest in brackets")
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
     if os.environ.get("OPENBLAS_NUM_THREADS") != "1":
@@ -437,12 +477,15 @@ def main():
     repeats, n_items = (7, 100) if args.quick else (25, 400)
     fc = first_calls()
     data = record(duration)
-    rows, extra = run_timings(data, repeats, n_items)
+    passes = [run_timings(data, repeats, n_items) for _ in range(max(1, args.runs))]
+    rows, extra = combine([p[0] for p in passes]), passes[0][1]
     print(f"per call, median of {repeats} loops over {min(n_items, len(data['kf_items']))} samples of a "
-          f"setpoint5 closed-loop run (OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS', 'unset')})")
+          f"setpoint5 closed-loop run, smallest of {len(passes)} passes [largest] "
+          f"(OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS', 'unset')})")
     print(format_rows(rows))
     print(f"riccati_warm status counts along the run (0 accepted, 1 validate, 2 fallback): "
-          f"{extra['riccati_warm_status_counts']}")
+          f"{extra['riccati_warm_status_counts']}; Newton iterations per solve: "
+          f"{extra['newton_iterations_per_solve']}")
     print()
     print(format_first(fc))
     if args.json:
