@@ -95,7 +95,7 @@ def run_timings(data, repeats: int, n_items: int):
     from scara_drake import kernels as K
     from scara_drake.riccati import HinfRiccatiSolver, lyapunov, solve_hinf_riccati
     from scara_drake.state import split
-    from scara_drake.systems.hinf_kalman_filter import discretize, rk4_step
+    from scara_drake.systems.hinf_kalman_filter import rk4_step
 
     model, kf, solver = data["model"], data["kf"], data["solver"]
     theta, g, Ts = K.theta_from_params(model.params), model.params.g, kf.Ts
@@ -223,10 +223,10 @@ def run_timings(data, repeats: int, n_items: int):
         items = []
         s12 = None
         if n == 12:
-            A0, B0, Qd = integral_problem(ci[0][3], ci[0][4], np.diag(s.Q))
+            _, _, Qd = integral_problem(ci[0][3], ci[0][4], np.diag(s.Q))
             s12 = HinfRiccatiSolver(Qd, s.R, s.rho, n=12)
         P12 = None
-        for x_hat, u_prev, x_ref, A, B, P in ci:
+        for _, _, _, A, B, P in ci:
             if n == 12:
                 A, B, _ = integral_problem(A, B, np.diag(s.Q))
                 P12 = solve_hinf_riccati(A, B, s12.Q, s12.R, s12.rho) if P12 is None else s12.solve(A, B, P12)
@@ -242,14 +242,14 @@ def run_timings(data, repeats: int, n_items: int):
         acc_l = max(_rel(K.lyapunov_lapack(F, C)[0], X) for (F, C), X in zip(items, ref))
         lyap[n] = [row("riccati", f"lyapunov n = {n} (whole): riccati.lyapunov vs own real Schur (> 9 states)",
                        lyapunov, K.lyapunov_schur, items, acc_s),
-                   row("riccati", f"lyapunov n = {n} (whole): riccati.lyapunov vs Kronecker LU ({n * (n + 1) // 2} unknowns)",
-                       lyapunov, K.lyapunov_kron, items, acc_k),
+                   row("riccati", f"lyapunov n = {n} (whole): riccati.lyapunov vs Kronecker LU "
+                       f"({n * (n + 1) // 2} unknowns)", lyapunov, K.lyapunov_kron, items, acc_k),
                    row("riccati", f"lyapunov n = {n} (whole): riccati.lyapunov vs LAPACK dgees+dtrsyl in numba",
                        lyapunov, K.lyapunov_lapack, items, acc_l)]
         if n == 12:
             nk = []
             P12 = None
-            for x_hat, u_prev, x_ref, A, B, P in ci[: max(20, n_items // 4)]:
+            for _, _, _, A, B, _ in ci[: max(20, n_items // 4)]:
                 A, B, _ = integral_problem(A, B, np.diag(s.Q))
                 if P12 is not None:
                     nk.append((A, B, P12))
@@ -261,9 +261,9 @@ def run_timings(data, repeats: int, n_items: int):
                                         s12.max_newton, K.LYAP_AUTO)[:2]
                 acc = max(acc, _rel(Pk, P_ref), _rel(Kk, s12.gain(B, P_ref)))
             row("riccati", "warm solve n = 12: HinfRiccatiSolver.solve vs riccati_warm",
-                lambda A, B, P: s12.solve(A, B, P),
-                lambda A, B, P: K.riccati_warm(A, B, s12.Rinv, s12.LLt_rho2, s12.Q, s12._Q_norm, P, s12.newton_tol,
-                                               s12.max_newton, K.LYAP_AUTO), nk, acc)
+                lambda A, B, P, s12=s12: s12.solve(A, B, P),
+                lambda A, B, P, s12=s12: K.riccati_warm(A, B, s12.Rinv, s12.LLt_rho2, s12.Q, s12._Q_norm, P,
+                                                        s12.newton_tol, s12.max_newton, K.LYAP_AUTO), nk, acc)
 
     nk = [(A, B, P) for _, _, _, A, B, P in ci]
     nkS = [(A, s.quadratic_term(B), P) for A, B, P in nk]
@@ -436,7 +436,7 @@ def format_rows(rows):
         if r["section"] != section:
             section = r["section"]
             lines.append(f"-- {section}")
-        def cell(key):
+        def cell(key, r=r):
             if r[key] is None:
                 return "-"
             top = r.get(key + "_max")

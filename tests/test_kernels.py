@@ -157,7 +157,6 @@ def test_joint_limit_force_equals_the_system():
 @pytest.mark.parametrize("nd,npar", [(0, 0), (1, 0), (0, 1), (1, 1)])
 def test_augmented_model(nd, npar):
     params = PARAMS["nominal"]
-    model = ScaraModel(params)
     theta, g = K.theta_from_params(params), params.g
     xs, us = random_states(params, 20, seed=3)
     rng = np.random.default_rng(4)
@@ -214,7 +213,7 @@ def _trajectory(model, n, seed=0, noise=1e-5):
     x[0::2] = params.q_mid
     target = params.q_mid + np.array([0.6, -0.8, 0.05, 1.0])
     xs, us, ys = [], [], []
-    for k in range(n):
+    for _ in range(n):
         q, v = split(x)
         u = 40 * (target - q) * np.array([1, 0.5, 20, 0.02]) - 5 * v * np.array([1, 0.5, 20, 0.02])
         u[2] += params.p[3] * params.g
@@ -248,7 +247,7 @@ def test_time_update_equals_the_filter(kf_run):
     model, kf, steps = kf_run
     theta, g = K.theta_from_params(model.params), model.params.g
     worst_x = worst_P = 0.0
-    for x, P, u, y, x_prior, P_prior in steps:
+    for x, P, u, _, x_prior, P_prior in steps:
         xk, Pk = K.kf_time_update(x, P, u, theta, g, kf.Ts, kf.Qn)
         worst_x, worst_P = max(worst_x, _rel(xk, x_prior)), max(worst_P, _rel(Pk, P_prior))
         A, _ = model.jacobians(x, u)
@@ -466,7 +465,7 @@ def _riccati_path(n, count=30, seed=11, coupled=False):
     Qd = np.asarray(Q, float)  # the diagonal
     problems = []
     prev = None
-    for k in range(count):
+    for _ in range(count):
         x = x + rng.normal(0, 0.02, 8)  # ~20 samples of motion apart: a harder warm start
         A, B = model.jacobians(x, u)
         Qk = np.diag(Qd)
@@ -503,7 +502,7 @@ def test_riccati_blocks(riccati_path):
 
 def test_quadratic_term_and_gain(riccati_path):
     solver, problems = riccati_path
-    for A, B, P in problems:
+    for _, B, P in problems:
         assert _rel(K.hinf_quadratic_term(B, solver.Rinv, solver.LLt_rho2), solver.quadratic_term(B)) <= TOL
         assert _rel(K.hinf_gain(B, solver.Rinv, P), solver.gain(B, P)) <= TOL
 
@@ -667,7 +666,7 @@ def test_controller_update_equals_the_leaf_system(controller):
     A, B = model.jacobians(x_hat, u_prev)
     P_prev = solve_hinf_riccati(A, B, s.Q, s.R, s.rho)
     statuses = set()
-    for k in range(20):
+    for _ in range(20):
         x_hat = x_hat + rng.normal(0, 0.003, 8)
         x_ref = x_hat + rng.normal(0, 0.01, 8)
         a_ref, a_prev = rng.normal(0, 3, 4), rng.normal(0, 3, 4)
