@@ -240,10 +240,10 @@ def run_timings(data, repeats: int, n_items: int):
         acc_s = max(_rel(K.lyapunov_schur(F, C)[0], 0.5 * (X + X.T)) for (F, C), X in zip(items, ref))
         acc_k = max(_rel(K.lyapunov_kron(F, C)[0], 0.5 * (X + X.T)) for (F, C), X in zip(items, ref))
         acc_l = max(_rel(K.lyapunov_lapack(F, C)[0], X) for (F, C), X in zip(items, ref))
-        lyap[n] = [row("riccati", f"lyapunov n = {n} (whole): riccati.lyapunov vs own real Schur (> 9 states)",
+        lyap[n] = [row("riccati", f"lyapunov n = {n} (whole): riccati.lyapunov vs own real Schur (used > 8 states)",
                        lyapunov, K.lyapunov_schur, items, acc_s),
                    row("riccati", f"lyapunov n = {n} (whole): riccati.lyapunov vs Kronecker LU "
-                       f"({n * (n + 1) // 2} unknowns)", lyapunov, K.lyapunov_kron, items, acc_k),
+                       f"({n * (n + 1) // 2} unknowns; used <= 8)", lyapunov, K.lyapunov_kron, items, acc_k),
                    row("riccati", f"lyapunov n = {n} (whole): riccati.lyapunov vs LAPACK dgees+dtrsyl in numba",
                        lyapunov, K.lyapunov_lapack, items, acc_l)]
         if n == 12:

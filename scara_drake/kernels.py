@@ -1525,9 +1525,11 @@ LYAP_SCHUR = 0
 LYAP_KRON = 1
 LYAP_AUTO = 2
 #: LYAP_AUTO solves a component of up to this many states by the Kronecker system, larger
-#: ones by the real Schur form (measured crossover: Kronecker 2.0 us against Schur 4.3 us
-#: at 6 states, 9.8 against 11.4 at 9, 16.6 against 14.5 at 10).
-KRON_MAX = 9
+#: ones by the real Schur form. Measured, random stable F: Kronecker 2.0 us against Schur
+#: 4.3 us at 6 states, 6.0 against 9.9 at 8, 9.8 against 11.4 at 9, 16.6 against 14.5 at
+#: 10; on the 9-state component of the n = 12 problem (integral states) Schur is ahead
+#: (a Newton solve 26.5 against 28.7 us), so 9 goes to Schur.
+KRON_MAX = 8
 
 
 @njit(**_JIT)
