@@ -430,7 +430,7 @@ def combine(passes):
 
 
 def format_rows(rows):
-    lines = [f"{'kernel':<72}{'numpy us':>18}{'kernel us':>18}{'ratio':>8}{'max rel diff':>14}"]
+    lines = [f"{'kernel':<86}{'numpy us':>18}{'kernel us':>18}{'ratio':>8}{'max rel diff':>14}"]
     section = None
     for r in rows:
         if r["section"] != section:
@@ -444,7 +444,7 @@ def format_rows(rows):
 
         ratio = "-" if r["ratio"] is None else f"{r['ratio']:.1f}x"
         acc = f"{r['max_rel_diff']:.1e}" if "max_rel_diff" in r else "-"
-        lines.append(f"{r['name']:<72}{cell('numpy_us'):>18}{cell('kernel_us'):>18}{ratio:>8}{acc:>14}")
+        lines.append(f"{r['name']:<86}{cell('numpy_us'):>18}{cell('kernel_us'):>18}{ratio:>8}{acc:>14}")
     return "\n".join(lines)
 
 
