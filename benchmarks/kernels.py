@@ -139,25 +139,6 @@ def run_timings(data, repeats: int, n_items: int):
     row("model", "augmented_jacobians n = 21 (d + theta)", None,
         lambda z, u: K.augmented_jacobians(z, u, theta, g, 1, 1), zs)
 
-    from scara_drake.systems.joint_limits import JointLimitForces
-
-    jl = JointLimitForces(model)
-    jl_out = np.empty(4)
-    rng_jl = np.random.default_rng(2)
-    span = jl.upper - jl.lower
-    jl_items = [(rng_jl.uniform(jl.lower - 0.1 * span, jl.upper + 0.1 * span), rng_jl.normal(0, 1, 4))
-                for _ in range(len(xu))]
-    jl_items = [(q, v, np.r_[q, v]) for q, v in jl_items]
-
-    def jl_kernel(q, v, xd):
-        K.joint_limit_force_into(xd, jl.lower, jl.upper, jl.k, jl.c, jl_out)
-        return jl_out
-
-    acc = max(_rel(jl_kernel(*it), jl.force(it[0], it[1])) if np.any(jl.force(it[0], it[1])) else 0.0
-              for it in jl_items)
-    row("model", "joint-limit force (6 per sample in the loop)", lambda q, v, xd: jl.force(q, v), jl_kernel,
-        jl_items, acc)
-
     # ---------------------------------------------------------------- Kalman filter
     tu = [(it[0], it[1], it[2]) for it in kfi]
     acc = max(max(_rel(a, b) for a, b in zip(K.kf_time_update(x, P, u, theta, g, Ts, kf.Qn),

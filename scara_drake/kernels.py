@@ -24,8 +24,6 @@ Model (equal to :class:`scara_drake.model.ScaraModel` built from the same parame
 * ``accelerations_theta_jacobian(x, u, theta, g)`` (4, 9): d q''/d theta = -M^-1 Y(q, v, q'');
   ``_d`` variant with d.
 * ``rk4_step(x, u, theta, g, h)`` (8,) (= hinf_kalman_filter.rk4_step), ``rk4_step_d``.
-* ``joint_limit_force_into(x_drake, lower, upper, k, c, out)``: JointLimitForces.force,
-  evaluated at every integrator stage (6 times per sample).
 
 Augmented filter state z = [x (8), d (4) if nd, theta (9) if npar] (random walks for the
 appended states): ``augmented_xdot``, ``augmented_rk4_step``, ``augmented_jacobians``
@@ -390,20 +388,6 @@ def rk4_step_d(x, u, d, theta, g, h):
 def rk4_step(x, u, theta, g, h):
     """x after one RK4 step of length h with u held (hinf_kalman_filter.rk4_step)."""
     return rk4_step_d(x, u, _ZERO4, theta, g, h)
-
-
-@njit(**_JIT)
-def joint_limit_force_into(x_drake, lower, upper, k, c, out):
-    """JointLimitForces.force on Drake's plant state [q (4); v (4)] into out (4): the
-    one-sided spring-damper -k (q - limit) - c v beyond a limit (v only when moving further
-    out), zero inside. Same operations as the numpy code (bitwise equal)."""
-    for i in range(4):
-        q, v = x_drake[i], x_drake[4 + i]
-        below = q < lower[i]
-        above = q > upper[i]
-        pen = (q - lower[i] if below else 0.0) + (q - upper[i] if above else 0.0)
-        damp = (v if (below and v < 0) else 0.0) + (v if (above and v > 0) else 0.0)
-        out[i] = -k[i] * pen - c[i] * damp
 
 
 # ---------------------------------------------------------------------------- augmented

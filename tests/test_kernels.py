@@ -133,27 +133,6 @@ def test_rk4_step_equals_the_filter_propagation(case):
     assert worst <= TOL
 
 
-def test_joint_limit_force_equals_the_system():
-    from scara_drake.systems.joint_limits import JointLimitForces
-
-    model = ScaraModel()
-    jl = JointLimitForces(model)
-    rng = np.random.default_rng(15)
-    span = jl.upper - jl.lower
-    out = np.empty(4)
-    seen_force = 0
-    for _ in range(500):
-        q = rng.uniform(jl.lower - 0.2 * span, jl.upper + 0.2 * span)
-        v = rng.normal(0, 1, 4)
-        if rng.random() < 0.05:
-            q[rng.integers(4)] = np.nan
-        K.joint_limit_force_into(np.r_[q, v], jl.lower, jl.upper, jl.k, jl.c, out)
-        ref = jl.force(q, v)
-        assert np.array_equal(out, ref)
-        seen_force += np.any(ref != 0)
-    assert seen_force > 100
-
-
 @pytest.mark.parametrize("nd,npar", [(0, 0), (1, 0), (0, 1), (1, 1)])
 def test_augmented_model(nd, npar):
     params = PARAMS["nominal"]
@@ -655,6 +634,23 @@ def test_feedforward_equals_the_controller(controller):
         assert _rel(K.feedforward(x, a, a_prev, theta, g, ctrl.Ts, False), ctrl.feedforward(x, a)) <= TOL
 
 
+def _set_memory(ctrl, context, a_prev, P_prev, K_prev=None, updates=5):
+    """The controller's memory (HeldTorqueController): [a_prev, counters, K, P]."""
+    counters = np.zeros(len(ctrl.COUNTERS))
+    counters[ctrl.COUNTERS.index("updates")] = updates
+    K_prev = np.zeros((4, 8)) if K_prev is None else K_prev
+    context.SetDiscreteState(2, np.concatenate([a_prev, counters, K_prev.ravel(), P_prev.ravel()]))
+
+
+def _memory(ctrl, out):
+    """(K, P, counters dict) from a controller's updated discrete state."""
+    memory = out.get_vector(2).get_value()
+    nc = len(ctrl.COUNTERS)
+    counters = dict(zip(ctrl.COUNTERS, memory[4:4 + nc]))
+    law = memory[4 + nc:]
+    return law[:32].reshape(4, 8), law[32:].reshape(8, 8), counters
+
+
 def test_controller_update_equals_the_leaf_system(controller):
     """controller_linearize_solve + controller_output = NonlinearHinfController._update."""
     model, ctrl = controller
@@ -675,13 +671,11 @@ def test_controller_update_equals_the_leaf_system(controller):
         ctrl.GetInputPort("x_ref").FixValue(context, x_ref)
         ctrl.GetInputPort("a_ref").FixValue(context, a_ref)
         context.SetDiscreteState(0, u_prev)
-        context.SetDiscreteState(3, P_prev.ravel())
-        context.SetDiscreteState(4, [5, 0, 0, 0])
-        context.SetDiscreteState(5, a_prev)
+        _set_memory(ctrl, context, a_prev, P_prev)
         out = context.get_discrete_state().Clone()
         ctrl._update(context, out)
         u_ref, V_ref = out.get_vector(0).get_value(), out.get_vector(1).get_value()[0]
-        K_ref, P_ref = out.get_vector(2).get_value().reshape(4, 8), out.get_vector(3).get_value().reshape(8, 8)
+        K_ref, P_ref, counters = _memory(ctrl, out)
 
         A, B, P, Kk, status, _ = K.controller_linearize_solve(x_hat, u_prev, P_prev, theta, g, s.Rinv,
                                                              s.LLt_rho2, s.Q, s._Q_norm, s.newton_tol,
@@ -693,8 +687,7 @@ def test_controller_update_equals_the_leaf_system(controller):
                                                          ctrl.Ts, ctrl.u_limit, True, True)
         assert _rel(P, P_ref) <= TOL and _rel(Kk, K_ref) <= TOL
         assert _rel(u, u_ref) <= TOL and abs(V - V_ref) <= TOL * abs(V_ref)
-        stats = out.get_vector(4).get_value()
-        assert (stats[2], stats[3]) == (float(nonfinite), float(saturated))
+        assert (counters["nonfinite_outputs"], counters["saturated_updates"]) == (float(nonfinite), float(saturated))
         u_prev, P_prev = u_ref, P_ref
     assert K.RICCATI_ACCEPTED in statuses
 
@@ -705,13 +698,12 @@ def _controller_update(ctrl, x_hat, x_ref, a_ref, a_prev, u_prev, P_prev, K_prev
     ctrl.GetInputPort("x_ref").FixValue(context, x_ref)
     ctrl.GetInputPort("a_ref").FixValue(context, a_ref)
     context.SetDiscreteState(0, u_prev)
-    context.SetDiscreteState(2, K_prev.ravel())
-    context.SetDiscreteState(3, P_prev.ravel())
-    context.SetDiscreteState(4, [updates, 0, 0, 0])
-    context.SetDiscreteState(5, a_prev)
+    _set_memory(ctrl, context, a_prev, P_prev, K_prev, updates)
     out = context.get_discrete_state().Clone()
     ctrl._update(context, out)
-    return ([out.get_vector(i).get_value().copy() for i in range(5)])
+    K_new, P_new, counters = _memory(ctrl, out)
+    stats = [counters[n] for n in ("updates", "riccati_failures", "nonfinite_outputs", "saturated_updates")]
+    return out.get_vector(0).get_value().copy(), out.get_vector(1).get_value().copy(), K_new, P_new, stats
 
 
 def test_controller_step_equals_the_leaf_system():
