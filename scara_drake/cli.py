@@ -2,23 +2,34 @@
 
 Each subcommand is a module of :mod:`scara_drake.commands`. Expected input errors (every
 :class:`~scara_drake.errors.ScaraError`) and OS errors (a missing file, a folder that cannot
-be written) print one line naming the value and the rule and exit with code 2, without a
-traceback; anything else is a bug and shows its traceback. A failed check exits with code 1.
-This module imports only the standard library and :mod:`scara_drake.errors` at start-up, so
-``--help`` answers at once; each command imports what it needs when it runs.
+be written, a full disk) print one line naming the value and the rule and exit with code 2,
+without a traceback; anything else is a bug and shows its traceback. A failed check exits with
+code 1. Ctrl-C and SIGTERM stop the command (and its worker processes) and exit with code 130.
+A command that fails removes the output folders it created and left empty. A closed standard
+output (``scara-drake scenarios | head -1``) ends the command quietly.
+
+This module imports only the standard library, :mod:`scara_drake.errors` and
+:mod:`scara_drake.io` at start-up, so ``--help`` answers at once; each command imports what it
+needs when it runs.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
+import signal
 import sys
 
 from scara_drake import __version__
 from scara_drake.errors import ScaraError
+from scara_drake.io import describe_os_error, forget_created_dirs, remove_created_dirs
 
 #: subcommand modules under scara_drake.commands, in the order ``--help`` lists them
 COMMANDS = ("check_model", "scenarios", "simulate", "bench", "reproduce", "montecarlo", "diagrams", "meshcat")
+
+#: exit code after Ctrl-C or SIGTERM (128 + SIGINT, the shell's convention for an interrupt)
+INTERRUPTED = 130
 
 
 class CliError(ScaraError):
@@ -36,17 +47,53 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _raise_interrupt(signum, frame):
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
+def _silence_stdout() -> None:
+    """After a broken pipe: point stdout at /dev/null so the interpreter's final flush is quiet."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError):
+        pass
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)  # argparse itself exits with code 2 on bad syntax
+    # SIGTERM stops a command as Ctrl-C does (workers ended, finished runs kept); only the
+    # main thread may install a handler (the tests call main() from threads too)
+    previous = None
     try:
-        return args.func(args)
-    except (ScaraError, OSError) as err:
+        previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    except ValueError:
+        previous = None
+    try:
+        code = args.func(args)
+        forget_created_dirs()
+        return code
+    except BrokenPipeError:  # the reader went away (| head): nothing more to say to it
+        forget_created_dirs()
+        _silence_stdout()
+        return 141  # 128 + SIGPIPE, what a shell reports for a writer killed by a closed pipe
+    except ScaraError as err:
+        remove_created_dirs()
         print(f"scara-drake {args.command}: error: {err}", file=sys.stderr)
         return 2
+    except OSError as err:
+        remove_created_dirs()
+        print(f"scara-drake {args.command}: error: {describe_os_error(err)}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return 130
+        remove_created_dirs()
+        print(f"scara-drake {args.command}: interrupted", file=sys.stderr)
+        return INTERRUPTED
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

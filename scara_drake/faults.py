@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from scara_drake.errors import FaultError
+from scara_drake.numbers import MAX_MAGNITUDE
 
 KINDS = ("sensor-nan", "sensor-inf", "spike", "dropout", "torque-limit")
 _NEEDS_JOINT = ("sensor-nan", "sensor-inf", "spike", "torque-limit")
@@ -85,6 +86,8 @@ def parse_fault(text: str) -> Fault:
             raise FaultError(f"fault {text!r}: t={args['t']!r} must be T or T0..T1 in seconds") from None
         if not (np.isfinite(t0) and t0 >= 0 and t1 >= t0):
             raise FaultError(f"fault {text!r}: t={args['t']!r} must satisfy 0 <= T0 <= T1")
+        if t1 > MAX_MAGNITUDE:  # a huge finite time is a typo (or an overflow waiting to happen)
+            raise FaultError(f"fault {text!r}: t={args['t']!r}: times must be <= {MAX_MAGNITUDE:g} s")
     elif kind in ("sensor-nan", "sensor-inf", "spike", "dropout"):
         raise FaultError(f"fault {text!r}: '{kind}' needs t=T or t=T0..T1")
     value = 0.0
@@ -95,9 +98,9 @@ def parse_fault(text: str) -> Fault:
             value = float(args["value"])
         except ValueError:
             raise FaultError(f"fault {text!r}: value={args['value']!r} is not a number") from None
-        if not np.isfinite(value) or (kind == "torque-limit" and value < 0):
+        if not np.isfinite(value) or abs(value) > MAX_MAGNITUDE or (kind == "torque-limit" and value < 0):
             raise FaultError(f"fault {text!r}: value={value} must be finite" +
-                             (" and >= 0" if kind == "torque-limit" else ""))
+                             (" and >= 0" if kind == "torque-limit" else "") + f", within +-{MAX_MAGNITUDE:g}")
     elif "value" in args:
         raise FaultError(f"fault {text!r}: '{kind}' takes no value=")
     return Fault(kind, joint, t0, t1, value)

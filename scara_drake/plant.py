@@ -40,9 +40,95 @@ def default_urdf_path() -> Path:
 
 def _resolve_urdf(urdf) -> Path:
     path = Path(urdf) if urdf is not None else default_urdf_path()
+    if path.is_dir():
+        raise ModelStructureError(f"URDF {path} is a directory, not a file")
     if not path.is_file():
         raise FileNotFoundError(f"URDF file not found: {path}")
+    check_urdf_numbers(path)
     return path
+
+
+#: the numbers a SCARA URDF may hold, per element and attribute: (low, high, unit, exclusive low).
+#: Generous physical ranges: they keep Drake's arithmetic finite (a mass of 1e30 kg leaves an
+#: inertia of 0.0 after the shift to the centre of mass) and name the attribute at fault.
+URDF_NUMBER_RANGES = {
+    ("mass", "value"): (0.0, 1e3, "kg", True),
+    ("inertia", "*"): (-1e3, 1e3, "kg m^2", False),
+    ("origin", "xyz"): (-100.0, 100.0, "m", False),
+    ("origin", "rpy"): (-100.0, 100.0, "rad", False),
+    ("axis", "xyz"): (-1e3, 1e3, "", False),
+    ("limit", "lower"): (-1e3, 1e3, "rad or m", False),
+    ("limit", "upper"): (-1e3, 1e3, "rad or m", False),
+    ("limit", "effort"): (0.0, 1e7, "N m or N", False),
+    ("limit", "velocity"): (0.0, 1e6, "rad/s or m/s", False),
+    ("dynamics", "damping"): (0.0, 1e6, "N m s/rad or N s/m", False),
+    ("dynamics", "friction"): (0.0, 1e6, "N m or N", False),
+    ("box", "size"): (0.0, 100.0, "m", True),
+    ("cylinder", "radius"): (0.0, 100.0, "m", True),
+    ("cylinder", "length"): (0.0, 100.0, "m", True),
+    ("sphere", "radius"): (0.0, 100.0, "m", True),
+    ("mesh", "scale"): (0.0, 1e3, "", True),
+    ("gravity", "*"): (-1e3, 1e3, "m/s^2", False),
+}
+URDF_MAX_BYTES = 16 * 2**20
+
+
+def check_urdf_numbers(path) -> None:
+    """Refuse a URDF that is not UTF-8 XML or holds a number out of its range (table
+    :data:`URDF_NUMBER_RANGES`; any other numeric attribute: finite, within +-1e12), or a
+    joint whose lower limit is not below its upper one. Raises ModelStructureError naming the
+    element, its link or joint, the attribute, the value and the rule. (Drake checks the
+    structure after this; these are the numbers it would take as they are.)"""
+    from scara_drake.numbers import MAX_MAGNITUDE, parse_number
+
+    path = Path(path)
+    size = path.stat().st_size
+    if size > URDF_MAX_BYTES:
+        raise ModelStructureError(f"URDF {path}: {size} bytes; at most {URDF_MAX_BYTES // 2**20} MiB")
+    data = path.read_bytes()
+    try:
+        data.decode("utf-8-sig")
+    except UnicodeDecodeError as err:
+        line = data[:err.start].count(b"\n") + 1
+        raise ModelStructureError(f"URDF {path}: line {line} is not UTF-8 text (byte 0x{data[err.start]:02x})") from None
+    try:
+        root = ET.fromstring(data)
+    except ET.ParseError as err:
+        raise ModelStructureError(f"URDF {path} could not be parsed: not well-formed XML ({err})") from None
+
+    def owner(element, parents):
+        for up in reversed(parents):
+            if up.tag in ("link", "joint") and up.get("name"):
+                return f" of {up.tag} '{up.get('name')}'"
+        return ""
+
+    def walk(element, parents):
+        for name, text in element.attrib.items():
+            key = (element.tag, name) if (element.tag, name) in URDF_NUMBER_RANGES else (element.tag, "*")
+            rule = URDF_NUMBER_RANGES.get(key)
+            if rule is None:
+                if name in ("name", "filename", "type", "link", "joint", "version", "rgba", "reference", "xmlns"):
+                    continue
+                parts = str(text).split()
+                try:
+                    [float(v) for v in parts]
+                except ValueError:
+                    continue  # not a number: Drake decides
+                rule = (-MAX_MAGNITUDE, MAX_MAGNITUDE, "", False)
+            lo, hi, unit, open_lo = rule
+            where = f"URDF {path}: <{element.tag} {name}>{owner(element, parents)}"
+            for value in str(text).split() or [""]:
+                parse_number(value, where, lo, hi, open_lo=open_lo, unit=unit, error=ModelStructureError)
+        if element.tag == "limit" and parents and parents[-1].tag == "joint":
+            lower, upper = element.get("lower"), element.get("upper")
+            if lower is not None and upper is not None and not float(lower) < float(upper):
+                raise ModelStructureError(
+                    f"URDF {path}: joint '{parents[-1].get('name')}' <limit lower=\"{lower}\" upper=\"{upper}\">: "
+                    "the lower limit must be below the upper one")
+        for child in element:
+            walk(child, parents + [element])
+
+    walk(root, [])
 
 
 def _parse_and_finalize(plant: MultibodyPlant, urdf, params=None) -> MultibodyPlant:
@@ -60,8 +146,11 @@ def _parse_and_finalize(plant: MultibodyPlant, urdf, params=None) -> MultibodyPl
     roots = [b for b in plant.GetBodyIndices(model) if b not in children]
     if len(roots) != 1:
         raise ModelStructureError(f"URDF {path} must have exactly one root link, found {len(roots)}")
-    plant.WeldFrames(plant.world_frame(), plant.get_body(roots[0]).body_frame())
-    plant.Finalize()
+    try:  # Drake's assertions arrive as SystemExit: an API raises what a caller can catch
+        plant.WeldFrames(plant.world_frame(), plant.get_body(roots[0]).body_frame())
+        plant.Finalize()
+    except (RuntimeError, SystemExit) as err:
+        raise ModelStructureError(f"URDF {path} could not be built into a plant: {_first_line(err)}") from None
     scara_joints(plant, where=f"URDF {path}")
     return plant
 

@@ -10,6 +10,7 @@ paper's joint order (theta1, theta2 [rad], theta3 [m], theta4 [rad]).
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 from dataclasses import dataclass, field
@@ -163,9 +164,11 @@ class Trajectory:
         lo = np.array(params.q_lower) + margin
         hi = np.array(params.q_upper) - margin
         for j in range(4):
-            bad = (q[:, j] < lo[j]) | (q[:, j] > hi[j])
+            bad = ~((q[:, j] >= lo[j]) & (q[:, j] <= hi[j]))  # NaN is outside too
             if bad.any():
                 k = int(np.argmax(bad))
+                if not np.isfinite(q[k, j]):
+                    raise TrajectoryError(f"reference '{self.name}': joint {j + 1} is not finite at t = {t[k]:.3f} s")
                 raise TrajectoryError(
                     f"reference '{self.name}': joint {j + 1} = {q[k, j]:.4g} at t = {t[k]:.3f} s is "
                     f"outside the joint limits [{lo[j]:.4g}, {hi[j]:.4g}]")
@@ -195,6 +198,9 @@ class PolynomialTrajectory(Trajectory):
     derivative); held constant outside its time span."""
 
     def __init__(self, name, times=None, positions=None, description="", polynomial=None):
+        # waypoints: the spline is at rest at both ends by construction, so the velocity and
+        # acceleration there are exactly 0 (evaluated, they are ~1e-17, and the robot starts at rest)
+        self._rest_at_ends = polynomial is None
         if polynomial is None:
             polynomial = PiecewisePolynomial.CubicWithContinuousSecondDerivatives(
                 np.asarray(times, float), np.asarray(positions, float).T,
@@ -223,7 +229,8 @@ class PolynomialTrajectory(Trajectory):
     def evaluate(self, t):
         t = np.asarray(t, dtype=float)
         flat = np.atleast_1d(t).ravel()
-        inside = (flat >= self._t0) & (flat <= self._t1)
+        inside = (flat > self._t0) & (flat < self._t1) if self._rest_at_ends else \
+            (flat >= self._t0) & (flat <= self._t1)
         tc = np.clip(flat, self._t0, self._t1)
         q = np.stack([self._pp.value(ti).ravel() for ti in tc])
         qd = np.stack([self._d1.value(ti).ravel() for ti in tc]) * inside[:, None]
@@ -263,39 +270,86 @@ def setpoint(name: str) -> ProfileTrajectory:
                              spec.get("duration"), x0=x0)
 
 
+#: a reference CSV's limits: its size, its times [s] (the scenario's longest duration), the
+#: magnitude of its positions [rad or m] and the shortest step between two rows [s] (closer
+#: rows make the spline's derivatives overflow)
+CSV_MAX_BYTES = 64 * 2**20
+CSV_T_RANGE = (0.0, 24 * 3600.0)
+CSV_MAX_POSITION = 1e3
+CSV_MIN_STEP_S = 1e-6
+_CSV_COLUMNS = ("t", "q1", "q2", "q3", "q4")
+
+
+def _read_csv_text(path: Path) -> str:
+    size = path.stat().st_size
+    if size > CSV_MAX_BYTES:
+        raise TrajectoryError(f"{path}: {size} bytes; a reference CSV may have at most {CSV_MAX_BYTES // 2**20} MiB")
+    data = path.read_bytes()
+    try:
+        return data.decode("utf-8-sig")  # a spreadsheet's byte-order mark is not an error
+    except UnicodeDecodeError as err:
+        line = data[:err.start].count(b"\n") + 1
+        raise TrajectoryError(f"{path}: line {line} is not UTF-8 text (byte 0x{data[err.start]:02x}); "
+                              "save the file as UTF-8 (or plain ASCII) CSV") from None
+
+
 def load_csv(path) -> PolynomialTrajectory:
     """A user trajectory from a CSV file with header ``t,q1,q2,q3,q4`` (s; rad, rad, m, rad).
 
     Velocities and accelerations come from a cubic spline with continuous second
-    derivative (Drake ``PiecewisePolynomial``), at rest at both ends.
+    derivative (Drake ``PiecewisePolynomial``), at rest at both ends. UTF-8 (with or without
+    a byte-order mark); lines starting with ``#`` are comments. Every cell is a finite number
+    within its range (:data:`CSV_T_RANGE`, :data:`CSV_MAX_POSITION`), times increase by at
+    least :data:`CSV_MIN_STEP_S`, and the spline is checked finite before it is used.
     """
+    from scara_drake.numbers import parse_number
+
     path = Path(path)
+    if path.is_dir():
+        raise TrajectoryError(f"reference file {path} is a directory, not a CSV file")
     if not path.is_file():
         raise TrajectoryError(f"reference file not found: {path}")
-    with open(path, newline="") as fh:
-        rows = list(csv.reader(fh))
-    rows = [r for r in rows if r and not r[0].lstrip().startswith("#")]
-    expected = ["t", "q1", "q2", "q3", "q4"]
-    if not rows or [c.strip() for c in rows[0]] != expected:
-        got = rows[0] if rows else []
-        raise TrajectoryError(f"{path}: the header must be {','.join(expected)}, got {','.join(got)}")
+    text = _read_csv_text(path)
+    reader = csv.reader(io.StringIO(text, newline=""))
+    rows = []
+    try:
+        for r in reader:
+            rows.append((reader.line_num, r))
+    except csv.Error as err:  # e.g. a field longer than the csv module's limit (128 KiB)
+        raise TrajectoryError(f"{path}: line {reader.line_num} is not readable CSV: {err}") from None
+    rows = [(n, r) for n, r in rows if r and not r[0].lstrip().startswith("#")]
+    expected = list(_CSV_COLUMNS)
+    if not rows or [c.strip() for c in rows[0][1]] != expected:
+        got = ",".join(rows[0][1]) if rows else "an empty file"
+        raise TrajectoryError(f"{path}: the header must be {','.join(expected)}, got {got[:80]!r}")
     body = rows[1:]
     if len(body) < 3:
         raise TrajectoryError(f"{path}: at least 3 rows of data are needed, got {len(body)}")
-    for i, r in enumerate(body):
+    data = np.empty((len(body), 5))
+    for i, (line, r) in enumerate(body):
         if len(r) != 5:
-            raise TrajectoryError(f"{path}: row {i + 2} has {len(r)} values; every row needs 5 (t,q1,q2,q3,q4)")
-    try:
-        data = np.array([[float(v) for v in r] for r in body])
-    except ValueError as err:
-        raise TrajectoryError(f"{path}: non-numeric value ({err})") from None
-    if not np.all(np.isfinite(data)):
-        row = int(np.argmax(~np.all(np.isfinite(data), axis=1))) + 2
-        raise TrajectoryError(f"{path}: row {row} has a NaN or infinite value")
-    if np.any(np.diff(data[:, 0]) <= 0):
-        row = int(np.argmax(np.diff(data[:, 0]) <= 0)) + 3
-        raise TrajectoryError(f"{path}: time must be strictly increasing (row {row})")
-    return PolynomialTrajectory(path.stem, data[:, 0], data[:, 1:], description=f"from {path.name}")
+            raise TrajectoryError(f"{path}: line {line} has {len(r)} values; every row needs 5 (t,q1,q2,q3,q4)")
+        for j, cell in enumerate(r):
+            lo, hi = CSV_T_RANGE if j == 0 else (-CSV_MAX_POSITION, CSV_MAX_POSITION)
+            where = f"{path}: line {line}, column {expected[j]}"
+            try:
+                data[i, j] = parse_number(cell, where, lo, hi, error=TrajectoryError)
+            except TrajectoryError as err:
+                if len(cell) <= 40:
+                    raise
+                raise TrajectoryError(f"{where}: a value of {len(cell)} characters ({cell[:16]!r}...) is not a "
+                                      f"number within [{lo:g}, {hi:g}]") from err.__cause__
+    steps = np.diff(data[:, 0])
+    if np.any(steps < CSV_MIN_STEP_S):
+        k = int(np.argmax(steps < CSV_MIN_STEP_S))
+        raise TrajectoryError(f"{path}: line {body[k + 1][0]}: time {data[k + 1, 0]:g} s must be at least "
+                              f"{CSV_MIN_STEP_S:g} s after the previous row's {data[k, 0]:g} s (strictly increasing)")
+    trajectory = PolynomialTrajectory(path.stem, data[:, 0], data[:, 1:], description=f"from {path.name}")
+    t = np.concatenate([data[:, 0], 0.5 * (data[1:, 0] + data[:-1, 0])])
+    if not all(np.all(np.isfinite(a)) for a in trajectory.evaluate(t)):
+        raise TrajectoryError(f"{path}: the spline through these rows is not finite (rows too close in time "
+                              "for their change in position)")
+    return trajectory
 
 
 def resolve(reference) -> Trajectory:

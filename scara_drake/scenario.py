@@ -39,6 +39,7 @@ from pydrake.systems.analysis import SimulatorConfig
 from scara_drake import registry
 from scara_drake.errors import ScaraError, ScenarioError
 from scara_drake.faults import parse_faults
+from scara_drake.numbers import MAX_MAGNITUDE
 from scara_drake.parameters import ScaraParameters
 
 _PACKAGED = Path(__file__).resolve().parent / "data" / "scenarios.yaml"
@@ -200,6 +201,11 @@ class Scenario(_Frozen):
         if self.duration_s is not None and not (_finite(self.duration_s) and 0 < self.duration_s <= MAX_DURATION_S):
             bad("duration_s", self.duration_s, f"must be > 0 and <= {MAX_DURATION_S:g} s")
         registry.get(self.controller)
+        for key, value in self.controller_options.items():  # a YAML file's numbers, as the flags' (numbers.py)
+            for v in value if isinstance(value, list) else [value]:
+                if isinstance(v, (int, float)) and not isinstance(v, bool) and not (
+                        _finite(v) and abs(v) <= MAX_MAGNITUDE):
+                    bad(f"controller_options.{key}", value, f"numbers must be finite and within +-{MAX_MAGNITUDE:g}")
         if not (_finite(self.Ts) and TS_RANGE[0] <= self.Ts <= TS_RANGE[1]):
             bad("Ts", self.Ts, f"the sampling period must be within [{TS_RANGE[0]:g}, {TS_RANGE[1]:g}] s")
         if self.duration_s is not None and self.Ts > self.duration_s:

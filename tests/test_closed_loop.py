@@ -147,11 +147,11 @@ def test_cli_simulate(tmp_path, cli_process):
 
 @pytest.mark.parametrize("args,message", [
     (["--reference", "setpoint9"], "unknown reference 'setpoint9'"),
-    (["--duration", "-1"], "-1.0 must be finite and > 0"),
-    (["--noise", "-0.1"], "must be finite and >= 0"),
-    (["--m2-change", "-1.5"], "--m2-change -1.5: the real m2 must stay > 0"),
+    (["--duration", "-1"], "'-1': must be a finite number within (0, 86400] s"),
+    (["--noise", "-0.1"], "'-0.1': must be a finite number within [0, 1] rad or m"),
+    (["--m2-change", "-1.5"], "'-1.5': must be a finite number within (-1, 99] (the real m2 must stay > 0"),
     (["--reference", "missing.csv"], "reference file not found"),
-    (["--ts", "0.5"], "scenario field Ts = 0.5: the sampling period must be within [1e-05, 0.1] s"),
+    (["--ts", "0.5"], "'0.5': must be a finite number within [1e-05, 0.1] s"),
     (["--ts", "0.05", "--duration", "0.01"], "scenario field Ts = 0.05: must not exceed duration_s = 0.01 s"),
 ])
 def test_cli_bad_input_exits_2_without_traceback(tmp_path, args, message, cli):

@@ -173,4 +173,4 @@ def test_check_model_cli_bad_input(tmp_path, cli):
     proc = cli("check-model", "--urdf", tmp_path / "none.urdf")
     assert proc.code == 2 and "URDF file not found" in proc.err and "Traceback" not in proc.err
     proc = cli("check-model", "--states", "0")
-    assert proc.code == 2 and "0 must be > 0" in proc.err
+    assert proc.code == 2 and "'0': must be an integer within [1, 100000]" in proc.err

@@ -113,16 +113,16 @@ def test_riccati_failure_mid_run_keeps_the_last_gain(monkeypatch):
 
 @pytest.mark.parametrize("args,message", [
     (["--fault", "sensor-nan:joint=9:t=1"], "joint=9 must be 1..4"),
-    (["--rho", "-1"], "-1.0 must be finite and > 0"),
+    (["--rho", "-1"], "'-1': must be a finite number within (0, 100000]"),
     (["--rho", "1"], "the smallest feasible rho at the initial state is"),
-    (["--r", "0"], "0.0 must be finite and > 0"),
+    (["--r", "0"], "'0': must be a finite number within [1e-06, 1e+06]"),
     (["--r", "0.01"], "fastest closed-loop pole"),
     (["--kf-theta", "1e6"], "theta = 1e+06 is too large"),
-    (["--kf-theta", "-1"], "-1.0 must be finite and >= 0"),
+    (["--kf-theta", "-1"], "'-1': must be a finite number within [0, 1e+06]"),
     (["--controller", "pd", "--rho", "3"], "controller 'pd': unknown option(s) rho"),
     (["--urdf", "/nonexistent.urdf"], "URDF file not found"),
     (["--controller", "nope"], "invalid choice: 'nope'"),
-    (["--ts", "0"], "0.0 must be finite and > 0"),
+    (["--ts", "0"], "'0': must be a finite number within [1e-05, 0.1] s"),
 ])
 def test_cli_configuration_errors(tmp_path, args, message, cli):
     proc = cli("simulate", "--out", tmp_path / "o", "--duration", "0.5", *args)

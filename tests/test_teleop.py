@@ -211,7 +211,7 @@ def test_cli_meshcat_runs_for_a_duration(capsys):
 
 @pytest.mark.parametrize("argv, words", [
     (["--port", "70000"], "70000 must be a TCP port, 1..65535"),
-    (["--duration", "-1"], "-1.0 must be finite and > 0"),
+    (["--duration", "-1"], "'-1': must be a finite number within (0, 86400] s"),
     (["--controller", "mpc"], "invalid choice: 'mpc'"),
     (["--sliders", "polar"], "--sliders 'polar': choose one of cartesian, joint"),
     (["--elbow", "sideways"], "--elbow 'sideways': choose one of up, down"),

@@ -3,71 +3,94 @@ names the value and the rule (argparse then exits with code 2); and the mapping 
 shared flags onto scenario fields (:func:`scenario_overrides`)."""
 
 import argparse
-import math
 
-from scara_drake.errors import ScenarioError
-
-
-def positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"{value} must be > 0")
-    return value
+from scara_drake.errors import ConfigError, ScenarioError
+from scara_drake.numbers import MAX_MAGNITUDE, check_number, parse_number
 
 
-def seed_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if value < 0:  # the upper bound is the scenario's (Scenario.validate)
-        raise argparse.ArgumentTypeError(f"{value}: a seed must be an integer >= 0")
-    return value
+#: the ranges of the flags (the scenario's own bounds where a flag maps to a field:
+#: scara_drake.scenario MAX_DURATION_S, MAX_SEED, MAX_PAYLOAD_KG, MAX_SCALE, TS_RANGE)
+MAX_DURATION_S = 24 * 3600.0
+MAX_SEED = 2**63 - 1
+MAX_PAYLOAD_KG = 50.0
+MAX_SCALE = 100.0
+TS_RANGE = (1e-5, 0.1)
+#: sweeps: runs of one study and local worker processes
+MAX_RUNS = 10_000
+MAX_JOBS = 256
+#: rho beyond ~1e5 makes scipy's Riccati weight numerically singular (docs/DEVELOPERS.md)
+MAX_RHO = 1e5
+R_RANGE = (1e-6, 1e6)
+MAX_THETA = 1e6
 
 
-def _finite_float(text: str, allow_zero: bool) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    ok = value >= 0 if allow_zero else value > 0  # False for NaN too
-    if not ok or not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"{value} must be finite and {'>=' if allow_zero else '>'} 0")
-    return value
+def number(lo=None, hi=None, *, integer: bool = False, open_lo: bool = False, name: str | None = None,
+           unit: str = "", why: str = ""):
+    """An argparse ``type``: the number written, finite and within [lo, hi] (``open_lo``:
+    (lo, hi]); argparse prints the refusal as ``argument --flag: 'TEXT': RULE``, exit 2."""
+
+    def convert(text: str):
+        try:
+            return parse_number(text, None, lo, hi, integer=integer, open_lo=open_lo, unit=unit, why=why)
+        except ConfigError as err:
+            raise argparse.ArgumentTypeError(str(err)) from None
+
+    convert.__name__ = name or ("integer" if integer else "number")  # argparse names the type on errors
+    return convert
+
+
+positive_int = number(1, MAX_RUNS * 100, integer=True, name="positive_int")
+seed_int = number(0, MAX_SEED, integer=True, name="seed")
+runs_int = number(1, MAX_RUNS, integer=True, name="runs")
+jobs_int = number(1, MAX_JOBS, integer=True, name="jobs")
+duration_float = number(0.0, MAX_DURATION_S, open_lo=True, name="duration", unit="s")
+noise_float = number(0.0, 1.0, name="noise", unit="rad or m")
+payload_float = number(0.0, MAX_PAYLOAD_KG, name="payload", unit="kg")
+m2_change_float = number(-1.0, MAX_SCALE - 1.0, open_lo=True, name="m2_change",
+                         why=f"the real m2 must stay > 0 and within {MAX_SCALE:g} x the scenario's")
+ts_float = number(*TS_RANGE, name="ts", unit="s")
+rho_float = number(0.0, MAX_RHO, open_lo=True, name="rho",
+                   why="beyond 1e5 the Riccati weight is numerically singular")
+r_float = number(*R_RANGE, name="r")
+theta_float = number(0.0, MAX_THETA, name="theta")
 
 
 def nonnegative_float(text: str) -> float:
-    return _finite_float(text, allow_zero=True)
+    """A number >= 0 (and <= 1e12: no quantity of a run is larger)."""
+    return number(0.0, MAX_MAGNITUDE)(text)
 
 
 def positive_float(text: str) -> float:
-    return _finite_float(text, allow_zero=False)
+    """A number > 0 (and <= 1e12)."""
+    return number(0.0, MAX_MAGNITUDE, open_lo=True)(text)
 
 
-def _option_value(text: str):
-    """A ``--option`` value: a bool, an int, a float, a comma-separated list of floats or a string."""
-    lowered = text.strip().lower()
-    if lowered in ("true", "false"):
-        return lowered == "true"
-    for kind in (int, float):
-        try:
-            value = kind(text)
-        except ValueError:
-            continue
-        if isinstance(value, float) and not math.isfinite(value):
-            raise ScenarioError(f"--option value {text!r}: must be finite")
-        return value
+def _option_value(text: str, key: str):
+    """A ``--option`` value: a bool, an int, a float, a comma-separated list of numbers or a
+    string; numbers are finite and within +-1e12 (:mod:`scara_drake.numbers`)."""
+    stripped = text.strip()
+    if stripped.lower() in ("true", "false"):
+        return stripped.lower() == "true"
+    what = f"--option {key}"
+    limit = int(MAX_MAGNITUDE)
+    try:
+        value = int(stripped)
+    except ValueError:
+        pass
+    else:
+        return check_number(value, what, -limit, limit, integer=True, error=ScenarioError, written=repr(text))
+    try:
+        float(stripped)
+    except ValueError:
+        pass
+    else:
+        return parse_number(text, what, error=ScenarioError)
     if "," in text:
         try:
-            values = [float(v) for v in text.split(",")]
+            [float(v) for v in text.split(",")]
         except ValueError:
             return text
-        if not all(map(math.isfinite, values)):
-            raise ScenarioError(f"--option value {text!r}: must be finite")
-        return values
+        return [parse_number(v, f"{what} entry", error=ScenarioError) for v in text.split(",")]
     return text
 
 
@@ -91,8 +114,8 @@ def scenario_overrides(args, scenario) -> dict:
     if given("payload"):
         robot["payload_kg"] = args.payload
     if given("m2_change"):
-        if not (math.isfinite(args.m2_change) and args.m2_change > -1.0):
-            raise ScenarioError(f"--m2-change {args.m2_change}: the real m2 must stay > 0 (a fraction > -1)")
+        check_number(args.m2_change, "--m2-change", -1.0, MAX_SCALE - 1.0, open_lo=True, error=ScenarioError,
+                     why="the real m2 must stay > 0")
         scale = dict(scenario.robot.scale)
         scale["m2"] = scale.get("m2", 1.0) * (1.0 + args.m2_change)
         robot["scale"] = scale
@@ -107,7 +130,7 @@ def scenario_overrides(args, scenario) -> dict:
         key, sep, value = item.partition("=")
         if not sep or not key.strip():
             raise ScenarioError(f"--option {item!r}: write KEY=VALUE")
-        options[key.strip()] = _option_value(value)
+        options[key.strip()] = _option_value(value, key.strip())
     if options != scenario.controller_options:
         out["controller_options"] = options
     if given("kf_theta"):

@@ -2,7 +2,7 @@
 
 import argparse
 
-from scara_drake.commands.args import nonnegative_float, positive_float
+from scara_drake.commands.args import duration_float, noise_float, number, ts_float
 from scara_drake.errors import ConfigError
 
 
@@ -30,16 +30,16 @@ def add_parser(sub):
                    help="cartesian: tool x, y, z, yaw through inverse kinematics (default); joint: theta1..4")
     p.add_argument("--elbow", default="up",
                    help="inverse kinematics branch: up = theta2 >= 0 (default), down = theta2 <= 0")
-    p.add_argument("--duration", type=positive_float, default=None,
+    p.add_argument("--duration", type=duration_float, default=None,
                    help="stop after this many simulated seconds (default: run until Ctrl-C)")
-    p.add_argument("--realtime-rate", type=nonnegative_float, default=1.0,
+    p.add_argument("--realtime-rate", type=number(0.0, 1000.0), default=1.0,
                    help="target simulated seconds per wall second (default 1; 0 = as fast as possible)")
-    p.add_argument("--omega", type=positive_float, default=4.0,
+    p.add_argument("--omega", type=number(0.0, 1000.0, open_lo=True), default=4.0,
                    help="slider smoothing bandwidth [rad/s]: a step settles in 6.6/omega s (default 4)")
-    p.add_argument("--ts", type=positive_float, default=1e-3, help="sampling period [s] (default 1e-3)")
-    p.add_argument("--noise", type=nonnegative_float, default=1e-5,
+    p.add_argument("--ts", type=ts_float, default=1e-3, help="sampling period [s] (default 1e-3)")
+    p.add_argument("--noise", type=noise_float, default=1e-5,
                    help="position measurement noise std [rad, m] (default 1e-5)")
-    p.add_argument("--test-duration", type=positive_float, default=None,
+    p.add_argument("--test-duration", type=duration_float, default=None,
                    help="seconds each setpoint test button runs (default: the test's own, 10 s)")
     p.add_argument("--host", default="localhost", help="interface Meshcat listens on (default localhost)")
     p.add_argument("--port", type=port_number, default=None, help="Meshcat port (default: the first free from 7000)")

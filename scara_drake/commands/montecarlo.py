@@ -1,6 +1,16 @@
 """``scara-drake montecarlo``: tracking of a perturbed real robot, many runs."""
 
-from scara_drake.commands.args import nonnegative_float, positive_float, positive_int, scenario_overrides, seed_int
+from scara_drake.commands.args import (
+    MAX_JOBS,
+    MAX_RUNS,
+    duration_float,
+    jobs_int,
+    noise_float,
+    number,
+    runs_int,
+    scenario_overrides,
+    seed_int,
+)
 
 
 def add_parser(sub):
@@ -11,8 +21,8 @@ def add_parser(sub):
                                    "drawn around its own: masses x U(0.4, 1.6), payload + U(0, 2) kg, friction x "
                                    "U(0.5, 1.5); counts the runs whose worst 2nd-half position RMSE is within "
                                    "--bound.")
-    p.add_argument("--runs", type=positive_int, required=True)
-    p.add_argument("--jobs", type=positive_int, default=1, help="local worker processes (default 1)")
+    p.add_argument("--runs", type=runs_int, required=True, help=f"robots to draw, 1..{MAX_RUNS}")
+    p.add_argument("--jobs", type=jobs_int, default=1, help=f"local worker processes, 1..{MAX_JOBS} (default 1)")
     p.add_argument("--scheduler", default=None, help="address of a trusted Dask distributed scheduler (optional extra)")
     p.add_argument("--out", required=True)
     p.add_argument("--seed", type=seed_int, default=0, help="seed of the robot draws; run i has noise seed SEED + i")
@@ -20,9 +30,9 @@ def add_parser(sub):
                    help="the scenario every run perturbs (default: setpoint3 for 5 s)")
     p.add_argument("--controller", default=None, choices=registry.names())
     p.add_argument("--reference", default=None)
-    p.add_argument("--duration", type=positive_float, default=None, help="seconds (default 5)")
-    p.add_argument("--noise", type=nonnegative_float, default=None)
-    p.add_argument("--bound", type=positive_float, default=1e-2,
+    p.add_argument("--duration", type=duration_float, default=None, help="seconds (default 5)")
+    p.add_argument("--noise", type=noise_float, default=None)
+    p.add_argument("--bound", type=number(0.0, 1e6, open_lo=True), default=1e-2,
                    help="worst 2nd-half position RMSE [rad or m] that counts as tracking (default 1e-2)")
     p.set_defaults(func=run)
 

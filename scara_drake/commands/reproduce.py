@@ -1,6 +1,6 @@
 """``scara-drake reproduce``: Tables I-X and the figures, beside the printed values."""
 
-from scara_drake.commands.args import positive_int
+from scara_drake.commands.args import MAX_JOBS, jobs_int
 
 
 def add_parser(sub):
@@ -9,7 +9,7 @@ def add_parser(sub):
     p = sub.add_parser("reproduce", help="regenerate the paper's Tables I-X and figures beside the printed values")
     p.add_argument("--out", required=True, help="output directory (tables/, figures/, cache/, REPRODUCTION.md)")
     p.add_argument("--quick", action="store_true", help="3 s runs and m2 changes 0, 30, 60 %% only (CI)")
-    p.add_argument("--jobs", type=positive_int, default=1, help="local worker processes (default 1)")
+    p.add_argument("--jobs", type=jobs_int, default=1, help=f"local worker processes, 1..{MAX_JOBS} (default 1)")
     p.add_argument("--scheduler", default=None, help="address of a trusted Dask distributed scheduler (optional extra)")
     p.add_argument("--variants", default=None,
                    help=f"comma-separated subset of the controllers: {', '.join(registry.names())}")

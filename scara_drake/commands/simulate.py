@@ -3,7 +3,18 @@
 import argparse
 import sys
 
-from scara_drake.commands.args import nonnegative_float, positive_float, scenario_overrides, seed_int
+from scara_drake.commands.args import (
+    duration_float,
+    m2_change_float,
+    noise_float,
+    payload_float,
+    r_float,
+    rho_float,
+    scenario_overrides,
+    seed_int,
+    theta_float,
+    ts_float,
+)
 
 
 def add_parser(sub):
@@ -20,26 +31,26 @@ def add_parser(sub):
     p.add_argument("--controller", default=None, choices=registry.names(), help="registry name (default hinf)")
     p.add_argument("--reference", default=None,
                    help="setpoint1..setpoint8, or a CSV file with header t,q1,q2,q3,q4")
-    p.add_argument("--duration", type=positive_float, default=None,
+    p.add_argument("--duration", type=duration_float, default=None,
                    help="seconds (default: the reference's duration, 10 s for the setpoints)")
     p.add_argument("--seed", type=seed_int, default=None, help="measurement noise seed (default 0)")
-    p.add_argument("--noise", type=nonnegative_float, default=None,
+    p.add_argument("--noise", type=noise_float, default=None,
                    help="position measurement noise std [rad, m] (default 1e-5)")
-    p.add_argument("--m2-change", type=float, default=None,
+    p.add_argument("--m2-change", type=m2_change_float, default=None,
                    help="real m2 = (1 + FRACTION) x the scenario's, the model stays nominal (0.6 = +60 %%)")
-    p.add_argument("--payload", type=nonnegative_float, default=None,
+    p.add_argument("--payload", type=payload_float, default=None,
                    help="payload on the tool [kg] that the controller's model does not know")
-    p.add_argument("--ts", type=positive_float, default=None, help="sampling period [s] (default 1e-3)")
+    p.add_argument("--ts", type=ts_float, default=None, help="sampling period [s] (default 1e-3)")
     p.add_argument("--fault", action="append", default=None, metavar="SPEC",
                    help="inject a fault, e.g. sensor-nan:joint=2:t=3.0, dropout:t=2..2.5, "
                         "torque-limit:joint=1:value=5 (repeatable; see scara_drake/faults.py)")
     p.add_argument("--urdf", default=None, help="robot URDF (default: the packaged one)")
-    p.add_argument("--rho", type=positive_float, default=None, help="H-inf attenuation level rho")
-    p.add_argument("--r", type=positive_float, default=None,
+    p.add_argument("--rho", type=rho_float, default=None, help="H-inf attenuation level rho")
+    p.add_argument("--r", type=r_float, default=None,
                    help="H-inf scalar input weight r (R = r I, the paper's form; default: the per-joint R)")
     p.add_argument("--option", action="append", default=None, metavar="KEY=VALUE",
                    help="a controller option (repeatable), e.g. --option omega=12")
-    p.add_argument("--kf-theta", type=nonnegative_float, default=None, help="H-inf Kalman filter theta")
+    p.add_argument("--kf-theta", type=theta_float, default=None, help="H-inf Kalman filter theta")
     p.add_argument("--meshcat", action="store_true",
                    help="visualize in Meshcat and write a self-contained replay.html")
     p.add_argument("--meshcat-host", default="localhost",
