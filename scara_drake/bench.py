@@ -157,13 +157,37 @@ def bench_sweep():
     return rows
 
 
-def run(quick: bool = False) -> dict:
-    n = 400 if quick else 2000
-    update, worst = bench_controller_update(n_updates=n, naive_updates=100 if quick else 300)
-    fast = update["fast: analytic Jacobian + warm Newton-Kleinman + certificate"]
-    naive = update["naive Drake: FirstOrderTaylorApproximation + scipy CARE"]
-    loop = bench_closed_loop(duration=2.0 if quick else 10.0)
-    sweep = {"skipped": "not run with --quick"} if quick else bench_sweep()
+def run(quick: bool = False, progress=None) -> dict:
+    """All the measurements. ``progress`` receives a line as each stage starts (with the
+    elapsed time and the ETA); on a terminal a tqdm bar shows the stages too."""
+    from scara_drake.progress import Progress
+
+    stages = ["controller update", "closed loop"] + ([] if quick else ["sweep scaling (reproduce --quick)"])
+    # rough shares of the wall time, measured on the 2-core machine: the ETA's weights
+    weights = {"controller update": 1.0, "closed loop": 2.0, "sweep scaling (reproduce --quick)": 6.0}
+    meter = Progress(sum(weights[s] for s in stages), desc="bench", unit="stage", lines=progress)
+
+    def stage(name):
+        meter.line(f"bench: {name} ({stages.index(name) + 1}/{len(stages)}; {meter.status()})")
+
+    try:
+        n = 400 if quick else 2000
+        stage("controller update")
+        update, worst = bench_controller_update(n_updates=n, naive_updates=100 if quick else 300)
+        meter.advance(weights["controller update"])
+        fast = update["fast: analytic Jacobian + warm Newton-Kleinman + certificate"]
+        naive = update["naive Drake: FirstOrderTaylorApproximation + scipy CARE"]
+        stage("closed loop")
+        loop = bench_closed_loop(duration=2.0 if quick else 10.0)
+        meter.advance(weights["closed loop"])
+        if quick:
+            sweep = {"skipped": "not run with --quick"}
+        else:
+            stage("sweep scaling (reproduce --quick)")
+            sweep = bench_sweep()
+            meter.advance(weights["sweep scaling (reproduce --quick)"])
+    finally:
+        meter.close()
     hinf = loop.get("H-inf + KF", {})
     results = {
         "machine": {"python": platform.python_version(), "processor": platform.processor() or platform.machine()},

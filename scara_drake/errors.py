@@ -48,3 +48,11 @@ class ScenarioError(ScaraError):
 
 class CacheError(ScaraError):
     """A results cache that cannot be used (e.g. another run holds its lock)."""
+
+
+class SweepError(ScaraError):
+    """Runs of a sweep failed on their input (each failure a ScaraError); the others are cached."""
+
+
+class SchedulerError(ScaraError):
+    """A ``--scheduler`` address that is malformed, unreachable or not a Dask scheduler."""

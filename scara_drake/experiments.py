@@ -77,6 +77,23 @@ class Run:
         return hashlib.sha256(payload.encode()).hexdigest()[:24]
 
 
+def preflight(scenario: Scenario) -> None:
+    """Everything :func:`~scara_drake.simulate.simulate` checks before it simulates, done in
+    this process: the reference, the URDF, the controller and its options, the Riccati and
+    filter feasibility at the initial state. A sweep calls it before it starts its workers, so
+    a scenario that cannot run is one message, not N failed runs."""
+    from scara_drake.closed_loop import build_closed_loop
+
+    loop = build_closed_loop(scenario, log=False)
+    duration = loop.scenario.duration_s or loop.trajectory.duration or 10.0
+    if loop.scenario.Ts > duration:
+        raise ConfigError(f"scenario field Ts = {loop.scenario.Ts} s is longer than the duration {duration} s")
+    if hasattr(loop.controller, "check_feasible"):
+        loop.controller.check_feasible(loop.x0)
+    if hasattr(loop.estimator, "check_theta"):
+        loop.estimator.check_theta(loop.x0)
+
+
 def describe(scenario: Scenario) -> dict:
     """The fields tables and summaries select runs by (JSON-able)."""
     scale = dict(scenario.robot.scale)

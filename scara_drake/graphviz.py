@@ -19,7 +19,7 @@ from pathlib import Path
 
 from scara_drake import registry
 from scara_drake.closed_loop import build_closed_loop
-from scara_drake.io import atomic_write_text, ensure_writable_dir
+from scara_drake.io import atomic_write_text, check_output_dir, check_output_file, ensure_writable_dir
 
 GRAPHVIZ_OPTIONS = {"scara_station/scara_plant/split": "I/O"}
 _IDS = re.compile(r"(?<=\bdigraph _)\d+|(?<=\bcluster)\d+|(?<=\bclusters)\d+(?=in\b|out\b)"
@@ -71,8 +71,12 @@ def write_diagrams(out, dot_binary: str | None = "auto", log=print) -> list[Path
 
     ``dot_binary="auto"`` looks ``dot`` up on PATH; ``None`` writes only the .dot files.
     """
-    out = ensure_writable_dir(out)
     dot = shutil.which("dot") if dot_binary == "auto" else dot_binary
+    check_output_dir(out)  # every name checked before the first file is written
+    for stem in available_diagrams():
+        for ext in ("dot",) + (("svg",) if dot is not None else ()):
+            check_output_file(Path(out) / f"{stem}.{ext}")
+    out = ensure_writable_dir(out)
     if dot is None:
         log("Graphviz 'dot' not found (Debian package graphviz): writing only the .dot files")
     written = []

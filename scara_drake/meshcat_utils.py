@@ -7,6 +7,8 @@ import warnings
 
 from pydrake.geometry import Meshcat, MeshcatParams
 
+from scara_drake.errors import ConfigError
+
 LOCAL_HOSTS = ("localhost", "127.0.0.1", "::1")
 
 
@@ -16,6 +18,10 @@ def start_meshcat(host: str = "localhost", port: int | None = None):
     Any other host exposes the viewer (and its control sliders) to the network, so it
     warns.
     """
+    if not isinstance(host, str) or not host.strip() or host != host.strip():
+        # Drake takes '' as every interface, and its URL would still say localhost
+        raise ConfigError(f"Meshcat host {host!r}: give an interface name or address (localhost, or 0.0.0.0 "
+                          "for every interface, which warns)")
     if host not in LOCAL_HOSTS:
         warnings.warn(f"Meshcat will listen on {host!r}: anyone who can reach this machine can "
                       "open the viewer", stacklevel=2)

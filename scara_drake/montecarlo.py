@@ -10,6 +10,8 @@ on how many runs there are; results are cached, so an interrupted study resumes.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from scara_drake import registry
@@ -49,18 +51,29 @@ def perturbed_scenario(base: Scenario, seed: int, index: int) -> Scenario:
     return base.replace(seed=seed + index, robot=robot)
 
 
+#: the most runs one study plans (planning costs ~7 ms a run; 10000 runs of 5 s are a day on 2 cores)
+MAX_RUNS = 10_000
+
+
 def plan(runs: int, seed: int = 0, variant: str = "hinf", reference: str = "setpoint3",
-         duration: float = 5.0, noise_std: float = 1e-5, base: Scenario | None = None) -> list[Run]:
+         duration: float = 5.0, noise_std: float = 1e-5, base: Scenario | None = None,
+         progress=None) -> list[Run]:
     """The runs of a study: ``base`` (default: the reference with the controller, duration and
-    noise given) on ``runs`` perturbed robots."""
-    if runs < 1:
-        raise ConfigError(f"runs = {runs}: must be >= 1")
+    noise given) on ``runs`` perturbed robots (1..MAX_RUNS). ``progress`` (a
+    :class:`~scara_drake.progress.Progress`) advances once per planned run."""
+    if isinstance(runs, bool) or not isinstance(runs, int) or not 1 <= runs <= MAX_RUNS:
+        raise ConfigError(f"runs = {runs!r}: must be an integer within [1, {MAX_RUNS}]")
     registry.get(variant)
     if base is None:
         base = Scenario(reference=reference, controller=variant, duration_s=duration, noise_std=noise_std)
     base.validate()
-    return [Run.of(perturbed_scenario(base, seed, i), label=f"{base.controller}/{base.reference}/robot {i}",
-                   decimate=50) for i in range(runs)]
+    out = []
+    for i in range(runs):
+        out.append(Run.of(perturbed_scenario(base, seed, i), label=f"{base.controller}/{base.reference}/robot {i}",
+                          decimate=50))
+        if progress is not None:
+            progress.advance()
+    return out
 
 
 def summarize(results, bound: float) -> dict:
@@ -84,32 +97,34 @@ def summarize(results, bound: float) -> dict:
     }
 
 
-def progress_bar(done: int, total: int, width: int = 30) -> str:
-    filled = int(round(width * done / max(total, 1)))
-    return f"[{'#' * filled}{'.' * (width - filled)}] {done}/{total}"
-
-
 def run_montecarlo(out, runs: int, jobs: int = 1, scheduler=None, seed: int = 0, variant: str = "hinf",
                    reference: str = "setpoint3", duration: float = 5.0, bound: float = 1e-2, progress=print,
-                   base: Scenario | None = None):
+                   base: Scenario | None = None, bar: bool | None = None):
     """Everything ``scara-drake montecarlo`` does; ``base`` (a scenario) replaces the
-    reference/controller/duration arguments as the scenario every run perturbs."""
+    reference/controller/duration arguments as the scenario every run perturbs.
+
+    Checks before any run: the output paths, and the base scenario built in this process
+    (:func:`~scara_drake.experiments.preflight`), so a scenario that cannot run fails once,
+    before the workers start. ``progress`` receives the per-run lines (None: silent); ``bar``
+    as in :func:`~scara_drake.executor.run_all`."""
+    from scara_drake.experiments import preflight
+    from scara_drake.io import check_output_dir, check_output_file
+    from scara_drake.progress import Progress
+
+    check_output_dir(out)
+    for name in ("montecarlo.json", "montecarlo.md"):
+        check_output_file(Path(out) / name)
+    check_output_dir(Path(out) / "cache", "cache directory")
+    if base is None:
+        base = Scenario(reference=reference, controller=variant, duration_s=duration)
+    base = base.validate()
+    preflight(base)
+    variant, reference, duration = base.controller, base.reference, base.duration_s
+    with Progress(runs, desc="planning", lines=None, bar=bar if runs >= 200 else False) as planning:
+        specs = plan(runs, seed, base=base, progress=planning)
     out = ensure_writable_dir(out)
-    specs = plan(runs, seed, variant, reference, duration, base=base)
-    if base is not None:
-        variant, reference, duration = base.controller, base.reference, base.duration_s
-    state = {"done": 0}
-
-    def on_progress(line):
-        if line.startswith("["):
-            state["done"] += 1
-            progress(progress_bar(state["done"], runs) + "  " + line.split("] ", 1)[1])
-        else:
-            state["done"] = int(line.split("/")[0])
-            progress(line)
-
     results = run_all(specs, cache=ResultCache(out / "cache"), jobs=jobs, scheduler=scheduler,
-                      progress=on_progress)
+                      progress=progress, bar=bar)
     summary = summarize(results, bound)
     summary.update({"variant": variant, "reference": reference, "duration_s": duration, "seed": seed,
                     "perturbation": {"masses": MASS_RANGE, "payload_kg": PAYLOAD_RANGE, "friction": FRICTION_RANGE}})

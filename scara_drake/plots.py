@@ -1,5 +1,11 @@
 """Figures in the style of the paper's Figs. 3-20: states with setpoint (red), real value
-(blue) and estimate (green); control inputs; tracking errors; the Lyapunov function."""
+(blue) and estimate (green); control inputs; tracking errors; the Lyapunov function.
+
+Every axis carries its quantity and unit; titles are words (the controller's and the test's
+names), not internal ids. Figures are written atomically through
+:func:`scara_drake.io.atomic_savefig` (a unique temporary name, so two runs writing one folder
+do not collide) in PNG, SVG or PDF (:data:`FIGURE_FORMATS`).
+"""
 
 from __future__ import annotations
 
@@ -10,18 +16,47 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
+from scara_drake.io import atomic_savefig  # noqa: E402
+
+FIGURE_FORMATS = ("png", "svg", "pdf")
+
 _STATE_LABELS = [r"$\theta_1$ [rad]", r"$\dot\theta_1$ [rad/s]", r"$\theta_2$ [rad]",
                  r"$\dot\theta_2$ [rad/s]", r"$\theta_3$ [m]", r"$\dot\theta_3$ [m/s]",
                  r"$\theta_4$ [rad]", r"$\dot\theta_4$ [rad/s]"]
-_INPUT_LABELS = [r"$u_1$ [N m]", r"$u_2$ [N m]", r"$u_3$ [N]", r"$u_4$ [N m]"]
+_STATE_WORDS = ["shoulder angle", "shoulder speed", "elbow angle", "elbow speed", "quill height", "quill speed",
+                "wrist angle", "wrist speed"]
+_INPUT_LABELS = [r"shoulder $u_1$ [N m]", r"elbow $u_2$ [N m]", r"quill $u_3$ [N]", r"wrist $u_4$ [N m]"]
+_ERROR_LABELS = [r"shoulder $e_1$ [rad]", r"elbow $e_3$ [rad]", r"quill $e_5$ [m]", r"wrist $e_7$ [rad]"]
+_TIME_LABEL = "time t [s]"
+
+#: the registry's names in words, for titles and legends
+CONTROLLER_TITLES = {
+    "hinf": "nonlinear H-infinity",
+    "hinf-printed": "H-infinity, the paper's printed law",
+    "flatness": "flatness-based",
+    "computed-torque": "computed torque",
+    "lqr": "LQR",
+    "pd": "PD + gravity compensation",
+}
+
+
+def controller_title(name: str) -> str:
+    return CONTROLLER_TITLES.get(str(name), str(name))
+
+
+def reference_title(name: str) -> str:
+    text = str(name)
+    if text.startswith("setpoint") and text[len("setpoint"):].isdigit():
+        return f"setpoint test {text[len('setpoint'):]}"
+    return f"reference {text}"
 
 
 def _save(fig, path):
     fig.tight_layout()
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=100)
-    plt.close(fig)
-    tmp.replace(path)  # atomic: a reader never sees half a PNG
+    try:
+        atomic_savefig(fig, path, dpi=100)  # atomic: a reader never sees half a figure
+    finally:
+        plt.close(fig)
     return path
 
 
@@ -31,44 +66,51 @@ def plot_states(result, indices, path, title):
         ax.plot(result.t, result.x_ref[:, i], "r", lw=1.2, label="setpoint")
         ax.plot(result.t, result.x[:, i], "b", lw=1.0, label="real")
         ax.plot(result.t, result.x_hat[:, i], "g--", lw=0.8, label="estimate")
-        ax.set_ylabel(f"x{i + 1}: {_STATE_LABELS[i]}")
+        ax.set_ylabel(f"{_STATE_WORDS[i]}\n{_STATE_LABELS[i]}", fontsize=8)
         ax.grid(alpha=0.3)
     axes[0].legend(loc="upper right", fontsize=8)
     axes[0].set_title(title)
-    axes[-1].set_xlabel("t [s]")
+    axes[-1].set_xlabel(_TIME_LABEL)
     return _save(fig, path)
 
 
-def plot_result(result, out_dir, label: str = "") -> list[Path]:
-    """Write the five figures of one run into ``out_dir``; returns their paths."""
+def plot_result(result, out_dir, label: str = "", figure_format: str = "png") -> list[Path]:
+    """Write the five figures of one run into ``out_dir`` as ``figure_format`` (png, svg or
+    pdf); returns their paths."""
+    if figure_format not in FIGURE_FORMATS:
+        from scara_drake.errors import ConfigError
+
+        raise ConfigError(f"figure format {figure_format!r}: choose one of {', '.join(FIGURE_FORMATS)}")
     out_dir = Path(out_dir)
-    title = label or f"{result.config.get('controller', '')} / {result.config.get('reference', '')}"
+    ext = figure_format
+    title = label or (f"{controller_title(result.config.get('controller', ''))} controller, "
+                      f"{reference_title(result.config.get('reference', ''))}")
     paths = [
-        plot_states(result, [0, 2, 4, 6], out_dir / "states_x1_x3_x5_x7.png", f"{title}: positions"),
-        plot_states(result, [1, 3, 5, 7], out_dir / "states_x2_x4_x6_x8.png", f"{title}: velocities"),
+        plot_states(result, [0, 2, 4, 6], out_dir / f"states_x1_x3_x5_x7.{ext}", f"{title}: joint positions"),
+        plot_states(result, [1, 3, 5, 7], out_dir / f"states_x2_x4_x6_x8.{ext}", f"{title}: joint velocities"),
     ]
     fig, axes = plt.subplots(4, 1, figsize=(8, 8), sharex=True)
     for i, ax in enumerate(axes):
         ax.plot(result.t, result.u[:, i], "b", lw=1.0)
-        ax.set_ylabel(_INPUT_LABELS[i])
+        ax.set_ylabel(_INPUT_LABELS[i], fontsize=8)
         ax.grid(alpha=0.3)
-    axes[0].set_title(f"{title}: control inputs")
-    axes[-1].set_xlabel("t [s]")
-    paths.append(_save(fig, out_dir / "inputs.png"))
+    axes[0].set_title(f"{title}: control inputs (torques and force)")
+    axes[-1].set_xlabel(_TIME_LABEL)
+    paths.append(_save(fig, out_dir / f"inputs.{ext}"))
     fig, axes = plt.subplots(4, 1, figsize=(8, 8), sharex=True)
-    for ax, i in zip(axes, [0, 2, 4, 6]):
+    for k, (ax, i) in enumerate(zip(axes, [0, 2, 4, 6])):
         ax.plot(result.t, result.x[:, i] - result.x_ref[:, i], "b", lw=1.0)
-        ax.set_ylabel(f"e{i + 1}")
+        ax.set_ylabel(_ERROR_LABELS[k], fontsize=8)
         ax.grid(alpha=0.3)
-    axes[0].set_title(f"{title}: tracking errors e1, e3, e5, e7")
-    axes[-1].set_xlabel("t [s]")
-    paths.append(_save(fig, out_dir / "errors.png"))
+    axes[0].set_title(f"{title}: tracking errors (real - setpoint)")
+    axes[-1].set_xlabel(_TIME_LABEL)
+    paths.append(_save(fig, out_dir / f"errors.{ext}"))
     fig, ax = plt.subplots(figsize=(8, 3))
     ax.plot(result.t, result.V, "b", lw=1.0)
     ax.set_yscale("symlog", linthresh=1e-8)
-    ax.set_xlabel("t [s]")
-    ax.set_ylabel("V")
+    ax.set_xlabel(_TIME_LABEL)
+    ax.set_ylabel(r"$V = e^T P e$ (dimensionless)")
     ax.set_title(f"{title}: Lyapunov function")
     ax.grid(alpha=0.3)
-    paths.append(_save(fig, out_dir / "lyapunov.png"))
+    paths.append(_save(fig, out_dir / f"lyapunov.{ext}"))
     return paths

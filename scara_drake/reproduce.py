@@ -28,9 +28,9 @@ from scara_drake.cache import ResultCache  # noqa: E402
 from scara_drake.errors import ConfigError  # noqa: E402
 from scara_drake.executor import run_all  # noqa: E402
 from scara_drake.experiments import Run, series_to_result  # noqa: E402
-from scara_drake.io import atomic_write_text, ensure_writable_dir  # noqa: E402
+from scara_drake.io import atomic_savefig, atomic_write_text, ensure_writable_dir  # noqa: E402
 from scara_drake.paper_tables import PAPER_TABLES, ROMAN, read_paper_table, tables_dir  # noqa: E402
-from scara_drake.plots import plot_result  # noqa: E402
+from scara_drake.plots import controller_title, plot_result  # noqa: E402
 from scara_drake.reference import setpoint_names  # noqa: E402
 from scara_drake.reproduction_doc import render  # noqa: E402
 from scara_drake.scenario import Scenario  # noqa: E402
@@ -206,7 +206,8 @@ def comparison_rows(results, plan: Plan):
     return out
 
 
-def write_figures(results, plan: Plan, out_dir: Path, per_run_variants=("hinf", "flatness", "hinf-printed")):
+def write_figures(results, plan: Plan, out_dir: Path, per_run_variants=("hinf", "flatness", "hinf-printed"),
+                  figure_format: str = "png"):
     fig_dir = ensure_writable_dir(out_dir / "figures")
     written = []
     for variant in plan.variants:
@@ -219,16 +220,17 @@ def write_figures(results, plan: Plan, out_dir: Path, per_run_variants=("hinf", 
             t, V = np.asarray(r["series"]["t"]), np.asarray(r["series"]["V"])
             ax.plot(t, V, "b", lw=1)
             ax.set_yscale("symlog", linthresh=1e-8)
-            ax.set_title(f"Lyapunov function, setpoint {i}", fontsize=9)
-            ax.set_xlabel("t [s]", fontsize=8)
+            ax.set_title(f"Lyapunov function, setpoint test {i}", fontsize=9)
+            ax.set_xlabel("time t [s]", fontsize=8)
+            ax.set_ylabel("V = e^T P e (dimensionless)", fontsize=8)
             ax.grid(alpha=0.3)
             if variant in per_run_variants:
                 written += plot_result(series_to_result(r), ensure_writable_dir(vdir / test),
-                                       label=f"{variant} / {test}")
-        fig.suptitle(f"{variant}: Lyapunov functions (cf. the paper's Figs. 19-20, 37-38)")
+                                       label=f"{controller_title(variant)}, setpoint test {i}",
+                                       figure_format=figure_format)
+        fig.suptitle(f"{controller_title(variant)}: Lyapunov functions (cf. the paper's Figs. 19-20, 37-38)")
         fig.tight_layout()
-        path = vdir / "lyapunov_all_tests.png"
-        fig.savefig(path, dpi=90)
+        path = atomic_savefig(fig, vdir / f"lyapunov_all_tests.{figure_format}", dpi=90)
         plt.close(fig)
         written.append(path)
     # comparison across controllers: 2nd-half position RMSE per test
@@ -239,42 +241,68 @@ def write_figures(results, plan: Plan, out_dir: Path, per_run_variants=("hinf", 
         for test in plan.tests:
             r = _lookup(results, variant, test)
             values.append(max(r["metrics"]["rmse_second_half"][k] for k in ("x1", "x3", "x5", "x7")) if r else np.nan)
-        ax.bar(np.arange(len(plan.tests)) + j * width, values, width, label=variant)
+        ax.bar(np.arange(len(plan.tests)) + j * width, values, width, label=controller_title(variant))
     ax.set_yscale("log")
     ax.set_xticks(np.arange(len(plan.tests)) + 0.4 - width / 2)
-    ax.set_xticklabels([f"test {i}" for i in range(1, len(plan.tests) + 1)])
+    ax.set_xticklabels([f"setpoint test {i}" for i in range(1, len(plan.tests) + 1)])
     ax.set_ylabel("worst position RMSE, 2nd half [rad or m]")
     ax.legend(fontsize=8, ncol=3)
     ax.grid(alpha=0.3, axis="y")
     ax.set_title("Controllers compared: tracking after the initial transient")
     fig.tight_layout()
-    path = fig_dir / "comparison_rmse_second_half.png"
-    fig.savefig(path, dpi=90)
+    path = atomic_savefig(fig, fig_dir / f"comparison_rmse_second_half.{figure_format}", dpi=90)
     plt.close(fig)
     written.append(path)
     return written
 
 
+def _check_outputs(out, doc, plan: Plan, figures: bool, figure_format: str) -> None:
+    """Every path run_reproduce writes, checked before the first run (nothing is created)."""
+    from scara_drake.io import check_output_dir, check_output_file
+
+    if out is not None:
+        check_output_dir(out)
+        for sub in ("tables", "figures", "cache"):
+            check_output_dir(Path(out) / sub, f"{sub} directory")
+        for fname, variant, kind, _, _ in PAPER_TABLES.values():
+            if variant in plan.variants:
+                check_output_file(Path(out) / "tables" / fname.replace("paper_", ""))
+        if figures:
+            check_output_file(Path(out) / "figures" / f"comparison_rmse_second_half.{figure_format}")
+    if doc is not None or out is not None:
+        check_output_file(Path(doc) if doc else Path(out) / "REPRODUCTION.md", "--doc file")
+
+
 def run_reproduce(out, quick: bool = False, jobs: int = 1, scheduler=None, variants=None, use_cache=True,
-                  reference_dir=None, doc=None, progress=print, figures: bool = True, base: Scenario | None = None):
+                  reference_dir=None, doc=None, progress=print, figures: bool = True, base: Scenario | None = None,
+                  bar: bool | None = None, figure_format: str = "png"):
     """Everything ``scara-drake reproduce`` does; returns a summary dictionary.
 
     ``out=None`` writes into a temporary folder (the benchmark's use); ``progress=None``
-    prints nothing."""
+    prints nothing; ``bar`` as in :func:`~scara_drake.executor.run_all`. The output paths and
+    one scenario per controller (built in this process) are checked before any run."""
+    from scara_drake.experiments import preflight
+    from scara_drake.plots import FIGURE_FORMATS
+
+    if figure_format not in FIGURE_FORMATS:
+        raise ConfigError(f"figure format {figure_format!r}: choose one of {', '.join(FIGURE_FORMATS)}")
     plan = make_plan(quick=quick, variants=variants, base=base)
     reference_dir = tables_dir(reference_dir)  # a missing folder fails before the runs, not after
+    _check_outputs(out, doc, plan, figures, figure_format)
+    for variant in plan.variants:
+        preflight(plan.scenario(variant, plan.tests[0]))
     if out is None:
         out = tempfile.mkdtemp(prefix="scara_reproduce_")
     out = ensure_writable_dir(out)
     cache = ResultCache(out / "cache") if use_cache else None
     start = time.perf_counter()
-    results = run_all(plan.specs(), cache=cache, jobs=jobs, scheduler=scheduler, progress=progress)
+    results = run_all(plan.specs(), cache=cache, jobs=jobs, scheduler=scheduler, progress=progress, bar=bar)
     wall = time.perf_counter() - start
     markdown, extra = write_tables(results, plan, out, reference_dir)
-    paths = write_figures(results, plan, out) if figures else []
+    paths = write_figures(results, plan, out, figure_format=figure_format) if figures else []
     comparison = comparison_rows(results, plan)
     doc_path = Path(doc) if doc else out / "REPRODUCTION.md"
     atomic_write_text(doc_path, render(plan, markdown, extra, comparison, out, doc_path.parent, wall, quick,
-                                       reference_dir.is_dir()))
+                                       reference_dir.is_dir(), figure_format=figure_format))
     return {"out": out, "doc": doc_path, "runs": len(results), "wall_s": wall, "figures": len(paths),
             "tables": sorted(markdown), "comparison": comparison}

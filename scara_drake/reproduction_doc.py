@@ -13,7 +13,7 @@ def _rel(path, doc_dir):
 
 
 def render(plan, markdown: dict, extra: dict, comparison: dict, out, doc_dir, wall_s: float, quick: bool,
-           have_paper: bool) -> str:
+           have_paper: bool, figure_format: str = "png") -> str:
     lines = [
         "# Reproduction of Rigatos et al. (2023), Tables I-X",
         "",
@@ -45,10 +45,10 @@ def render(plan, markdown: dict, extra: dict, comparison: dict, out, doc_dir, wa
         variant = PAPER_TABLES[int(number)][1]
         if number in (1.5, 6.5):
             lines += [f"Figures: [{variant} per test]({_rel(out / 'figures' / variant, doc_dir)}/), "
-                      f"[Lyapunov functions]({_rel(out / 'figures' / variant / 'lyapunov_all_tests.png', doc_dir)}).",
+                      f"[Lyapunov functions]({_rel(out / 'figures' / variant / f'lyapunov_all_tests.{figure_format}', doc_dir)}).",
                       ""]
     lines += ["## Who wins where", "",
-              f"![comparison]({_rel(out / 'figures' / 'comparison_rmse_second_half.png', doc_dir)})", ""]
+              f"![comparison]({_rel(out / 'figures' / f'comparison_rmse_second_half.{figure_format}', doc_dir)})", ""]
     if comparison:
         cols = list(next(iter(comparison.values())).keys())
         lines += ["| controller | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]

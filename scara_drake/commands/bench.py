@@ -12,13 +12,14 @@ def run(args) -> int:
     from pathlib import Path
 
     from scara_drake import bench
-    from scara_drake.io import ensure_writable_dir
+    from scara_drake.io import check_output_file, ensure_writable_dir
 
-    if args.json:
-        ensure_writable_dir(Path(args.json).resolve().parent)
-    results = bench.run(quick=args.quick)
+    if args.json:  # checked before the minutes of measuring, not after
+        check_output_file(Path(args.json), "--json file")
+    results = bench.run(quick=args.quick, progress=lambda line: print(line, flush=True))
     print(bench.format_table(results))
     if args.json:
+        ensure_writable_dir(Path(args.json).parent)
         bench.write_json(results, args.json)
         print(f"wrote {args.json}")
     return 0

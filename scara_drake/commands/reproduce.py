@@ -21,6 +21,8 @@ def add_parser(sub):
     p.add_argument("--paper-tables", default=None,
                    help="folder of the printed tables (default: the copy shipped with the package)")
     p.add_argument("--no-figures", action="store_true")
+    p.add_argument("--figure-format", default="png", choices=("png", "svg", "pdf"),
+                   help="format of the figures (default png)")
     p.set_defaults(func=run)
 
 
@@ -28,12 +30,20 @@ def run(args) -> int:
     from scara_drake.reproduce import run_reproduce
     from scara_drake.scenario import resolve_scenario
 
-    variants = [v.strip() for v in args.variants.split(",")] if args.variants else None
+    variants = None
+    if args.variants is not None:
+        variants = [v.strip() for v in args.variants.split(",")]
+        if not any(variants) or not all(variants):
+            from scara_drake.errors import ConfigError
+
+            raise ConfigError(f"--variants {args.variants!r}: a comma-separated list of controller names, none empty "
+                              f"(omit --variants for all of them)")
+        variants = list(dict.fromkeys(variants))  # a name given twice runs once
     base = resolve_scenario(args.scenario) if args.scenario else None
     summary = run_reproduce(args.out, quick=args.quick, jobs=args.jobs, scheduler=args.scheduler,
                             variants=variants, use_cache=not args.no_cache, reference_dir=args.paper_tables,
                             doc=args.doc, progress=lambda line: print(line, flush=True),
-                            figures=not args.no_figures, base=base)
+                            figures=not args.no_figures, base=base, figure_format=args.figure_format)
     print(f"scara-drake reproduce: {summary['runs']} runs in {summary['wall_s']:.1f} s; "
           f"tables {', '.join(f'T{n}' for n in summary['tables'] if n == int(n))} in {summary['out'] / 'tables'}; "
           f"{summary['figures']} figures; {summary['doc']}")

@@ -14,9 +14,9 @@ def run(args) -> int:
     if args.file is None:
         scenarios = packaged_scenarios()
     else:
-        from pathlib import Path
+        from scara_drake.scenario import _read
 
-        text = Path(args.file).read_text(encoding="utf-8-sig")
+        text = _read(args.file)
         names = scenario_names_in(text, f"scenario file {args.file}") or [None]
         scenarios = {name or "(unnamed)": load_scenario(args.file, scenario_name=name) for name in names}
     if args.show is not None:

@@ -55,6 +55,8 @@ def add_parser(sub):
                    help="visualize in Meshcat and write a self-contained replay.html")
     p.add_argument("--meshcat-host", default="localhost",
                    help="interface Meshcat listens on (default localhost; others warn)")
+    p.add_argument("--figure-format", default="png", choices=("png", "svg", "pdf"),
+                   help="format of the figures (default png)")
     p.set_defaults(func=run)
 
 
@@ -72,12 +74,24 @@ def print_metrics(metrics: dict) -> None:
     print("events: " + ", ".join(f"{k} = {v}" for k, v in events.items()))
 
 
+#: the files simulate writes into --out (figures in the chosen format)
+FIGURES = ("states_x1_x3_x5_x7", "states_x2_x4_x6_x8", "inputs", "errors", "lyapunov")
+
+
 def run(args) -> int:
-    from scara_drake.io import ensure_writable_dir
+    from pathlib import Path
+
+    from scara_drake.io import check_output_dir, check_output_file, ensure_writable_dir
+    from scara_drake.plots import plot_result
+    from scara_drake.progress import Progress, is_terminal
     from scara_drake.scenario import Scenario, resolve_scenario
     from scara_drake.simulate import simulate
 
-    out = ensure_writable_dir(args.out)
+    # every output is checked before the run (nothing is created until the inputs are good)
+    out = check_output_dir(args.out)
+    names = ["result.npz", "metrics.json", "scenario.yaml"] + [f"{f}.{args.figure_format}" for f in FIGURES]
+    for name in names + (["replay.html"] if args.meshcat else []):
+        check_output_file(Path(out) / name)
     scenario = resolve_scenario(args.scenario) if args.scenario else Scenario()
     scenario = scenario.replace(**scenario_overrides(args, scenario)).validate()
     meshcat = None
@@ -87,12 +101,20 @@ def run(args) -> int:
         meshcat = start_meshcat(host=args.meshcat_host)
         print(f"Meshcat: {meshcat.web_url()}")
 
-    def progress(t, total):
-        print(f"\r  simulated {t:6.2f} / {total:.2f} s", end="", file=sys.stderr, flush=True)
+    meter = {}
 
-    result = simulate(scenario, meshcat=meshcat, out=out, progress=progress if sys.stderr.isatty() else None)
-    if sys.stderr.isatty():
-        print(file=sys.stderr)
+    def progress(t, total):  # a tqdm bar with an ETA on a terminal; nothing in a log
+        if "bar" not in meter:
+            meter["bar"] = Progress(round(total, 6), desc="simulated", unit="s", lines=None)
+        meter["bar"].set(round(t, 6))
+
+    try:
+        result = simulate(scenario, meshcat=meshcat, out=ensure_writable_dir(out), figures=False,
+                          progress=progress if is_terminal() else None)
+    finally:
+        if "bar" in meter:
+            meter["bar"].close()
+    plot_result(result, out, figure_format=args.figure_format)
     metrics = result.metrics()
     print(f"scara-drake simulate: {result.config['controller']} on {result.config['reference']}, "
           f"{result.config['duration_s']:g} s simulated in {result.wall_time_s:.2f} s wall "
