@@ -73,6 +73,7 @@ def main(argv=None) -> int:
         previous = None
     try:
         code = args.func(args)
+        sys.stdout.flush()  # here, where a closed pipe is caught, not at the interpreter's exit
         forget_created_dirs()
         return code
     except BrokenPipeError:  # the reader went away (| head): nothing more to say to it

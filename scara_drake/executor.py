@@ -235,11 +235,13 @@ def run_all(specs, cache=None, jobs: int = 1, scheduler: str | None = None, prog
     keys = [spec.key() for spec in specs]
     results = {}
     pending = deque()
+    queued = set()
     for spec, key in zip(specs, keys):
         cached = cache.get(key) if cache is not None else None
         if cached is not None:
             results[key] = cached
-        elif key not in {k for _, k in pending}:
+        elif key not in queued:
+            queued.add(key)
             pending.append((spec, key))
     total = len(set(keys))
     meter = Progress(total, desc="runs", initial=len(results), lines=progress, bar=bar)
@@ -267,6 +269,11 @@ def run_all(specs, cache=None, jobs: int = 1, scheduler: str | None = None, prog
                         continue
                     if not cache.claim(key):
                         waiting[key] = spec
+                        continue
+                    hit = cache.get(key)  # stored and released between our look and our claim
+                    if hit is not None:
+                        cache.release(key)
+                        finished(spec, key, hit, "computed by another process")
                         continue
                 in_flight[runner.submit(spec)] = (spec, key)
             if in_flight:

@@ -115,6 +115,10 @@ def run_montecarlo(out, runs: int, jobs: int = 1, scheduler=None, seed: int = 0,
     for name in ("montecarlo.json", "montecarlo.md"):
         check_output_file(Path(out) / name)
     check_output_dir(Path(out) / "cache", "cache directory")
+    if scheduler:
+        from scara_drake.executor import check_scheduler
+
+        check_scheduler(scheduler)
     if base is None:
         base = Scenario(reference=reference, controller=variant, duration_s=duration)
     base = base.validate()

@@ -48,6 +48,9 @@ def tables_dir(directory=None) -> Path:
     path = Path(chosen) if chosen else PACKAGED_DIR
     if not path.is_dir():
         raise ScenarioError(f"paper tables folder {path} does not exist")
+    if chosen and not any((path / fname).is_file() for fname, *_ in PAPER_TABLES.values()):
+        raise ScenarioError(f"paper tables folder {path} holds none of the printed tables "
+                            f"({', '.join(sorted(f for f, *_ in PAPER_TABLES.values())[:2])}, ...)")
     return path
 
 
@@ -56,7 +59,20 @@ def read_paper_table(name: str, directory=None) -> dict | None:
     path = tables_dir(directory) / name
     if not path.is_file():
         return None
-    with open(path, newline="", encoding="utf-8-sig") as fh:
-        rows = [r for r in csv.reader(fh) if r and not r[0].startswith("#")]
-    header = rows[0]
-    return {r[0]: dict(zip(header[1:], (float(v) for v in r[1:]))) for r in rows[1:]}
+    from scara_drake.numbers import parse_number
+
+    try:
+        with open(path, newline="", encoding="utf-8-sig") as fh:
+            rows = [(n, r) for n, r in enumerate(csv.reader(fh), start=1) if r and not r[0].startswith("#")]
+    except (UnicodeDecodeError, csv.Error) as err:
+        raise ScenarioError(f"paper table {path}: not a readable UTF-8 CSV file ({err})") from None
+    if not rows:
+        raise ScenarioError(f"paper table {path} is empty")
+    header = rows[0][1]
+    table = {}
+    for line, r in rows[1:]:
+        if len(r) != len(header):
+            raise ScenarioError(f"paper table {path}: line {line} has {len(r)} values, the header {len(header)}")
+        table[r[0]] = {c: parse_number(v, f"paper table {path}: line {line}, column {c}", error=ScenarioError)
+                       for c, v in zip(header[1:], r[1:])}
+    return table

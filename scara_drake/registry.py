@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import importlib
 import inspect
+import re
 from dataclasses import dataclass, field
 
 from scara_drake.errors import ConfigError, ScenarioError
@@ -53,7 +54,9 @@ class ControllerEntry:
     def create(self, model, Ts: float, options: dict | None = None):
         """The controller LeafSystem with this entry's options updated by ``options``."""
         factory = self.resolve_factory()
-        merged = {**self.options, **(options or {})}
+        # YAML 1.1 reads 1.0e3 (an exponent without a sign) as a string: it is the number
+        given = {k: number_text(v) if number_text(v) is not None else v for k, v in (options or {}).items()}
+        merged = {**self.options, **given}
         accepted = accepted_options(factory)
         if accepted is not None:
             unknown = sorted(set(merged) - set(accepted))
@@ -61,6 +64,16 @@ class ControllerEntry:
                 raise ScenarioError(f"controller {self.name!r}: unknown option(s) {', '.join(unknown)}; "
                                     f"it accepts {', '.join(accepted)}")
         return factory(model, Ts=Ts, **merged)
+
+
+_NUMBER = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?|[-+]?(nan|inf|infinity)", re.I)
+
+
+def number_text(value) -> float | None:
+    """The float a string option spells (``"1.0e300"``, ``"-2"``), None for anything else."""
+    if isinstance(value, str) and _NUMBER.fullmatch(value.strip()):
+        return float(value)
+    return None
 
 
 def accepted_options(factory) -> list[str] | None:

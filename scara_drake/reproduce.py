@@ -289,6 +289,10 @@ def run_reproduce(out, quick: bool = False, jobs: int = 1, scheduler=None, varia
     plan = make_plan(quick=quick, variants=variants, base=base)
     reference_dir = tables_dir(reference_dir)  # a missing folder fails before the runs, not after
     _check_outputs(out, doc, plan, figures, figure_format)
+    if scheduler:
+        from scara_drake.executor import check_scheduler
+
+        check_scheduler(scheduler)
     for variant in plan.variants:
         preflight(plan.scenario(variant, plan.tests[0]))
     if out is None:

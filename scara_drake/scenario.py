@@ -203,8 +203,9 @@ class Scenario(_Frozen):
         registry.get(self.controller)
         for key, value in self.controller_options.items():  # a YAML file's numbers, as the flags' (numbers.py)
             for v in value if isinstance(value, list) else [value]:
-                if isinstance(v, (int, float)) and not isinstance(v, bool) and not (
-                        _finite(v) and abs(v) <= MAX_MAGNITUDE):
+                if isinstance(v, str) and registry.number_text(v) is None:
+                    continue  # a word (law: paper); YAML 1.1 reads 1.0e300 (no sign) as a string
+                if not isinstance(v, bool) and not (_finite(v) and abs(float(v)) <= MAX_MAGNITUDE):
                     bad(f"controller_options.{key}", value, f"numbers must be finite and within +-{MAX_MAGNITUDE:g}")
         if not (_finite(self.Ts) and TS_RANGE[0] <= self.Ts <= TS_RANGE[1]):
             bad("Ts", self.Ts, f"the sampling period must be within [{TS_RANGE[0]:g}, {TS_RANGE[1]:g}] s")
@@ -234,8 +235,9 @@ class Scenario(_Frozen):
                     "(geometry and gravity are the URDF's)")
             if not (_finite(factor) and 0 < factor <= MAX_SCALE):
                 bad(f"robot.scale.{key}", factor, f"the factor must be > 0 and <= {MAX_SCALE:g}")
-        if self.initial_q is not None and (len(self.initial_q) != 4 or not all(map(_finite, self.initial_q))):
-            bad("initial_q", self.initial_q, "four finite joint positions (rad, rad, m, rad)")
+        if self.initial_q is not None and (len(self.initial_q) != 4 or not all(map(_finite, self.initial_q))
+                                           or max(abs(float(q)) for q in self.initial_q) > 1e3):
+            bad("initial_q", self.initial_q, "four finite joint positions (rad, rad, m, rad), each within +-1000")
         if not (_finite(self.plant_time_step) and 0 <= self.plant_time_step <= TS_RANGE[1]):
             bad("plant_time_step", self.plant_time_step, f"must be >= 0 (0 = continuous) and <= {TS_RANGE[1]:g} s")
         c = self.simulator_config

@@ -32,7 +32,7 @@ def test_montecarlo_cli_is_resumable(tmp_path, cli_process):
     args = ["montecarlo", "--runs", "3", "--jobs", "2", "--duration", "1.0", "--out", tmp_path]
     first = cli_process(*args)
     assert first.code == 0, first.err[-2000:]
-    assert "[##########" in first.out  # a progress bar line per finished run
+    assert "[3/3] hinf/setpoint3/robot" in first.out and "ETA" in first.out  # a progress line per finished run
     summary = json.loads((tmp_path / "montecarlo.json").read_text())
     assert summary["runs"] == 3 and 0.0 <= summary["fraction_within_bound"] <= 1.0
     assert (tmp_path / "montecarlo.md").read_text().startswith("# Monte Carlo")

@@ -1,0 +1,783 @@
+"""Hardening (issue #14): hostile input, failures and data safety.
+
+Every refusal is checked the same way (:func:`refused`): exit code 2, one line on stderr that
+names the value and the rule, no traceback, and nothing left behind (no output folder, no
+temporary file). Then: interrupts of a parallel sweep, damaged caches, two runs into one folder,
+a scheduler address that is not a Dask scheduler, packaging and figures.
+"""
+
+import errno
+import http.server
+import json
+import os
+import re
+import signal
+import socket
+import stat
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from scara_drake import __version__
+from scara_drake.errors import ModelStructureError, ScaraError, SchedulerError, SweepError, TrajectoryError
+
+ROOT = Path(__file__).resolve().parent.parent
+URDF = (ROOT / "scara_drake" / "models" / "scara.urdf").read_text()
+GOOD_CSV = "t,q1,q2,q3,q4\n0,0,0,0.1,0\n0.5,0.1,0.1,0.1,0\n1.0,0.2,0.1,0.1,0\n"
+ENV = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""), "MPLBACKEND": "Agg"}
+
+
+def leftovers(folder: Path) -> list[str]:
+    """Temporary files and claim files under ``folder`` (what a failed or finished run must not leave)."""
+    return sorted(str(p.relative_to(folder)) for p in Path(folder).rglob("*")
+                  if p.name.endswith(".tmp") or ".tmp." in p.name or p.suffix == ".claim")
+
+
+def refused(result, *words, out=None, tmp=None):
+    """Exit 2 with one line naming ``words``, no traceback; ``out`` not created; no temp files in ``tmp``."""
+    assert result.code == 2, (result.code, result.out[-500:], result.err[-2000:])
+    assert "Traceback" not in result.err, result.err
+    lines = [line for line in result.err.strip().splitlines() if line.strip()]
+    own = [line for line in lines if not line.startswith("usage:") and not line.startswith(" ")]
+    assert own == [result.message], lines  # one line (argparse's usage lines aside)
+    assert re.match(r"scara-drake( [a-z-]+)?: error: ", result.message), result.message
+    for word in words:
+        assert word in result.message, (word, result.message)
+    if out is not None:
+        assert not Path(out).exists(), f"{out} was left behind: {list(Path(out).rglob('*'))}"
+    if tmp is not None:
+        assert leftovers(tmp) == []
+    return result.message
+
+
+# ---------------------------------------------------------------------------- numbers
+@pytest.mark.parametrize("flag,value,rule", [
+    ("--duration", "1e308", "(0, 86400] s"),
+    ("--duration", "1e400", "(0, 86400] s"),
+    ("--duration", "nan", "(0, 86400] s"),
+    ("--duration", "1_0", "is not a number"),
+    ("--rho", "1e300", "(0, 100000] (beyond 1e5 the Riccati weight is numerically singular)"),
+    ("--r", "1e300", "[1e-06, 1e+06]"),
+    ("--r", "1e-300", "[1e-06, 1e+06]"),
+    ("--kf-theta", "1e300", "[0, 1e+06]"),
+    ("--noise", "1e300", "[0, 1] rad or m"),
+    ("--payload", "1e300", "[0, 50] kg"),
+    ("--m2-change", "1e300", "(-1, 99] (the real m2 must stay > 0"),
+    ("--m2-change", "-1", "(-1, 99]"),
+    ("--ts", "1e-300", "[1e-05, 0.1] s"),
+    ("--seed", "-1", "must be an integer within [0, 9223372036854775807]"),
+    ("--seed", "99999999999999999999999999", "must be an integer within [0, 9223372036854775807]"),
+])
+def test_huge_or_odd_numbers_in_flags_are_refused_naming_value_and_rule(tmp_path, cli, flag, value, rule):
+    out = tmp_path / "out"
+    extra = [] if flag == "--duration" else ["--duration", "0.2"]
+    message = refused(cli("simulate", "--out", out, f"{flag}={value}", *extra), flag, rule, out=out, tmp=tmp_path)
+    assert repr(value) in message  # the value as written, not as Python rounded it
+
+
+def test_controller_option_overflow_is_refused(tmp_path, cli):
+    """--option rho=1e300 ended in an OverflowError traceback inside the controller."""
+    out = tmp_path / "out"
+    refused(cli("simulate", "--out", out, "--duration", "0.2", "--option", "rho=1e300"),
+            "--option rho = '1e300'", "within [-1e+12, 1e+12]", out=out)
+
+
+def test_scenario_file_controller_option_overflow_is_refused(tmp_path, cli):
+    scenario = tmp_path / "s.yaml"
+    scenario.write_text("controller_options: {rho: 1.0e300}\nduration_s: 0.2\n")
+    out = tmp_path / "out"
+    refused(cli("simulate", "--out", out, "--scenario", scenario), "controller_options.rho", "+-1e+12", out=out)
+
+
+@pytest.mark.parametrize("fault,words", [
+    ("spike:joint=1:t=0.1:value=1e308", "must be finite, within +-1e+12"),
+    ("dropout:t=0..1e308", "times must be <= 1e+12 s"),
+])
+def test_fault_with_huge_numbers_is_refused(tmp_path, cli, fault, words):
+    out = tmp_path / "out"
+    refused(cli("simulate", "--out", out, "--duration", "0.2", "--fault", fault), words, out=out)
+
+
+@pytest.mark.parametrize("args,words", [
+    (["check-model", "--states", "1000000000"], "'1000000000': must be an integer within [1, 100000]"),
+    (["check-model", "--seed", "-1"], "'-1': must be an integer within [0, "),
+    (["check-model", "--timing-repeats", "1000000000000"], "within [1, 1000000]"),
+    (["montecarlo", "--out", "OUT", "--runs", "1000000000"], "'1000000000': must be an integer within [1, 10000]"),
+    (["montecarlo", "--out", "OUT", "--runs", "1", "--jobs", "100000"], "within [1, 256]"),
+    (["reproduce", "--out", "OUT", "--jobs", "0"], "'0': must be an integer within [1, 256]"),
+    (["meshcat", "--omega", "1e308"], "within (0, 1000]"),
+    (["meshcat", "--duration", "1e308"], "within (0, 86400] s"),
+])
+def test_enormous_counts_and_rates_are_refused_at_once(tmp_path, cli, args, words):
+    """--runs 1e9 hung in planning, --states 1e9 asked for 30 GiB, --timing-repeats 1e12 never ended."""
+    out = tmp_path / "OUT"
+    start = time.perf_counter()
+    refused(cli(*[str(out) if a == "OUT" else a for a in args]), words, out=out)
+    assert time.perf_counter() - start < 5
+
+
+def test_parse_number_rules():
+    from scara_drake.errors import ConfigError
+    from scara_drake.numbers import check_number, parse_number
+
+    assert parse_number(" 2.5 ", "x", 0, 3) == 2.5
+    assert parse_number("-0", "x", 0, 3) == 0.0
+    assert parse_number("1e3", "n", 0, 5000, integer=True) == 1000
+    for text in ("1_000", "0x10", "inf", "-inf", "nan", "", "  ", "1e400", "\u22121"):
+        with pytest.raises(ConfigError, match=re.escape(repr(text))):
+            parse_number(text, "x", -1e6, 1e6)
+    with pytest.raises(ConfigError, match=r"must be a finite number within \(0, 1\] kg"):
+        parse_number("0", "m", 0, 1, open_lo=True, unit="kg")
+    with pytest.raises(ConfigError, match="must be a finite number"):
+        check_number(True, "flag")  # a boolean is not a number
+    with pytest.raises(ConfigError, match="within"):
+        check_number(1e300, "gain")  # the default range: +-1e12
+
+
+# ---------------------------------------------------------------------------- CSV
+def _csv_run(cli, tmp_path, content, duration="0.2"):
+    path = tmp_path / "ref.csv"
+    path.write_bytes(content if isinstance(content, bytes) else content.encode())
+    out = tmp_path / "out"
+    return cli("simulate", "--out", out, "--duration", duration, "--reference", path), out
+
+
+def test_csv_timestamps_up_to_1e308_are_refused_not_a_segfault(tmp_path, cli_process):
+    """Drake's spline crashed the process (free(): invalid pointer) on these times: run in a
+    separate process, so a regression cannot take pytest down."""
+    path = tmp_path / "ref.csv"
+    path.write_text("t,q1,q2,q3,q4\n0,0,0,0.1,0\n1e307,0.1,0.1,0.1,0\n1e308,0.2,0.1,0.1,0\n")
+    out = tmp_path / "out"
+    proc = cli_process("simulate", "--out", out, "--duration", "0.2", "--reference", path, timeout=120)
+    refused(proc, "line 3, column t = '1e307'", "within [0, 86400]", out=out)
+
+
+@pytest.mark.parametrize("content,words", [
+    ("t,q1,q2,q3,q4\n-1e308,0,0,0.1,0\n0.5,0.1,0.1,0.1,0\n1.0,0.2,0.1,0.1,0\n", "line 2, column t = '-1e308'"),
+    ("t,q1,q2,q3,q4\n0,0,0,0.1,0\n1e-300,0.1,0.1,0.1,0\n2e-300,0.2,0.1,0.1,0\n", "must be at least 1e-06 s after"),
+    ("t,q1,q2,q3,q4\n0,0,0,0.1,0\n0.5,1e308,0.1,0.1,0\n1.0,0.2,0.1,0.1,0\n", "column q1 = '1e308'"),
+    ("t,q1,q2,q3,q4\n0,0,0,0.1,0\n0.5," + "1" * 200_000 + ",0.1,0.1,0\n1.0,0.2,0.1,0.1,0\n",
+     "line 3 is not readable CSV: field larger than field limit"),
+    (b"t,q1,q2,q3,q4\n0,0,0,0.1,0\n0.5,\xff\xfe,0.1,0.1,0\n1.0,0.2,0.1,0.1,0\n", "line 3 is not UTF-8 text (byte 0xff)"),
+    (b"# caf\xe9\nt,q1,q2,q3,q4\n0,0,0,0.1,0\n", "line 1 is not UTF-8 text"),
+    ("", "the header must be t,q1,q2,q3,q4, got 'an empty file'"),
+    ("t,q1,q2,q3,q4\n", "at least 3 rows of data are needed, got 0"),
+    ("t,q1,q2,q3,q4\n0,0,0,0.1,0\n0.5,\u22120.1,0.1,0.1,0\n1.0,0.2,0.1,0.1,0\n", "column q1 = '\u22120.1': is not a number"),
+    ("t,q1,q2,q3,q4\n0,0,0,0.1,0\n0.5,0\x00,0.1,0.1,0\n1.0,0.2,0.1,0.1,0\n", "line 3"),
+    ("t,q1,q2,q3,q4\n1e5,0,0,0.1,0\n100000.5,0.1,0.1,0.1,0\n100001,0.2,0.1,0.1,0\n", "within [0, 86400]"),
+])
+def test_malformed_or_huge_csv_is_refused_by_line_and_column(tmp_path, cli, content, words):
+    result, out = _csv_run(cli, tmp_path, content)
+    refused(result, "ref.csv", words, out=out, tmp=tmp_path)
+
+
+def test_csv_with_a_byte_order_mark_is_accepted(tmp_path, cli):
+    """Spreadsheets write a UTF-8 BOM; it was refused with an invisible character in the message."""
+    result, out = _csv_run(cli, tmp_path, "\ufeff" + GOOD_CSV.replace("\n", "\r\n"), duration="0.1")
+    assert result.code == 0, result.err
+    assert (out / "result.npz").is_file()
+
+
+def test_csv_spline_is_exactly_at_rest_at_its_ends(tmp_path):
+    """The spline's velocity at t0 was -5.6e-17 and the loop refused to start ('starts moving')."""
+    from scara_drake.reference import load_csv
+
+    path = tmp_path / "ref.csv"
+    path.write_text(GOOD_CSV)
+    q, qd, qdd = load_csv(path).evaluate(np.array([0.0, 1.0]))
+    assert np.all(qd == 0.0) and np.all(qdd == 0.0)
+
+
+def test_csv_directory_and_negative_zero(tmp_path, cli):
+    folder = tmp_path / "dir.csv"
+    folder.mkdir()
+    out = tmp_path / "out"
+    refused(cli("simulate", "--out", out, "--duration", "0.2", "--reference", folder), "is a directory", out=out)
+    from scara_drake.reference import load_csv
+
+    path = tmp_path / "z.csv"
+    path.write_text("t,q1,q2,q3,q4\n-0,0,0,0.1,0\n0.5,-0.0,0.1,0.1,0\n1.0,0.2,0.1,0.1,0\n")
+    assert load_csv(path).duration == 1.0  # -0 is zero
+
+
+def test_nan_reference_fails_the_limit_check_not_the_riccati_solver(params):
+    """NaN compares False with everything: the check let it through and the Riccati solver took the blame."""
+    from scara_drake.reference import Trajectory
+
+    class Broken(Trajectory):
+        def evaluate(self, t):
+            q = np.full(np.shape(t) + (4,), 0.1)
+            q[..., 0] = np.nan
+            return q, q * 0, q * 0
+
+    with pytest.raises(TrajectoryError, match="joint 1 is not finite at t = 0.000 s"):
+        Broken("broken", duration=1.0).check_limits(params)
+
+
+# ---------------------------------------------------------------------------- URDF
+def _urdf(tmp_path, old, new):
+    assert old in URDF
+    path = tmp_path / "r.urdf"
+    path.write_text(URDF.replace(old, new, 1))
+    return path
+
+
+LIMITS = 'lower="-1.8325957145940461" upper="1.8325957145940461"'
+
+
+def test_urdf_lower_above_upper_is_exit_2_and_catchable_from_the_api(tmp_path, cli):
+    """Drake's assertion exited 1 from the CLI and raised SystemExit from ScaraParameters.from_urdf."""
+    from scara_drake.parameters import ScaraParameters
+
+    path = _urdf(tmp_path, LIMITS, 'lower="1.8325957145940461" upper="-1.8325957145940461"')
+    out = tmp_path / "out"
+    refused(cli("simulate", "--out", out, "--duration", "0.2", "--urdf", path),
+            "joint 'shoulder'", "the lower limit must be below the upper one", out=out)
+    with pytest.raises(ModelStructureError, match="lower limit must be below"):
+        ScaraParameters.from_urdf(path)
+    proc = cli("check-model", "--states", "2", "--timing-repeats", "2", "--urdf", path)
+    refused(proc, "the lower limit must be below the upper one")
+
+
+@pytest.mark.parametrize("old,new,words", [
+    ('<mass value="8.0"', '<mass value="1e30"', "<mass value> of link 'arm1' = '1e30': must be a finite number "
+                                                "within (0, 1000] kg"),
+    ('<mass value="8.0"', '<mass value="nan"', "<mass value> of link 'arm1' = 'nan'"),
+    ('<mass value="8.0"', '<mass value="heavy"', "'heavy': is not a number"),
+    ('damping="1.0"', 'damping="1e308"', "<dynamics damping> of joint 'shoulder' = '1e308'"),
+    ('izz="0.07041666666666667"', 'izz="1e300"', "<inertia izz> of link 'arm1'"),
+    ('<origin xyz="0.325 0 0"', '<origin xyz="1e200 0 0"', "<origin xyz> of joint 'elbow' = '1e200'"),
+])
+def test_urdf_numbers_are_checked_by_element_and_attribute(tmp_path, cli, old, new, words):
+    """A mass of 1e30 was reported as 'I[1] = 0.0' (the inertia lost to the shift)."""
+    path = _urdf(tmp_path, old, new)
+    out = tmp_path / "out"
+    refused(cli("simulate", "--out", out, "--duration", "0.2", "--urdf", path), words, out=out)
+
+
+def test_urdf_file_problems(tmp_path, cli):
+    from scara_drake.parameters import ScaraParameters
+
+    folder = tmp_path / "d.urdf"
+    folder.mkdir()
+    out = tmp_path / "out"
+    refused(cli("simulate", "--out", out, "--duration", "0.2", "--urdf", folder), "is a directory", out=out)
+    bad = tmp_path / "bad.urdf"
+    bad.write_bytes(URDF.encode().replace(b"<robot", b"<!-- \xff --><robot", 1))
+    refused(cli("simulate", "--out", out, "--duration", "0.2", "--urdf", bad), "is not UTF-8 text", out=out)
+    empty = tmp_path / "empty.urdf"
+    empty.write_text("")
+    refused(cli("simulate", "--out", out, "--duration", "0.2", "--urdf", empty), "not well-formed XML", out=out)
+    bom = tmp_path / "bom.urdf"
+    bom.write_text("\ufeff" + URDF)
+    assert ScaraParameters.from_urdf(bom).m == ScaraParameters.from_urdf().m  # a BOM is not an error
+
+
+# ---------------------------------------------------------------------------- errors that escaped
+def test_montecarlo_of_an_impossible_scenario_fails_once_before_the_workers(tmp_path, cli):
+    """All runs failed in the workers, then a RuntimeError traceback."""
+    out = tmp_path / "out"
+    start = time.perf_counter()
+    refused(cli("montecarlo", "--out", out, "--runs", "4", "--jobs", "2", "--duration", "0.2",
+                "--reference", "setpoint99"), "unknown reference 'setpoint99'", out=out)
+    assert time.perf_counter() - start < 10  # no worker was spawned
+
+
+def test_reproduce_of_an_impossible_scenario_fails_before_the_runs(tmp_path, cli):
+    scenario = tmp_path / "s.yaml"
+    scenario.write_text("controller_options: {rho: 3.0}\n")  # every run of pd would refuse it
+    out = tmp_path / "out"
+    start = time.perf_counter()
+    refused(cli("reproduce", "--out", out, "--quick", "--no-figures", "--variants", "pd", "--scenario", scenario),
+            "controller 'pd': unknown option(s) rho", out=out)
+    assert time.perf_counter() - start < 10
+    refused(cli("reproduce", "--out", out, "--quick", "--variants", ""), "--variants ''", out=out)
+    refused(cli("reproduce", "--out", out, "--quick", "--variants", "pd,"), "none empty", out=out)
+
+
+def test_failed_runs_raise_a_sweep_error_or_a_runtime_error(monkeypatch):
+    from scara_drake import executor
+    from scara_drake.experiments import Run
+    from scara_drake.scenario import Scenario
+
+    specs = [Run.of(Scenario(reference="setpoint99", duration_s=0.1 + i / 10), label=f"bad {i}") for i in range(2)]
+    with pytest.raises(SweepError, match=r"2 of 2 run\(s\) failed: bad 0: unknown reference 'setpoint99'"):
+        executor.run_all(specs)
+
+    def bug(run):
+        raise ZeroDivisionError("a bug")
+
+    monkeypatch.setattr(executor, "run_one", bug)
+    with pytest.raises(RuntimeError, match="a bug") as info:
+        executor.run_all(specs[:1])
+    assert not isinstance(info.value, ScaraError) and isinstance(info.value.__cause__, ZeroDivisionError)
+
+
+# ---------------------------------------------------------------------------- OS errors and output paths
+def test_output_name_that_is_a_directory_is_refused_before_the_run(tmp_path, cli):
+    out = tmp_path / "out"
+    (out / "metrics.json").mkdir(parents=True)
+    start = time.perf_counter()
+    refused(cli("simulate", "--out", out, "--duration", "5"), "metrics.json is a directory", tmp=tmp_path)
+    assert time.perf_counter() - start < 5 and sorted(p.name for p in out.iterdir()) == ["metrics.json"]
+
+
+def test_bench_json_and_reproduce_doc_that_are_directories_are_refused_first(tmp_path, cli):
+    (tmp_path / "j").mkdir()
+    start = time.perf_counter()
+    refused(cli("bench", "--quick", "--json", tmp_path / "j"), "is a directory")
+    refused(cli("reproduce", "--out", tmp_path / "r", "--quick", "--variants", "pd", "--doc", tmp_path / "j"),
+            "is a directory", out=tmp_path / "r")
+    out = tmp_path / "m"
+    (out / "montecarlo.json").mkdir(parents=True)
+    refused(cli("montecarlo", "--out", out, "--runs", "1", "--duration", "0.2"), "montecarlo.json is a directory")
+    assert time.perf_counter() - start < 10  # refused before any measurement or run
+
+
+def test_a_fifo_or_device_node_is_never_replaced(tmp_path, cli):
+    """As root, --json /dev/null replaced the device node with a regular file."""
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    refused(cli("bench", "--quick", "--json", fifo), "is not a regular file", "refusing to replace it")
+    assert stat.S_ISFIFO(os.stat(fifo).st_mode)
+    out = tmp_path / "out"
+    out.mkdir()
+    os.mkfifo(out / "metrics.json")
+    refused(cli("simulate", "--out", out, "--duration", "0.2"), "not a regular file")
+    if os.geteuid() == 0:  # a real character device (a null device of our own)
+        node = tmp_path / "devnull"
+        os.mknod(node, 0o666 | stat.S_IFCHR, os.makedev(1, 3))
+        refused(cli("reproduce", "--out", tmp_path / "r", "--quick", "--variants", "pd", "--doc", node),
+                "not a regular file", out=tmp_path / "r")
+        (out / "metrics.json").unlink()
+        (out / "result.npz").symlink_to(node)
+        refused(cli("simulate", "--out", out, "--duration", "0.2"), "which is not a regular file")
+        assert stat.S_ISCHR(os.stat(node).st_mode)
+
+
+def test_a_link_to_a_regular_file_is_written_through(tmp_path):
+    from scara_drake.io import atomic_write_text
+
+    target = tmp_path / "real.json"
+    target.write_text("old")
+    link = tmp_path / "link.json"
+    link.symlink_to(target)
+    atomic_write_text(link, "new")
+    assert link.is_symlink() and target.read_text() == "new" and leftovers(tmp_path) == []
+
+
+def test_disk_full_is_one_line_naming_the_file_and_leaves_nothing(tmp_path, cli, monkeypatch):
+    import scara_drake.io as sio
+
+    def full(fd):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(sio.os, "fsync", full)
+    out = tmp_path / "out"
+    refused(cli("simulate", "--out", out, "--duration", "0.1"), "result.npz: No space left on device",
+            out=out, tmp=tmp_path)
+
+
+def test_disk_full_on_a_real_small_filesystem(tmp_path, cli):
+    if os.geteuid() != 0:
+        pytest.skip("mounting a tmpfs needs root")
+    mount = tmp_path / "small"
+    mount.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=16k", "tmpfs", str(mount)], capture_output=True).returncode:
+        pytest.skip("cannot mount a tmpfs here")
+    try:
+        out = mount / "out"
+        refused(cli("simulate", "--out", out, "--duration", "0.3"), "No space left on device", out=out, tmp=mount)
+        assert list(mount.iterdir()) == []
+    finally:
+        subprocess.run(["umount", str(mount)], check=False)
+
+
+@pytest.mark.parametrize("command", [["simulate", "--duration", "0.1"], ["diagrams"]])
+def test_empty_output_name_is_refused(tmp_path, cli, monkeypatch, command):
+    """--out '' wrote into the current folder."""
+    monkeypatch.chdir(tmp_path)
+    refused(cli(*command[:1], "--out", "", *command[1:]), "give a name")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_output_under_a_file_and_unicode_names(tmp_path, cli):
+    (tmp_path / "afile").write_text("x")
+    refused(cli("simulate", "--out", tmp_path / "afile" / "sub", "--duration", "0.1"), "afile is not a directory")
+    out = tmp_path / "ñ ✓ out"
+    assert cli("simulate", "--out", out, "--duration", "0.1").code == 0 and (out / "metrics.json").is_file()
+
+
+def test_closed_stdout_ends_quietly(tmp_path):
+    """| head closed the pipe: '[Errno 32] Broken pipe', exit 2, and an ignored-exception message."""
+    proc = subprocess.Popen([sys.executable, "-m", "scara_drake", "scenarios"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, env=ENV, cwd=tmp_path)
+    proc.stdout.close()  # before it writes: its first write meets a closed pipe
+    err = proc.stderr.read().decode()
+    assert proc.wait(60) == 141 and err == "", err
+
+
+def test_every_rejected_run_leaves_no_folder(tmp_path, cli):
+    out = tmp_path / "a" / "b" / "out"
+    refused(cli("simulate", "--out", out, "--duration", "0.2", "--reference", "setpoint99"), "setpoint99")
+    assert list(tmp_path.iterdir()) == []  # the parents it created are gone too
+
+
+def test_meshcat_empty_host_is_refused(cli):
+    """--host '' bound every interface and printed localhost."""
+    refused(cli("meshcat", "--host", "", "--duration", "0.1"), "Meshcat host ''", "0.0.0.0 for every interface")
+
+
+# ---------------------------------------------------------------------------- interrupts
+def _start_montecarlo(out, runs=16):
+    return subprocess.Popen([sys.executable, "-m", "scara_drake", "montecarlo", "--runs", str(runs), "--jobs", "2",
+                             "--duration", "0.3", "--out", str(out)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=ENV, start_new_session=True)
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_interrupting_a_parallel_sweep(tmp_path, signum):
+    """Ctrl-C waited minutes for the queued runs and then discarded them; SIGTERM orphaned the workers."""
+    psutil = pytest.importorskip("psutil")
+    out = tmp_path / "mc"
+    proc = _start_montecarlo(out)
+    try:
+        for line in proc.stdout:
+            if line.startswith("[1/"):
+                break  # one run is finished (and cached)
+        workers = psutil.Process(proc.pid).children(recursive=True)
+        assert len(workers) >= 2
+        sent = time.monotonic()
+        proc.send_signal(signum)
+        _, err = proc.communicate(timeout=30)
+        elapsed = time.monotonic() - sent
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 130, err
+    assert elapsed < 3.0, elapsed
+    assert err.strip().splitlines()[-1] == "scara-drake montecarlo: interrupted"
+    time.sleep(0.3)
+    alive = [w.pid for w in workers if w.is_running() and w.status() != psutil.STATUS_ZOMBIE]
+    assert alive == []
+    cached = list((out / "cache").glob("*.json"))
+    assert len(cached) >= 1 and leftovers(out) == []
+    from scara_drake.cache import ResultCache
+
+    assert all(ResultCache(out / "cache").get(p.stem) is not None for p in cached)
+
+
+# ---------------------------------------------------------------------------- the cache
+def _one_cached_run(tmp_path):
+    from scara_drake.cache import ResultCache
+    from scara_drake.executor import run_all
+    from scara_drake.experiments import Run
+    from scara_drake.scenario import Scenario
+
+    cache = ResultCache(tmp_path / "cache")
+    spec = Run.of(Scenario(reference="setpoint2", duration_s=0.05), decimate=1)
+    first = run_all([spec], cache=cache)[0]
+    return cache, spec, spec.key(), first
+
+
+def _flip(data: bytes) -> bytes:
+    b = bytearray(data)
+    b[len(b) // 2] ^= 0xFF
+    return bytes(b)
+
+
+@pytest.mark.parametrize("damage", ["truncated npz", "zero-byte npz", "bit-flipped npz", "json {}", "json []",
+                                    "json not JSON", "json not UTF-8", "npz missing arrays", "npz wrong shape"])
+def test_a_damaged_cache_entry_is_recomputed(tmp_path, damage):
+    """Each of these crashed every rerun until deleted by hand (or crashed later, in the plots)."""
+    from scara_drake.executor import run_all
+
+    cache, spec, key, first = _one_cached_run(tmp_path)
+    npz, meta = cache.directory / f"{key}.npz", cache.directory / f"{key}.json"
+    kind, what = damage.split(" ", 1)
+    if damage == "truncated npz":
+        npz.write_bytes(npz.read_bytes()[:100])
+    elif damage == "zero-byte npz":
+        npz.write_bytes(b"")
+    elif damage == "bit-flipped npz":
+        npz.write_bytes(_flip(npz.read_bytes()))
+    elif damage == "json not UTF-8":
+        meta.write_bytes(b"\xff\xfe{")
+    elif kind == "json":
+        meta.write_text({"{}": "{}", "[]": "[]", "not JSON": "{spec"}[what])
+    elif damage == "npz missing arrays":
+        np.savez(npz, t=np.zeros(3))
+    else:
+        series = dict(np.load(npz))
+        series["x"] = series["x"][:, :3]
+        np.savez(npz, **series)
+    assert cache.get(key) is None  # a miss, not a crash
+    lines = []
+    again = run_all([spec], cache=cache, progress=lines.append)[0]
+    assert lines[0] == "0/1 runs already in the cache, 1 to run"
+    assert again["metrics"]["rmse"] == first["metrics"]["rmse"]
+    assert cache.get(key) is not None and leftovers(tmp_path) == []
+
+
+def test_damaged_cache_through_the_cli(tmp_path, cli):
+    out = tmp_path / "mc"
+    args = ("montecarlo", "--out", out, "--runs", "1", "--duration", "0.1")
+    assert cli(*args).code == 0
+    for meta in (out / "cache").glob("*.json"):
+        meta.write_text("{}")
+    again = cli(*args)
+    assert again.code == 0, again.err
+    assert "0/1 runs already in the cache, 1 to run" in again.out
+
+
+def test_claims(tmp_path):
+    from scara_drake.cache import ResultCache
+
+    cache = ResultCache(tmp_path)
+    assert cache.claim("k1") and cache.claim_is_live("k1")
+    other = ResultCache(tmp_path)
+    (tmp_path / "k2.claim").write_text(f"{socket.gethostname()} {os.getppid()}\n")  # a live process
+    assert not other.claim("k2")
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    (tmp_path / "k3.claim").write_text(f"{socket.gethostname()} {dead.stdout.strip()}\n")
+    assert other.claim("k3")  # stale: taken over
+    cache.release_all()
+    other.release_all()
+    assert sorted(p.name for p in tmp_path.glob("*.claim")) == ["k2.claim"]
+    assert cache.keys() == []
+
+
+def test_two_sweeps_into_one_folder_share_the_work(tmp_path):
+    """They failed on plots.py's fixed temporary name, and computed every run twice."""
+    out = tmp_path / "mc"
+    args = [sys.executable, "-m", "scara_drake", "montecarlo", "--runs", "6", "--jobs", "1", "--duration", "0.2",
+            "--out", str(out)]
+    procs = [subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)
+             for _ in range(2)]
+    outputs = [p.communicate(timeout=600) for p in procs]
+    for p, (o, e) in zip(procs, outputs):
+        assert p.returncode == 0, e[-2000:]
+    run_lines = [line for o, _ in outputs for line in o.splitlines() if re.match(r"\[\d+/6\]", line)]
+    computed = [line for line in run_lines if "computed by another process" not in line]
+    assert len(computed) == 6, run_lines  # every run computed once, by one of the two
+    for o, _ in outputs:
+        assert "scara-drake montecarlo: 6 runs" in o
+    assert len(list((out / "cache").glob("*.json"))) == 6 and leftovers(out) == []
+
+
+def test_two_simulations_into_one_folder(tmp_path):
+    """plots.py wrote every figure through one fixed temporary name: the second run's rename failed."""
+    out = tmp_path / "out"
+    args = [sys.executable, "-m", "scara_drake", "simulate", "--duration", "0.3", "--out", str(out)]
+    procs = [subprocess.Popen(args + ["--seed", str(i)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                              env=ENV) for i in range(2)]
+    for p in procs:
+        _, err = p.communicate(timeout=300)
+        assert p.returncode == 0, err[-2000:]
+    assert len(list(out.glob("*.png"))) == 5 and leftovers(out) == []
+
+
+def test_concurrent_writers_of_one_file_never_share_a_temporary_name(tmp_path):
+    from scara_drake.io import atomic_write_bytes
+
+    errors = []
+
+    def write(tag):
+        try:
+            for _ in range(100):
+                atomic_write_bytes(tmp_path / "figure.png", tag * 1000)
+        except Exception as err:  # noqa: BLE001
+            errors.append(err)
+
+    threads = [threading.Thread(target=write, args=(tag,)) for tag in (b"a", b"b")]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    assert errors == [] and leftovers(tmp_path) == []
+    assert (tmp_path / "figure.png").read_bytes() in (b"a" * 1000, b"b" * 1000)
+
+
+# ---------------------------------------------------------------------------- hostile schedulers
+class _Quiet(http.server.BaseHTTPRequestHandler):
+    def do_GET(self):  # noqa: N802
+        self.send_response(200)
+        self.end_headers()
+        self.wfile.write(b"hello")
+
+    def log_message(self, *args):
+        pass
+
+
+@pytest.fixture
+def http_server():
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), _Quiet)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    yield f"tcp://127.0.0.1:{server.server_address[1]}"
+    server.shutdown()
+    server.server_close()
+
+
+def test_an_http_server_is_not_a_dask_scheduler(tmp_path, cli, http_server):
+    """Dask waited more than 90 s on it (or allocated 3 EiB reading its answer)."""
+    out = tmp_path / "out"
+    start = time.perf_counter()
+    refused(cli("montecarlo", "--out", out, "--runs", "1", "--duration", "0.2", "--scheduler", http_server),
+            "sent nothing in 5 s: it is not a Dask scheduler", out=out)
+    assert time.perf_counter() - start < 15
+
+
+def test_a_server_that_talks_first_but_is_not_dask(tmp_path):
+    from scara_drake.executor import check_scheduler
+
+    listener = socket.socket()
+    listener.bind(("127.0.0.1", 0))
+    listener.listen(1)
+
+    def banner():
+        conn, _ = listener.accept()
+        conn.sendall(b"HTTP/1.0 400 Bad request\r\n\r\n")  # 'HTTP/1.0' read as a frame count is 3 EiB
+        conn.close()
+
+    threading.Thread(target=banner, daemon=True).start()
+    with pytest.raises(SchedulerError, match="answered 'HTTP/1.0 400 Bad request"):
+        check_scheduler(f"tcp://127.0.0.1:{listener.getsockname()[1]}", timeout=3)
+    listener.close()
+
+
+@pytest.mark.parametrize("address,words", [
+    ("::::", "an IPv6 address is written tcp://[ADDRESS]:PORT"),
+    ("tcp://host", "write tcp://HOST:PORT"),
+    ("tcp://127.0.0.1:99999", "a port in 1..65535"),
+    ("gopher://x:1", "unknown protocol 'gopher'"),
+])
+def test_malformed_scheduler_addresses(tmp_path, cli, address, words):
+    out = tmp_path / "out"
+    refused(cli("montecarlo", "--out", out, "--runs", "1", "--duration", "0.2", "--scheduler", address), words,
+            out=out)
+
+
+def test_unreachable_scheduler_is_named(tmp_path, cli):
+    sock = socket.socket()
+    sock.bind(("127.0.0.1", 0))
+    port = sock.getsockname()[1]
+    sock.close()  # nothing listens there now
+    out = tmp_path / "out"
+    refused(cli("montecarlo", "--out", out, "--runs", "1", "--duration", "0.2", "--scheduler",
+                f"tcp://127.0.0.1:{port}"), "cannot reach the Dask scheduler", out=out)
+
+
+def test_readme_says_the_scheduler_must_be_trusted():
+    text = (ROOT / "README.md").read_text()
+    assert re.search(r"--scheduler.{0,300}trusted.{0,300}unpickles", text, re.S)
+
+
+# ---------------------------------------------------------------------------- minor
+def test_montecarlo_robots_are_perturbed_and_reported(tmp_path, cli):
+    """The per-run lines once said 'm2 +0%' for perturbed robots."""
+    out = tmp_path / "mc"
+    result = cli("montecarlo", "--out", out, "--runs", "2", "--duration", "0.1")
+    assert result.code == 0, result.err
+    assert "m2 +0%" not in result.out and "[2/2] hinf/setpoint3/robot 1" in result.out and "ETA" in result.out
+    rows = json.loads((out / "montecarlo.json").read_text())["all"]
+    from scara_drake.montecarlo import draw_robot
+
+    for i, row in enumerate(rows):
+        assert row["robot"]["m2"] == pytest.approx(draw_robot(0, i)["m2"]) and row["robot"]["m2"] != 1.0
+
+
+def test_scenario_file_with_a_bom_and_one_that_is_not_utf8(tmp_path, cli):
+    good = tmp_path / "good.yaml"
+    good.write_text("\ufeffduration_s: 0.1\n")
+    assert cli("simulate", "--out", tmp_path / "o", "--scenario", good).code == 0
+    bad = tmp_path / "bad.yaml"
+    bad.write_bytes(b"a: {description: \xff}\n")
+    refused(cli("scenarios", bad), "is not UTF-8 text")
+
+
+# ---------------------------------------------------------------------------- progress
+def test_progress_lines_have_an_eta_and_no_bar_off_a_terminal(capsys):
+    from scara_drake.progress import Progress
+
+    lines = []
+    with Progress(4, lines=lines.append) as meter:
+        assert meter._bar is None  # pytest's stderr is not a terminal
+        for i in range(4):
+            meter.advance(1)
+            meter.line(f"[{meter.done}/4] {meter.status()}")
+    assert lines[-1].startswith("[4/4] elapsed 0:00, ETA 0:00") and "ETA" in lines[0]
+    assert capsys.readouterr().err == ""
+    with Progress(2, lines=None, bar=True) as meter:  # a forced bar goes to stderr through tqdm
+        meter.advance(2)
+    assert "/2" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------------- figures
+def test_figures_have_units_and_words(tmp_path):
+    import matplotlib.pyplot as plt
+
+    from scara_drake import plots
+    from scara_drake.experiments import series_to_result
+
+    t = np.linspace(0, 1, 20)
+    data = {"series": {"t": t, "x": np.zeros((20, 8)), "x_hat": np.zeros((20, 8)), "x_ref": np.zeros((20, 8)),
+                       "u": np.zeros((20, 4)), "V": np.zeros(20)},
+            "spec": {"controller": "hinf", "reference": "setpoint3"}}
+    seen = []
+    real_save = plots._save
+
+    def spy(fig, path):
+        for ax in fig.axes:
+            seen.append((path.name, ax.get_title(), ax.get_xlabel(), ax.get_ylabel()))
+        return real_save(fig, path)
+
+    plots._save = spy
+    try:
+        paths = plots.plot_result(series_to_result(data), tmp_path, figure_format="svg")
+    finally:
+        plots._save = real_save
+    assert [p.suffix for p in paths] == [".svg"] * 5 and all(p.is_file() for p in paths)
+    for name, title, xlabel, ylabel in seen:
+        assert re.search(r"\[.+\]|dimensionless", ylabel), (name, ylabel)  # a unit on every y axis
+        if xlabel:
+            assert xlabel == "time t [s]"
+        assert "x1" not in title and "setpoint3" not in title and "hinf" not in title, title
+    assert any("nonlinear H-infinity controller, setpoint test 3" in s[1] for s in seen)
+    assert any(s[0] == "errors.svg" and s[3] == r"quill $e_5$ [m]" for s in seen)
+    plots.plot_result(series_to_result(data), tmp_path, figure_format="pdf")
+    assert (tmp_path / "errors.pdf").read_bytes().startswith(b"%PDF")
+    with pytest.raises(ScaraError, match="figure format 'gif'"):
+        plots.plot_result(series_to_result(data), tmp_path, figure_format="gif")
+    plt.close("all")
+
+
+def test_simulate_figure_format_flag(tmp_path, cli):
+    out = tmp_path / "out"
+    assert cli("simulate", "--out", out, "--duration", "0.1", "--figure-format", "pdf").code == 0
+    assert sorted(p.suffix for p in out.iterdir()) == [".json", ".npz"] + [".pdf"] * 5 + [".yaml"]
+    refused(cli("simulate", "--out", tmp_path / "x", "--figure-format", "gif"), "invalid choice: 'gif'")
+
+
+# ---------------------------------------------------------------------------- packaging
+def test_version_and_module_entry_point(cli, cli_process):
+    assert cli("--version").out.strip() == f"scara-drake {__version__}"
+    proc = cli_process("--version", timeout=60)
+    assert proc.code == 0 and proc.out.strip() == f"scara-drake {__version__}"
+
+
+def test_packaging_metadata():
+    import tomllib
+
+    meta = tomllib.loads((ROOT / "pyproject.toml").read_text())
+    assert meta["build-system"]["requires"] == ["setuptools>=77"]
+    project = meta["project"]
+    assert project["license"] == "BSD-3-Clause" and project["license-files"] == ["LICENSE"]
+    deps = project["dependencies"]
+    assert "drake>=1.51.1,<2" in deps and any(d.startswith("tqdm") for d in deps)
+    assert (ROOT / "LICENSE").read_text().startswith("BSD 3-Clause License")
