@@ -10,6 +10,8 @@ The names are loaded on first use (PEP 562), so ``import scara_drake.errors`` or
 command line's ``--help`` does not pay for pydrake, scipy and matplotlib.
 """
 
+import sys
+import types
 from importlib import import_module
 
 __version__ = "0.2.0"
@@ -46,3 +48,19 @@ def __getattr__(name):
 
 def __dir__():
     return __all__
+
+
+class _Package(types.ModuleType):
+    """``simulate`` is a function of the API and the name of its submodule: importing the
+    submodule (``import scara_drake.simulate``, done by any module that uses it) made
+    ``from scara_drake import simulate`` return the module, depending on import order. The
+    package keeps the function; the module stays in ``sys.modules``."""
+
+    def __setattr__(self, name, value):
+        if (isinstance(value, types.ModuleType) and _EXPORTS.get(name) == value.__name__
+                and callable(getattr(value, name, None))):
+            value = getattr(value, name)
+        super().__setattr__(name, value)
+
+
+sys.modules[__name__].__class__ = _Package
