@@ -781,3 +781,82 @@ def test_packaging_metadata():
     deps = project["dependencies"]
     assert "drake>=1.51.1,<2" in deps and any(d.startswith("tqdm") for d in deps)
     assert (ROOT / "LICENSE").read_text().startswith("BSD 3-Clause License")
+
+
+# ---------------------------------------------------------------------------- more of our own
+def test_scenario_initial_q_and_string_numbers(tmp_path, cli):
+    """initial_q: [1e300, ...] ran (and overflowed in the metrics); rho: 1.0e300 is a *string* to
+    YAML 1.1 and reached the controller as one (TypeError)."""
+    out = tmp_path / "out"
+    for text, words in (("initial_q: [1.0e+300, 0, 0, 0]\nduration_s: 0.2\n", "initial_q"),
+                        ("controller_options: {rho: 1.0e300}\nduration_s: 0.2\n", "controller_options.rho = '1.0e300'")):
+        scenario = tmp_path / "s.yaml"
+        scenario.write_text(text)
+        refused(cli("simulate", "--out", out, "--scenario", scenario), words, out=out)
+    from scara_drake import registry
+
+    assert registry.number_text("1.0e3") == 1000.0 and registry.number_text("paper") is None
+
+
+def test_paper_tables_folder_problems(tmp_path, cli):
+    out = tmp_path / "out"
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    refused(cli("reproduce", "--out", out, "--quick", "--variants", "hinf", "--paper-tables", empty),
+            "holds none of the printed tables", out=out)
+    from scara_drake.errors import ScenarioError
+    from scara_drake.paper_tables import PACKAGED_DIR, read_paper_table
+
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    name = sorted(p.name for p in PACKAGED_DIR.glob("*.csv"))[0]
+    (bad / name).write_text("test,x1\n1,1e308\n")
+    with pytest.raises(ScenarioError, match="line 2, column x1 = '1e308'"):
+        read_paper_table(name, bad)
+    (bad / name).write_bytes(b"test,x1\n1,\xff\n")
+    with pytest.raises(ScenarioError, match="not a readable UTF-8 CSV"):
+        read_paper_table(name, bad)
+
+
+def test_the_package_exports_the_simulate_function_whatever_was_imported_first():
+    import scara_drake
+    import scara_drake.simulate  # noqa: F401 - the submodule import that used to shadow the function
+
+    from scara_drake import simulate
+
+    assert callable(simulate) and simulate.__name__ == "simulate" and scara_drake.simulate is simulate
+
+
+def test_scenario_directory_and_missing_files(tmp_path, cli):
+    folder = tmp_path / "d.yaml"
+    folder.mkdir()
+    out = tmp_path / "out"
+    refused(cli("simulate", "--out", out, "--scenario", folder), "d.yaml", out=out)
+    refused(cli("scenarios", tmp_path / "missing.yaml"), "scenario file not found")
+
+
+def test_run_all_rejects_bad_jobs_and_dedupes():
+    from scara_drake.errors import ConfigError
+    from scara_drake.executor import run_all
+    from scara_drake.experiments import Run
+    from scara_drake.scenario import Scenario
+
+    for jobs in (0, -1, True, 1.5):
+        with pytest.raises(ConfigError, match="jobs"):
+            run_all([], jobs=jobs)
+    spec = Run.of(Scenario(reference="setpoint2", duration_s=0.05))
+    lines = []
+    a, b = run_all([spec, spec], progress=lines.append)
+    assert a is b and lines[0] == "0/1 runs already in the cache, 1 to run"  # one run, not two
+
+
+def test_symlinked_output_folder_and_loop(tmp_path, cli):
+    real = tmp_path / "real"
+    real.mkdir()
+    (tmp_path / "link").symlink_to(real)
+    assert cli("simulate", "--out", tmp_path / "link", "--duration", "0.1").code == 0
+    assert (real / "metrics.json").is_file()
+    loop = tmp_path / "loop.csv"
+    loop.symlink_to(loop)
+    out = tmp_path / "out"
+    refused(cli("simulate", "--out", out, "--duration", "0.1", "--reference", loop), "loop.csv", out=out)
