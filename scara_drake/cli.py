@@ -92,6 +92,9 @@ def main(argv=None) -> int:
         remove_created_dirs()
         print(f"scara-drake {args.command}: interrupted", file=sys.stderr)
         return INTERRUPTED
+    except BaseException:  # a bug keeps its traceback, but leaves no empty folder either
+        remove_created_dirs()
+        raise
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)

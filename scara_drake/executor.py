@@ -244,7 +244,8 @@ def run_all(specs, cache=None, jobs: int = 1, scheduler: str | None = None, prog
             queued.add(key)
             pending.append((spec, key))
     total = len(set(keys))
-    meter = Progress(total, desc="runs", initial=len(results), lines=progress, bar=bar)
+    meter = Progress(total, desc="runs", initial=len(results), lines=progress,
+                     bar=bar if bar is not None else (None if progress is not None else False))
     meter.line(f"{len(results)}/{total} runs already in the cache, {len(pending)} to run")
     failures = []  # (spec, exception)
     in_flight = {}  # future -> (spec, key)

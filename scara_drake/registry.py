@@ -63,6 +63,11 @@ class ControllerEntry:
             if unknown:
                 raise ScenarioError(f"controller {self.name!r}: unknown option(s) {', '.join(unknown)}; "
                                     f"it accepts {', '.join(accepted)}")
+        defaults = option_defaults(factory)
+        for key, value in given.items():  # a word where the controller takes a number reached numpy as text
+            if isinstance(value, str) and key in defaults and not isinstance(defaults[key], str):
+                raise ScenarioError(f"controller {self.name!r}: option {key} = {value!r}: must be a number "
+                                    "(or a list of numbers)")
         return factory(model, Ts=Ts, **merged)
 
 
@@ -74,6 +79,22 @@ def number_text(value) -> float | None:
     if isinstance(value, str) and _NUMBER.fullmatch(value.strip()):
         return float(value)
     return None
+
+
+def option_defaults(factory) -> dict:
+    """The default of each keyword option of a factory (a class: through its bases' ``__init__``)."""
+    functions = [c.__init__ for c in factory.__mro__ if "__init__" in vars(c)] if inspect.isclass(factory) \
+        else [factory]
+    out = {}
+    for function in functions:
+        try:
+            parameters = inspect.signature(function).parameters.values()
+        except (TypeError, ValueError):
+            break
+        for p in parameters:
+            if p.default is not p.empty and p.name not in out:
+                out[p.name] = p.default
+    return out
 
 
 def accepted_options(factory) -> list[str] | None:

@@ -128,8 +128,8 @@ def scenario_overrides(args, scenario) -> dict:
         options["R"] = args.r
     for item in getattr(args, "option", None) or ():
         key, sep, value = item.partition("=")
-        if not sep or not key.strip():
-            raise ScenarioError(f"--option {item!r}: write KEY=VALUE")
+        if not sep or not key.strip() or not value.strip():
+            raise ScenarioError(f"--option {item!r}: write KEY=VALUE (a key and a value)")
         options[key.strip()] = _option_value(value, key.strip())
     if options != scenario.controller_options:
         out["controller_options"] = options

@@ -1,5 +1,7 @@
 """``scara-drake bench``: the performance figures and their ratios, measured in one run."""
 
+import sys
+
 
 def add_parser(sub):
     p = sub.add_parser("bench", help="benchmark the control step and the closed loop (figures and ratios)")
@@ -16,7 +18,8 @@ def run(args) -> int:
 
     if args.json:  # checked before the minutes of measuring, not after
         check_output_file(Path(args.json), "--json file")
-    results = bench.run(quick=args.quick, progress=lambda line: print(line, flush=True))
+    # the stages on stderr: stdout is the table (and its first line the table's)
+    results = bench.run(quick=args.quick, progress=lambda line: print(line, file=sys.stderr, flush=True))
     print(bench.format_table(results))
     if args.json:
         ensure_writable_dir(Path(args.json).parent)

@@ -44,7 +44,10 @@ def run(args) -> int:
                             variants=variants, use_cache=not args.no_cache, reference_dir=args.paper_tables,
                             doc=args.doc, progress=lambda line: print(line, flush=True),
                             figures=not args.no_figures, base=base, figure_format=args.figure_format)
+    printed = ", ".join(f"T{n}" for n in summary["tables"] if n == int(n))
     print(f"scara-drake reproduce: {summary['runs']} runs in {summary['wall_s']:.1f} s; "
-          f"tables {', '.join(f'T{n}' for n in summary['tables'] if n == int(n))} in {summary['out'] / 'tables'}; "
+          + (f"tables {printed} beside the paper's" if printed else "tables (the paper prints none for these "
+             "controllers: hinf and flatness have paper columns)")
+          + f" in {summary['out'] / 'tables'}; "
           f"{summary['figures']} figures; {summary['doc']}")
     return 0
