@@ -29,7 +29,7 @@ import struct
 import time
 from collections import deque
 
-from scara_drake.errors import ConfigError, SchedulerError, ScaraError, SweepError
+from scara_drake.errors import ConfigError, ScaraError, SchedulerError, SweepError
 from scara_drake.experiments import run_one
 from scara_drake.progress import Progress
 

@@ -90,7 +90,8 @@ def check_urdf_numbers(path) -> None:
         data.decode("utf-8-sig")
     except UnicodeDecodeError as err:
         line = data[:err.start].count(b"\n") + 1
-        raise ModelStructureError(f"URDF {path}: line {line} is not UTF-8 text (byte 0x{data[err.start]:02x})") from None
+        raise ModelStructureError(
+            f"URDF {path}: line {line} is not UTF-8 text (byte 0x{data[err.start]:02x})") from None
     try:
         root = ET.fromstring(data)
     except ET.ParseError as err:

@@ -264,7 +264,7 @@ def _check_outputs(out, doc, plan: Plan, figures: bool, figure_format: str) -> N
         check_output_dir(out)
         for sub in ("tables", "figures", "cache"):
             check_output_dir(Path(out) / sub, f"{sub} directory")
-        for fname, variant, kind, _, _ in PAPER_TABLES.values():
+        for fname, variant, *_ in PAPER_TABLES.values():
             if variant in plan.variants:
                 check_output_file(Path(out) / "tables" / fname.replace("paper_", ""))
         if figures:

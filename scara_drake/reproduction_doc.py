@@ -44,8 +44,9 @@ def render(plan, markdown: dict, extra: dict, comparison: dict, out, doc_dir, wa
         lines += [markdown[number], ""]
         variant = PAPER_TABLES[int(number)][1]
         if number in (1.5, 6.5):
+            lyapunov = out / "figures" / variant / f"lyapunov_all_tests.{figure_format}"
             lines += [f"Figures: [{variant} per test]({_rel(out / 'figures' / variant, doc_dir)}/), "
-                      f"[Lyapunov functions]({_rel(out / 'figures' / variant / f'lyapunov_all_tests.{figure_format}', doc_dir)}).",
+                      f"[Lyapunov functions]({_rel(lyapunov, doc_dir)}).",
                       ""]
     lines += ["## Who wins where", "",
               f"![comparison]({_rel(out / 'figures' / f'comparison_rmse_second_half.{figure_format}', doc_dir)})", ""]

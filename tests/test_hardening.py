@@ -163,11 +163,13 @@ def test_csv_timestamps_up_to_1e308_are_refused_not_a_segfault(tmp_path, cli_pro
     ("t,q1,q2,q3,q4\n0,0,0,0.1,0\n0.5,1e308,0.1,0.1,0\n1.0,0.2,0.1,0.1,0\n", "column q1 = '1e308'"),
     ("t,q1,q2,q3,q4\n0,0,0,0.1,0\n0.5," + "1" * 200_000 + ",0.1,0.1,0\n1.0,0.2,0.1,0.1,0\n",
      "line 3 is not readable CSV: field larger than field limit"),
-    (b"t,q1,q2,q3,q4\n0,0,0,0.1,0\n0.5,\xff\xfe,0.1,0.1,0\n1.0,0.2,0.1,0.1,0\n", "line 3 is not UTF-8 text (byte 0xff)"),
+    (b"t,q1,q2,q3,q4\n0,0,0,0.1,0\n0.5,\xff\xfe,0.1,0.1,0\n1.0,0.2,0.1,0.1,0\n",
+     "line 3 is not UTF-8 text (byte 0xff)"),
     (b"# caf\xe9\nt,q1,q2,q3,q4\n0,0,0,0.1,0\n", "line 1 is not UTF-8 text"),
     ("", "the header must be t,q1,q2,q3,q4, got 'an empty file'"),
     ("t,q1,q2,q3,q4\n", "at least 3 rows of data are needed, got 0"),
-    ("t,q1,q2,q3,q4\n0,0,0,0.1,0\n0.5,\u22120.1,0.1,0.1,0\n1.0,0.2,0.1,0.1,0\n", "column q1 = '\u22120.1': is not a number"),
+    ("t,q1,q2,q3,q4\n0,0,0,0.1,0\n0.5,\u22120.1,0.1,0.1,0\n1.0,0.2,0.1,0.1,0\n",
+     "column q1 = '\u22120.1': is not a number"),
     ("t,q1,q2,q3,q4\n0,0,0,0.1,0\n0.5,0\x00,0.1,0.1,0\n1.0,0.2,0.1,0.1,0\n", "line 3"),
     ("t,q1,q2,q3,q4\n1e5,0,0,0.1,0\n100000.5,0.1,0.1,0.1,0\n100001,0.2,0.1,0.1,0\n", "within [0, 86400]"),
 ])
@@ -560,7 +562,7 @@ def test_two_sweeps_into_one_folder_share_the_work(tmp_path):
     procs = [subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)
              for _ in range(2)]
     outputs = [p.communicate(timeout=600) for p in procs]
-    for p, (o, e) in zip(procs, outputs):
+    for p, (_, e) in zip(procs, outputs):
         assert p.returncode == 0, e[-2000:]
     run_lines = [line for o, _ in outputs for line in o.splitlines() if re.match(r"\[\d+/6\]", line)]
     computed = [line for line in run_lines if "computed by another process" not in line]
@@ -708,7 +710,7 @@ def test_progress_lines_have_an_eta_and_no_bar_off_a_terminal(capsys):
     lines = []
     with Progress(4, lines=lines.append) as meter:
         assert meter._bar is None  # pytest's stderr is not a terminal
-        for i in range(4):
+        for _ in range(4):
             meter.advance(1)
             meter.line(f"[{meter.done}/4] {meter.status()}")
     assert lines[-1].startswith("[4/4] elapsed 0:00, ETA 0:00") and "ETA" in lines[0]
@@ -789,7 +791,8 @@ def test_scenario_initial_q_and_string_numbers(tmp_path, cli):
     YAML 1.1 and reached the controller as one (TypeError)."""
     out = tmp_path / "out"
     for text, words in (("initial_q: [1.0e+300, 0, 0, 0]\nduration_s: 0.2\n", "initial_q"),
-                        ("controller_options: {rho: 1.0e300}\nduration_s: 0.2\n", "controller_options.rho = '1.0e300'")):
+                        ("controller_options: {rho: 1.0e300}\nduration_s: 0.2\n",
+                         "controller_options.rho = '1.0e300'")):
         scenario = tmp_path / "s.yaml"
         scenario.write_text(text)
         refused(cli("simulate", "--out", out, "--scenario", scenario), words, out=out)
@@ -821,7 +824,6 @@ def test_paper_tables_folder_problems(tmp_path, cli):
 def test_the_package_exports_the_simulate_function_whatever_was_imported_first():
     import scara_drake
     import scara_drake.simulate  # noqa: F401 - the submodule import that used to shadow the function
-
     from scara_drake import simulate
 
     assert callable(simulate) and simulate.__name__ == "simulate" and scara_drake.simulate is simulate

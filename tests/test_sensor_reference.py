@@ -112,7 +112,8 @@ def test_csv_trajectory(tmp_path):
 @pytest.mark.parametrize("text,message", [
     ("time,q1,q2,q3,q4\n0,0,0,0,0\n1,0,0,0,0\n2,0,0,0,0\n", "header must be t,q1,q2,q3,q4"),
     ("t,q1,q2,q3,q4\n0,0,0,0,0\n1,0,0,0,0\n", "at least 3 rows"),
-    ("t,q1,q2,q3,q4\n0,0,0,0,0\n1,0,0,nan,0\n2,0,0,0,0\n", r"line 3, column q3 = 'nan': must be a finite number within \[-1000, 1000\]"),
+    ("t,q1,q2,q3,q4\n0,0,0,0,0\n1,0,0,nan,0\n2,0,0,0,0\n",
+     r"line 3, column q3 = 'nan': must be a finite number within \[-1000, 1000\]"),
     ("t,q1,q2,q3,q4\n0,0,0,0,0\n2,0,0,0,0\n1,0,0,0,0\n", "strictly increasing"),
     ("t,q1,q2,q3,q4\n0,0,0,0,0\n1,0,0,x,0\n2,0,0,0,0\n", r"line 3, column q3 = 'x': is not a number"),
     ("t,q1,q2,q3,q4\n0,0,0,0\n1,0,0,0,0\n2,0,0,0,0\n", "line 2 has 4 values"),

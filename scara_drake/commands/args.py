@@ -7,7 +7,6 @@ import argparse
 from scara_drake.errors import ConfigError, ScenarioError
 from scara_drake.numbers import MAX_MAGNITUDE, check_number, parse_number
 
-
 #: the ranges of the flags (the scenario's own bounds where a flag maps to a field:
 #: scara_drake.scenario MAX_DURATION_S, MAX_SEED, MAX_PAYLOAD_KG, MAX_SCALE, TS_RANGE)
 MAX_DURATION_S = 24 * 3600.0
