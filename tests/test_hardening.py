@@ -862,3 +862,25 @@ def test_symlinked_output_folder_and_loop(tmp_path, cli):
     loop.symlink_to(loop)
     out = tmp_path / "out"
     refused(cli("simulate", "--out", out, "--duration", "0.1", "--reference", loop), "loop.csv", out=out)
+
+
+@pytest.mark.parametrize("args", [
+    ["bench", "--quick", "--json", ""],
+    ["reproduce", "--out", "OUT", "--quick", "--doc", ""],
+    ["reproduce", "--out", "OUT", "--quick", "--paper-tables", " "],
+    ["montecarlo", "--out", "OUT", "--runs", "1", "--scheduler", ""],
+    ["simulate", "--out", "OUT", "--urdf", ""],
+    ["simulate", "--out", "OUT", "--scenario", ""],
+])
+def test_an_empty_name_is_not_the_default(tmp_path, cli, args):
+    """--doc '' wrote the default REPRODUCTION.md, --json '' wrote nothing, --scheduler '' ran locally."""
+    out = tmp_path / "OUT"
+    refused(cli(*[str(out) if a == "OUT" else a for a in args]), "give a name (omit the flag for the default)",
+            out=out)
+
+
+def test_option_values_that_are_words_or_empty(tmp_path, cli):
+    out = tmp_path / "out"
+    refused(cli("simulate", "--out", out, "--duration", "0.1", "--option", "rho="), "write KEY=VALUE", out=out)
+    refused(cli("simulate", "--out", out, "--duration", "0.1", "--option", "rho=abc"),
+            "controller 'hinf': option rho = 'abc': must be a number", out=out)

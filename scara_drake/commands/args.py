@@ -54,6 +54,14 @@ r_float = number(*R_RANGE, name="r")
 theta_float = number(0.0, MAX_THETA, name="theta")
 
 
+def name_text(text: str) -> str:
+    """An argparse ``type`` for a file, folder or address: not empty (an empty value would
+    silently mean the default)."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError(f"{text!r}: give a name (omit the flag for the default)")
+    return text
+
+
 def nonnegative_float(text: str) -> float:
     """A number >= 0 (and <= 1e12: no quantity of a run is larger)."""
     return number(0.0, MAX_MAGNITUDE)(text)

@@ -2,10 +2,12 @@
 
 import sys
 
+from scara_drake.commands.args import name_text
+
 
 def add_parser(sub):
     p = sub.add_parser("bench", help="benchmark the control step and the closed loop (figures and ratios)")
-    p.add_argument("--json", default=None, help="also write the results to this JSON file")
+    p.add_argument("--json", type=name_text, default=None, help="also write the results to this JSON file")
     p.add_argument("--quick", action="store_true", help="fewer updates and 2 s loops (smoke run)")
     p.set_defaults(func=run)
 

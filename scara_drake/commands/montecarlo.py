@@ -5,6 +5,7 @@ from scara_drake.commands.args import (
     MAX_RUNS,
     duration_float,
     jobs_int,
+    name_text,
     noise_float,
     number,
     runs_int,
@@ -23,10 +24,12 @@ def add_parser(sub):
                                    "--bound.")
     p.add_argument("--runs", type=runs_int, required=True, help=f"robots to draw, 1..{MAX_RUNS}")
     p.add_argument("--jobs", type=jobs_int, default=1, help=f"local worker processes, 1..{MAX_JOBS} (default 1)")
-    p.add_argument("--scheduler", default=None, help="address of a trusted Dask distributed scheduler (optional extra)")
+    p.add_argument("--scheduler", type=name_text, default=None,
+                   help="address of a trusted Dask distributed scheduler (optional extra; Dask unpickles what it "
+                        "receives)")
     p.add_argument("--out", required=True)
     p.add_argument("--seed", type=seed_int, default=0, help="seed of the robot draws; run i has noise seed SEED + i")
-    p.add_argument("--scenario", default=None, metavar="NAME|FILE.yaml[:NAME]",
+    p.add_argument("--scenario", type=name_text, default=None, metavar="NAME|FILE.yaml[:NAME]",
                    help="the scenario every run perturbs (default: setpoint3 for 5 s)")
     p.add_argument("--controller", default=None, choices=registry.names())
     p.add_argument("--reference", default=None)

@@ -1,6 +1,6 @@
 """``scara-drake reproduce``: Tables I-X and the figures, beside the printed values."""
 
-from scara_drake.commands.args import MAX_JOBS, jobs_int
+from scara_drake.commands.args import MAX_JOBS, jobs_int, name_text
 
 
 def add_parser(sub):
@@ -10,15 +10,18 @@ def add_parser(sub):
     p.add_argument("--out", required=True, help="output directory (tables/, figures/, cache/, REPRODUCTION.md)")
     p.add_argument("--quick", action="store_true", help="3 s runs and m2 changes 0, 30, 60 %% only (CI)")
     p.add_argument("--jobs", type=jobs_int, default=1, help=f"local worker processes, 1..{MAX_JOBS} (default 1)")
-    p.add_argument("--scheduler", default=None, help="address of a trusted Dask distributed scheduler (optional extra)")
+    p.add_argument("--scheduler", type=name_text, default=None,
+                   help="address of a trusted Dask distributed scheduler (optional extra; Dask unpickles what it "
+                        "receives)")
     p.add_argument("--variants", default=None,
                    help=f"comma-separated subset of the controllers: {', '.join(registry.names())}")
-    p.add_argument("--scenario", default=None, metavar="NAME|FILE.yaml[:NAME]",
+    p.add_argument("--scenario", type=name_text, default=None, metavar="NAME|FILE.yaml[:NAME]",
                    help="the scenario every run starts from (its robot, noise, seed; default: the defaults); "
                         "each run sets its own reference, controller and duration")
     p.add_argument("--no-cache", action="store_true", help="recompute every run")
-    p.add_argument("--doc", default=None, help="where to write REPRODUCTION.md (default OUT/REPRODUCTION.md)")
-    p.add_argument("--paper-tables", default=None,
+    p.add_argument("--doc", type=name_text, default=None,
+                   help="where to write REPRODUCTION.md (default OUT/REPRODUCTION.md)")
+    p.add_argument("--paper-tables", type=name_text, default=None,
                    help="folder of the printed tables (default: the copy shipped with the package)")
     p.add_argument("--no-figures", action="store_true")
     p.add_argument("--figure-format", default="png", choices=("png", "svg", "pdf"),

@@ -6,6 +6,7 @@ import sys
 from scara_drake.commands.args import (
     duration_float,
     m2_change_float,
+    name_text,
     noise_float,
     payload_float,
     r_float,
@@ -25,7 +26,7 @@ def add_parser(sub):
         description="Run one scenario (a packaged one, a YAML file, or the defaults) and write result.npz, "
                     "metrics.json, scenario.yaml and figures. Every other flag overrides one scenario field.",
         epilog="controllers:\n" + registry.describe(), formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--scenario", default=None, metavar="NAME|FILE.yaml[:NAME]",
+    p.add_argument("--scenario", type=name_text, default=None, metavar="NAME|FILE.yaml[:NAME]",
                    help="a packaged scenario (scara-drake scenarios) or a YAML file (default: the defaults)")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--controller", default=None, choices=registry.names(), help="registry name (default hinf)")
@@ -44,7 +45,7 @@ def add_parser(sub):
     p.add_argument("--fault", action="append", default=None, metavar="SPEC",
                    help="inject a fault, e.g. sensor-nan:joint=2:t=3.0, dropout:t=2..2.5, "
                         "torque-limit:joint=1:value=5 (repeatable; see scara_drake/faults.py)")
-    p.add_argument("--urdf", default=None, help="robot URDF (default: the packaged one)")
+    p.add_argument("--urdf", type=name_text, default=None, help="robot URDF (default: the packaged one)")
     p.add_argument("--rho", type=rho_float, default=None, help="H-inf attenuation level rho")
     p.add_argument("--r", type=r_float, default=None,
                    help="H-inf scalar input weight r (R = r I, the paper's form; default: the per-joint R)")
