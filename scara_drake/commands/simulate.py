@@ -3,7 +3,19 @@
 import argparse
 import sys
 
-from scara_drake.commands.args import nonnegative_float, positive_float, scenario_overrides, seed_int
+from scara_drake.commands.args import (
+    duration_float,
+    m2_change_float,
+    name_text,
+    noise_float,
+    payload_float,
+    r_float,
+    rho_float,
+    scenario_overrides,
+    seed_int,
+    theta_float,
+    ts_float,
+)
 
 
 def add_parser(sub):
@@ -14,36 +26,38 @@ def add_parser(sub):
         description="Run one scenario (a packaged one, a YAML file, or the defaults) and write result.npz, "
                     "metrics.json, scenario.yaml and figures. Every other flag overrides one scenario field.",
         epilog="controllers:\n" + registry.describe(), formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--scenario", default=None, metavar="NAME|FILE.yaml[:NAME]",
+    p.add_argument("--scenario", type=name_text, default=None, metavar="NAME|FILE.yaml[:NAME]",
                    help="a packaged scenario (scara-drake scenarios) or a YAML file (default: the defaults)")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--controller", default=None, choices=registry.names(), help="registry name (default hinf)")
     p.add_argument("--reference", default=None,
                    help="setpoint1..setpoint8, or a CSV file with header t,q1,q2,q3,q4")
-    p.add_argument("--duration", type=positive_float, default=None,
+    p.add_argument("--duration", type=duration_float, default=None,
                    help="seconds (default: the reference's duration, 10 s for the setpoints)")
     p.add_argument("--seed", type=seed_int, default=None, help="measurement noise seed (default 0)")
-    p.add_argument("--noise", type=nonnegative_float, default=None,
+    p.add_argument("--noise", type=noise_float, default=None,
                    help="position measurement noise std [rad, m] (default 1e-5)")
-    p.add_argument("--m2-change", type=float, default=None,
+    p.add_argument("--m2-change", type=m2_change_float, default=None,
                    help="real m2 = (1 + FRACTION) x the scenario's, the model stays nominal (0.6 = +60 %%)")
-    p.add_argument("--payload", type=nonnegative_float, default=None,
+    p.add_argument("--payload", type=payload_float, default=None,
                    help="payload on the tool [kg] that the controller's model does not know")
-    p.add_argument("--ts", type=positive_float, default=None, help="sampling period [s] (default 1e-3)")
+    p.add_argument("--ts", type=ts_float, default=None, help="sampling period [s] (default 1e-3)")
     p.add_argument("--fault", action="append", default=None, metavar="SPEC",
                    help="inject a fault, e.g. sensor-nan:joint=2:t=3.0, dropout:t=2..2.5, "
                         "torque-limit:joint=1:value=5 (repeatable; see scara_drake/faults.py)")
-    p.add_argument("--urdf", default=None, help="robot URDF (default: the packaged one)")
-    p.add_argument("--rho", type=positive_float, default=None, help="H-inf attenuation level rho")
-    p.add_argument("--r", type=positive_float, default=None,
+    p.add_argument("--urdf", type=name_text, default=None, help="robot URDF (default: the packaged one)")
+    p.add_argument("--rho", type=rho_float, default=None, help="H-inf attenuation level rho")
+    p.add_argument("--r", type=r_float, default=None,
                    help="H-inf scalar input weight r (R = r I, the paper's form; default: the per-joint R)")
     p.add_argument("--option", action="append", default=None, metavar="KEY=VALUE",
                    help="a controller option (repeatable), e.g. --option omega=12")
-    p.add_argument("--kf-theta", type=nonnegative_float, default=None, help="H-inf Kalman filter theta")
+    p.add_argument("--kf-theta", type=theta_float, default=None, help="H-inf Kalman filter theta")
     p.add_argument("--meshcat", action="store_true",
                    help="visualize in Meshcat and write a self-contained replay.html")
     p.add_argument("--meshcat-host", default="localhost",
                    help="interface Meshcat listens on (default localhost; others warn)")
+    p.add_argument("--figure-format", default="png", choices=("png", "svg", "pdf"),
+                   help="format of the figures (default png)")
     p.set_defaults(func=run)
 
 
@@ -62,12 +76,24 @@ def print_metrics(metrics: dict) -> None:
     print("events: " + ", ".join(f"{k} = {v}" for k, v in events.items()))
 
 
+#: the files simulate writes into --out (figures in the chosen format)
+FIGURES = ("states_x1_x3_x5_x7", "states_x2_x4_x6_x8", "inputs", "errors", "lyapunov")
+
+
 def run(args) -> int:
-    from scara_drake.io import ensure_writable_dir
+    from pathlib import Path
+
+    from scara_drake.io import check_output_dir, check_output_file, ensure_writable_dir
+    from scara_drake.plots import plot_result
+    from scara_drake.progress import Progress, is_terminal
     from scara_drake.scenario import Scenario, resolve_scenario
     from scara_drake.simulate import simulate
 
-    out = ensure_writable_dir(args.out)
+    # every output is checked before the run (nothing is created until the inputs are good)
+    out = check_output_dir(args.out)
+    names = ["result.npz", "metrics.json", "scenario.yaml"] + [f"{f}.{args.figure_format}" for f in FIGURES]
+    for name in names + (["replay.html"] if args.meshcat else []):
+        check_output_file(Path(out) / name)
     scenario = resolve_scenario(args.scenario) if args.scenario else Scenario()
     scenario = scenario.replace(**scenario_overrides(args, scenario)).validate()
     meshcat = None
@@ -77,12 +103,20 @@ def run(args) -> int:
         meshcat = start_meshcat(host=args.meshcat_host)
         print(f"Meshcat: {meshcat.web_url()}")
 
-    def progress(t, total):
-        print(f"\r  simulated {t:6.2f} / {total:.2f} s", end="", file=sys.stderr, flush=True)
+    meter = {}
 
-    result = simulate(scenario, meshcat=meshcat, out=out, progress=progress if sys.stderr.isatty() else None)
-    if sys.stderr.isatty():
-        print(file=sys.stderr)
+    def progress(t, total):  # a tqdm bar with an ETA on a terminal; nothing in a log
+        if "bar" not in meter:
+            meter["bar"] = Progress(round(total, 6), desc="simulated", unit="s", lines=None)
+        meter["bar"].set(round(t, 6))
+
+    try:
+        result = simulate(scenario, meshcat=meshcat, out=ensure_writable_dir(out), figures=False,
+                          progress=progress if is_terminal() else None)
+    finally:
+        if "bar" in meter:
+            meter["bar"].close()
+    plot_result(result, out, figure_format=args.figure_format)
     metrics = result.metrics()
     print(f"scara-drake simulate: {result.config['controller']} on {result.config['reference']}, "
           f"{result.config['duration_s']:g} s simulated in {result.wall_time_s:.2f} s wall "
