@@ -45,6 +45,8 @@ from scara_drake.systems.hinf_kalman_filter import HinfKalmanFilter
 from scara_drake.systems.reference_source import ReferenceSource
 from scara_drake.task_space import adept_cycle_path, load_waypoints, plan
 
+#: a reference whose initial velocities are below this [rad/s, m/s] starts at rest
+REST_TOLERANCE = 1e-9
 #: the ports a controller must have to be wired by :func:`connect_loop`
 CONTROLLER_INPUTS = {"x_hat": 8, "x_ref": 8, "a_ref": 4}
 CONTROLLER_OUTPUTS = {"u": 4, "V": 1}
@@ -205,10 +207,12 @@ def build_closed_loop(scenario=None, *, controller=None, reference=None, referen
         x0 = join(scenario.initial_q, np.zeros(4))
     else:
         x0 = trajectory.x0 if getattr(trajectory, "x0", None) is not None else trajectory.state(0.0)
-        x0 = np.asarray(x0, dtype=float)
-        if np.any(x0[1::2] != 0):
+        x0 = np.asarray(x0, dtype=float).copy()
+        # a spline clamped at rest evaluates its end velocities to ~1e-17: that is rest
+        if np.any(np.abs(x0[1::2]) > REST_TOLERANCE):
             raise ScenarioError(f"reference {trajectory.name!r} starts moving (velocities {x0[1::2].tolist()}); "
                                 "the robot starts at rest: give initial_q")
+        x0[1::2] = 0.0
     x0 = np.asarray(x0, dtype=float)
 
     builder = DiagramBuilder()

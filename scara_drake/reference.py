@@ -211,9 +211,6 @@ class PolynomialTrajectory(Trajectory):
     derivative); held constant outside its time span."""
 
     def __init__(self, name, times=None, positions=None, description="", polynomial=None):
-        # waypoints: the spline is at rest at both ends by construction, so the velocity and
-        # acceleration there are exactly 0 (evaluated, they are ~1e-17, and the robot starts at rest)
-        self._rest_at_ends = polynomial is None
         if polynomial is None:
             polynomial = PiecewisePolynomial.CubicWithContinuousSecondDerivatives(
                 np.asarray(times, float), np.asarray(positions, float).T,
@@ -240,8 +237,7 @@ class PolynomialTrajectory(Trajectory):
     def evaluate(self, t):
         t = np.asarray(t, dtype=float)
         flat = np.atleast_1d(t).ravel()
-        inside = (flat > self._t0) & (flat < self._t1) if self._rest_at_ends else \
-            (flat >= self._t0) & (flat <= self._t1)
+        inside = (flat >= self._t0) & (flat <= self._t1)  # as Drake's TrajectorySource plays it
         tc = np.clip(flat, self._t0, self._t1)
         q = np.stack([self._pp.value(ti).ravel() for ti in tc])
         qd = np.stack([self._d1.value(ti).ravel() for ti in tc]) * inside[:, None]

@@ -185,14 +185,18 @@ def test_csv_with_a_byte_order_mark_is_accepted(tmp_path, cli):
     assert (out / "result.npz").is_file()
 
 
-def test_csv_spline_is_exactly_at_rest_at_its_ends(tmp_path):
-    """The spline's velocity at t0 was -5.6e-17 and the loop refused to start ('starts moving')."""
+def test_csv_spline_starts_at_rest(tmp_path, cli):
+    """The spline's velocity at t0 is ~-5.6e-17 (clamped at rest, up to round-off); the loop refused
+    to start ('starts moving'). It is rest within REST_TOLERANCE, and the run starts."""
+    from scara_drake.closed_loop import REST_TOLERANCE, build_closed_loop
     from scara_drake.reference import load_csv
 
     path = tmp_path / "ref.csv"
     path.write_text(GOOD_CSV)
-    q, qd, qdd = load_csv(path).evaluate(np.array([0.0, 1.0]))
-    assert np.all(qd == 0.0) and np.all(qdd == 0.0)
+    _, qd, _ = load_csv(path).evaluate(np.array([0.0, 1.0]))
+    assert np.abs(qd).max() < REST_TOLERANCE
+    loop = build_closed_loop(reference=str(path), log=False)
+    assert np.all(loop.x0[1::2] == 0.0)
 
 
 def test_csv_directory_and_negative_zero(tmp_path, cli):
