@@ -1,9 +1,10 @@
 """Add a controller in one file and one registry line: a toy "joint PD with feedforward".
 
 A controller is a :class:`~scara_drake.systems.held_torque.HeldTorqueController` subclass
-that implements ``control(x_hat, x_ref, a_ref) -> (u, V)``; the base class gives it the
-ports (x_hat, x_ref, a_ref -> u, V), the zero-order hold, clamping to the effort limits, the
-non-finite guard and named counters. One ``register`` call makes its name work everywhere
+that implements ``control(x_hat, x_ref, a_ref, model) -> (u, V)``; the base class gives it the
+ports (x_hat, x_ref, a_ref, and the filter's theta_hat, d_hat -> u, V), the zero-order hold,
+clamping to the effort limits, the non-finite guard and named counters; with an estimator
+that estimates the robot's parameters, ``model`` is the model at the estimate. One ``register`` call makes its name work everywhere
 a registry name does: ``simulate``, scenarios, ``build_closed_loop``, ``reproduce`` and
 ``montecarlo`` in this process.
 
@@ -34,11 +35,12 @@ class ToyPd(HeldTorqueController):
         self.Kp = diagonal_gain(omega**2 * m, "Kp")
         self.Kd = diagonal_gain(2.0 * omega * m, "Kd")
 
-    def control(self, x_hat, x_ref, a_ref):
+    def control(self, x_hat, x_ref, a_ref, model=None):
+        # model: the model at the filter's parameter estimate, when the filter makes one
         q, v = split(x_hat)
         q_d, v_d = split(x_ref)
         e, de = q - q_d, v - v_d
-        u = self.model.inverse_dynamics(q_d, v_d, a_ref) - self.Kp * e - self.Kd * de
+        u = (model or self.model).inverse_dynamics(q_d, v_d, a_ref) - self.Kp * e - self.Kd * de
         return u, 0.5 * float(de @ de + e @ (self.Kp * e))
 
 

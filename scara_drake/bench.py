@@ -38,11 +38,15 @@ def _timed(fn, items, repeat=1):
 
 
 def recorded_trajectory(duration: float = 2.5, reference: str = "setpoint5"):
-    """(x_hat, u) pairs of a real closed-loop run: what the controller linearizes at."""
+    """(x_hat, u_op) pairs of a real closed-loop run of the default controller: the states and
+    the torques it linearizes at (u_ref, the reference's torque on the nominal model: ERRATA E27)."""
+    from scara_drake.model import ScaraModel
+    from scara_drake.reference import resolve
     from scara_drake.simulate import simulate
 
     r = simulate(reference, duration_s=duration, noise_std=1e-5, figures=False)
-    return r.x_hat, np.vstack([np.zeros((1, 4)), r.u[:-1]])  # u(t - Ts) at each update
+    q_d, v_d, a_d = resolve(reference).evaluate(r.t)
+    return r.x_hat, ScaraModel().inverse_dynamics(q_d, v_d, a_d)
 
 
 def bench_controller_update(n_updates: int = 2000, naive_updates: int = 300):

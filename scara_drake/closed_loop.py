@@ -155,21 +155,41 @@ def _check_controller(controller) -> None:
 
 
 def connect_loop(builder, station, estimator, controller, reference_source) -> None:
-    """Wire station -> estimator -> controller -> station, with the reference."""
+    """Wire station -> estimator -> controller -> station, with the reference. The filter is
+    told the torque the actuators applied; the estimated parameters and disturbance forces go
+    to the controller when the filter estimates them and the controller takes them."""
     builder.Connect(station.GetOutputPort("y"), estimator.GetInputPort("y"))
-    builder.Connect(controller.GetOutputPort("u"), estimator.GetInputPort("u"))
+    builder.Connect(station.GetOutputPort("u_applied"), estimator.GetInputPort("u"))
     builder.Connect(estimator.GetOutputPort("x_hat"), controller.GetInputPort("x_hat"))
+    for name, used in (("theta_hat", getattr(estimator, "parameters", False)),
+                       ("d_hat", getattr(estimator, "forces", False))):
+        if used and controller.HasInputPort(name):
+            builder.Connect(estimator.GetOutputPort(name), controller.GetInputPort(name))
     builder.Connect(reference_source.GetOutputPort("x_ref"), controller.GetInputPort("x_ref"))
     builder.Connect(reference_source.GetOutputPort("a_ref"), controller.GetInputPort("a_ref"))
     builder.Connect(controller.GetOutputPort("u"), station.GetInputPort("u"))
 
 
+#: samples a channel must repeat bit for bit to count as a frozen sensor (with noise declared)
+FREEZE_AFTER = 20
+
+
+def estimator_disturbance(scenario: Scenario) -> str:
+    """The scenario's ``estimator.disturbance``, or its controller's default (the registry)."""
+    if scenario.estimator.disturbance is not None:
+        return scenario.estimator.disturbance
+    return registry.get(scenario.controller).estimator.get("disturbance", "none")
+
+
 def make_estimator(scenario: Scenario, model: ScaraModel, x0) -> HinfKalmanFilter:
     """The H-infinity Kalman filter of ``scenario.estimator``, starting at ``x0``."""
     e = scenario.estimator
+    disturbance = estimator_disturbance(scenario)
     R = e.R if e.R is not None else max(scenario.noise_std**2, 1e-10)
     return HinfKalmanFilter(model, Ts=scenario.Ts, x0=x0, R=R, theta=e.theta, gate=e.gate,
-                            resync_after=e.resync_after)
+                            resync_after=e.resync_after, parameters="parameters" in disturbance,
+                            forces="forces" in disturbance,
+                            freeze_after=FREEZE_AFTER if scenario.noise_std > 0 else 0)
 
 
 def build_closed_loop(scenario=None, *, controller=None, reference=None, reference_source=None,
@@ -199,6 +219,8 @@ def build_closed_loop(scenario=None, *, controller=None, reference=None, referen
         controller = None
     if overrides:
         scenario = scenario.replace(**overrides).validate()
+    # the scenario the run records says what the filter estimated, whatever the defaults become
+    scenario = scenario.replace(estimator=scenario.estimator.replace(disturbance=estimator_disturbance(scenario)))
     nominal = ScaraParameters.from_urdf(scenario.robot.urdf)
     model = ScaraModel(nominal)
     trajectory = reference_trajectory(scenario.reference if reference is None else reference, scenario)

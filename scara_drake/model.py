@@ -27,20 +27,73 @@ def _vec(a, n: int, name: str) -> np.ndarray:
     return a
 
 
+#: the parameters the dynamics are linear in (eq. 1-3): p1..p5 and the friction b1..b4
+THETA_NAMES = ("p1", "p2", "p3", "p4", "p5", "b1", "b2", "b3", "b4")
+
+
 class ScaraModel:
     """M(theta) theta'' + C(theta, theta') theta' + G(theta) + d~(theta') = tau  (eq. 1).
 
+    The dynamics are linear in the parameter vector ``theta_params`` = (p1..p5, b1..b4) (the
+    gravity term is p4 g): ``regressor(q, v, a) @ theta_params`` is the torque. A model at
+    other parameters (a filter's estimate) is ``with_theta(...)``; geometry, limits and g
+    stay those of ``params``.
+
     Args:
         params: physical parameters; ``None`` reads the packaged URDF.
+        theta: (p1..p5, b1..b4) to use instead of those of ``params``.
     """
 
-    def __init__(self, params: ScaraParameters | None = None):
+    def __init__(self, params: ScaraParameters | None = None, theta=None):
         self.params = params if params is not None else ScaraParameters.from_urdf()
-        self._p = self.params.p
-        self._b = np.asarray(self.params.b, dtype=float)
+        if theta is None:
+            theta = np.concatenate([self.params.p, np.asarray(self.params.b, dtype=float)])
+        theta = np.array(theta, dtype=float).reshape(9)
+        self.theta_params = theta
+        self._p = theta[:5]
+        self._b = theta[5:]
         self._g = float(self.params.g)
         self._p_floats = tuple(float(v) for v in self._p)
         self._b_floats = tuple(float(v) for v in self._b)
+
+    def with_theta(self, theta) -> "ScaraModel":
+        """The same robot with the parameters (p1..p5, b1..b4) = ``theta``."""
+        return ScaraModel(self.params, theta)
+
+    def regressor(self, q, v, a) -> np.ndarray:
+        """Y (4 x 9) with Y @ theta_params = M(q) a + C(q, v) + G + d~(v), for one state: the
+        dynamics of eq. (1)-(3) written linear in (p1..p5, b1..b4)."""
+        s2, c2 = math.sin(q[1]), math.cos(q[1])
+        v1, v2, v3, v4 = (float(t) for t in v)
+        a1, a2, a3, a4 = (float(t) for t in a)
+        Y = np.zeros((4, 9))
+        Y[0, 0] = a1
+        Y[0, 1] = c2 * a1 + 0.5 * c2 * a2 - s2 * (v1 * v2 + 0.5 * v2 * v2)
+        Y[0, 2] = a2
+        Y[0, 4] = -a4
+        Y[0, 5] = v1
+        Y[1, 1] = 0.5 * c2 * a1 + 0.5 * s2 * v1 * v1
+        Y[1, 2] = a1 + a2
+        Y[1, 4] = -a4
+        Y[1, 6] = v2
+        Y[2, 3] = a3 + self._g
+        Y[2, 7] = v3
+        Y[3, 4] = a4 - a1 - a2
+        Y[3, 8] = v4
+        return Y
+
+    def plausible(self) -> bool:
+        """p1..p5 > 0, b >= 0 and M positive definite at every theta2 (checked at cos(theta2)
+        = +-1, where the (theta1, theta2, theta4) block is extreme)."""
+        p1, p2, p3, p4, p5 = self._p_floats
+        if min(p1, p2, p3, p4, p5) <= 0 or min(self._b_floats) < 0:
+            return False
+        for c2 in (-1.0, 1.0):
+            block = np.array([[p1 + p2 * c2, p3 + 0.5 * p2 * c2, -p5], [p3 + 0.5 * p2 * c2, p3, -p5],
+                              [-p5, -p5, p5]])
+            if np.linalg.eigvalsh(block).min() <= 0:
+                return False
+        return True
 
     # ------------------------------------------------------------------ eq. (2)-(4)
     def mass_matrix(self, q) -> np.ndarray:

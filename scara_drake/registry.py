@@ -65,7 +65,8 @@ class ControllerEntry:
                                     f"it accepts {', '.join(accepted)}")
         defaults = option_defaults(factory)
         for key, value in given.items():  # a word where the controller takes a number reached numpy as text
-            if isinstance(value, str) and key in defaults and not isinstance(defaults[key], str):
+            if isinstance(value, str) and key in defaults and not isinstance(defaults[key], str) \
+                    and key not in getattr(factory, "TEXT_OPTIONS", ()):
                 raise ScenarioError(f"controller {self.name!r}: option {key} = {value!r}: must be a number "
                                     "(or a list of numbers)")
         return factory(model, Ts=Ts, **merged)
@@ -155,12 +156,18 @@ def describe() -> str:
 _SYSTEMS = "scara_drake.systems"
 register(ControllerEntry(
     "hinf", f"{_SYSTEMS}.hinf_controller:NonlinearHinfController",
-    "nonlinear H-infinity (eq. 82), relinearized every Ts, with the reference's feedforward u = u_ref - K e",
-    options={"law": "feedforward"}, diagram="hinf_closed_loop"))
+    "nonlinear H-infinity (the Riccati equation of cost (80)), relinearized every Ts on the model the filter "
+    "estimates (masses, payload, friction), with the reference's feedforward: u = u_ref - K e",
+    options={"law": "feedforward", "design": "consistent"}, estimator={"disturbance": "parameters"},
+    diagram="hinf_closed_loop"))
+register(ControllerEntry(
+    "hinf-nominal", f"{_SYSTEMS}.hinf_controller:NonlinearHinfController",
+    "hinf on the nominal model: the paper's 8-state filter, no parameter estimation",
+    options={"law": "feedforward", "design": "consistent"}, estimator={"disturbance": "none"}))
 register(ControllerEntry(
     "hinf-printed", f"{_SYSTEMS}.hinf_controller:NonlinearHinfController",
-    "the paper's printed H-infinity law u = -K e (eq. 81), no feedforward",
-    options={"law": "paper"}))
+    "the paper as printed: eq. (82) with 2 B R^-1 B^T, fixed R, the law u = -K e (eq. 81), the 8-state filter",
+    options={"law": "paper", "design": "printed"}, estimator={"disturbance": "none"}))
 register(ControllerEntry(
     "flatness", f"{_SYSTEMS}.flatness_controller:FlatnessController",
     "flatness-based control in successive loops (eq. 107-119, corrected)", diagram="flatness_closed_loop"))

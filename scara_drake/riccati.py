@@ -61,9 +61,15 @@ def _describe(R, rho) -> str:
     return f"{r}, rho = {rho:.4g}"
 
 
-def hinf_quadratic_term(B, R, L, rho) -> np.ndarray:
-    """S = 2 B R^-1 B^T - (1/rho^2) L L^T, the bracket of eq. (82)."""
-    return 2.0 * B @ np.linalg.solve(R, B.T) - (L @ L.T) / rho**2
+#: The factor c of B R^-1 B^T in the Riccati equation: 2 as printed (eq. 82/90); 1 is the
+#: Riccati equation of the cost (80) itself (the game-theoretic ARE of J = 1/2 int(e'Qe +
+#: u'Ru - rho^2 d'd), whose min-max saddle point is u = -R^-1 B^T P e, d = L^T P e / rho^2).
+PRINTED_INPUT_FACTOR = 2.0
+
+
+def hinf_quadratic_term(B, R, L, rho, input_factor: float = PRINTED_INPUT_FACTOR) -> np.ndarray:
+    """S = c B R^-1 B^T - (1/rho^2) L L^T, the bracket of eq. (82) (c = 2 as printed)."""
+    return input_factor * B @ np.linalg.solve(R, B.T) - (L @ L.T) / rho**2
 
 
 def hinf_gain(B, R, P) -> np.ndarray:
@@ -71,7 +77,8 @@ def hinf_gain(B, R, P) -> np.ndarray:
     return np.linalg.solve(R, B.T @ P)
 
 
-def validate_hinf_solution(A, B, Q, R, rho, L, P, rtol: float = 1e-7) -> None:
+def validate_hinf_solution(A, B, Q, R, rho, L, P, rtol: float = 1e-7,
+                           input_factor: float = PRINTED_INPUT_FACTOR) -> None:
     """Raise :class:`RiccatiError` unless P solves eq. (82), is symmetric positive definite
     and stabilizing (A - B K and A - S P Hurwitz)."""
     if P is None or not np.all(np.isfinite(P)):
@@ -79,7 +86,7 @@ def validate_hinf_solution(A, B, Q, R, rho, L, P, rtol: float = 1e-7) -> None:
     scale = max(np.abs(P).max(), 1e-300)
     if np.abs(P - P.T).max() > 1e-8 * scale:
         raise RiccatiError(f"Riccati solution is not symmetric ({_describe(R, rho)})")
-    S = hinf_quadratic_term(B, R, L, rho)
+    S = hinf_quadratic_term(B, R, L, rho, input_factor)
     residual = A.T @ P + P @ A + Q - P @ S @ P
     size = np.abs(A.T @ P).max() * 2 + np.abs(Q).max() + np.abs(P @ S @ P).max()
     if np.abs(residual).max() > rtol * size:
@@ -98,16 +105,16 @@ def validate_hinf_solution(A, B, Q, R, rho, L, P, rtol: float = 1e-7) -> None:
             raise RiccatiError(f"{name} is not Hurwitz (max real part {worst:.3g}) ({_describe(R, rho)})")
 
 
-def _solve_scipy(A, B, Q, R, rho, L):
+def _solve_scipy(A, B, Q, R, rho, L, input_factor=PRINTED_INPUT_FACTOR):
     n_d = L.shape[1]
     bt = np.hstack([B, L])
-    rt = sla.block_diag(R / 2.0, -(rho**2) * np.eye(n_d))
+    rt = sla.block_diag(R / input_factor, -(rho**2) * np.eye(n_d))
     return sla.solve_continuous_are(A, bt, Q, rt)
 
 
-def _solve_schur(A, B, Q, R, rho, L):
+def _solve_schur(A, B, Q, R, rho, L, input_factor=PRINTED_INPUT_FACTOR):
     n = A.shape[0]
-    S = hinf_quadratic_term(B, R, L, rho)
+    S = hinf_quadratic_term(B, R, L, rho, input_factor)
     H = np.block([[A, -S], [-Q, -A.T]])
     _, Z, sdim = sla.schur(H, output="real", sort="lhp")
     if sdim != n:
@@ -120,7 +127,8 @@ def _solve_schur(A, B, Q, R, rho, L):
 _SOLVERS = {"scipy": _solve_scipy, "schur": _solve_schur}
 
 
-def solve_hinf_riccati(A, B, Q, R, rho: float, L=None, method: str = "scipy", validate: bool = True):
+def solve_hinf_riccati(A, B, Q, R, rho: float, L=None, method: str = "scipy", validate: bool = True,
+                       input_factor: float = PRINTED_INPUT_FACTOR):
     """Solve eq. (82)/(90) for the stabilizing P.
 
     Args:
@@ -154,24 +162,24 @@ def solve_hinf_riccati(A, B, Q, R, rho: float, L=None, method: str = "scipy", va
     if method not in _SOLVERS:
         raise ConfigError(f"method = {method!r}: must be one of {sorted(_SOLVERS)}")
     try:
-        P = _SOLVERS[method](A, B, Q, R, rho, L)
+        P = _SOLVERS[method](A, B, Q, R, rho, L, input_factor)
     except (np.linalg.LinAlgError, ValueError) as err:
         if isinstance(err, RiccatiError):
             raise RiccatiError(f"{err} ({_describe(R, rho)})") from err
         raise RiccatiError(f"no stabilizing Riccati solution: {err} ({_describe(R, rho)})") from err
     if validate:
-        validate_hinf_solution(A, B, Q, R, rho, L, P)
+        validate_hinf_solution(A, B, Q, R, rho, L, P, input_factor=input_factor)
     return P
 
 
 def min_feasible_rho(A, B, Q, R, L=None, lo: float = 1e-3, hi: float = 1e4, rtol: float = 1e-3,
-                     method: str = "scipy") -> float:
+                     method: str = "scipy", input_factor: float = PRINTED_INPUT_FACTOR) -> float:
     """The smallest rho (to relative accuracy ``rtol``) for which eq. (82) has a valid
     stabilizing solution, by bisection in log(rho). Raises RiccatiError if even ``hi`` fails."""
 
     def feasible(rho):
         try:
-            solve_hinf_riccati(A, B, Q, R, rho, L, method=method)
+            solve_hinf_riccati(A, B, Q, R, rho, L, method=method, input_factor=input_factor)
             return True
         except RiccatiError:
             return False
@@ -228,7 +236,8 @@ class HinfRiccatiSolver:
     """
 
     def __init__(self, Q, R, rho, L=None, n: int = 8, m: int = 4, fallback: str = "scipy",
-                 newton_tol: float = 1e-6, max_newton: int = 6, warm_start: bool = True):
+                 newton_tol: float = 1e-6, max_newton: int = 6, warm_start: bool = True,
+                 input_factor: float = PRINTED_INPUT_FACTOR):
         self.Q = as_weight_matrix(Q, n, "Q", allow_semidefinite=True)
         self.R = as_weight_matrix(R, m, "R (the input weight r)")
         if not (np.isfinite(rho) and rho > 0):
@@ -240,6 +249,7 @@ class HinfRiccatiSolver:
         if fallback not in _SOLVERS:
             raise ConfigError(f"fallback = {fallback!r}: must be one of {sorted(_SOLVERS)}")
         self.fallback = fallback
+        self.input_factor = float(input_factor)
         self.Rinv = np.linalg.inv(self.R)
         self.LLt_rho2 = self.L @ self.L.T / self.rho**2
         self._Q_norm = float(np.linalg.norm(self.Q))
@@ -249,7 +259,7 @@ class HinfRiccatiSolver:
         self.stats = {"newton": 0, "fallback": 0, "newton_iterations": 0}
 
     def quadratic_term(self, B):
-        return 2.0 * B @ self.Rinv @ B.T - self.LLt_rho2
+        return self.input_factor * B @ self.Rinv @ B.T - self.LLt_rho2
 
     def gain(self, B, P):
         """K = R^-1 B^T P."""
@@ -292,13 +302,15 @@ class HinfRiccatiSolver:
                 near = np.abs(P - P_guess).max() <= 0.1 * np.abs(P).max()
                 if not near:
                     try:
-                        validate_hinf_solution(A, B, self.Q, self.R, self.rho, self.L, P)
+                        validate_hinf_solution(A, B, self.Q, self.R, self.rho, self.L, P,
+                                               input_factor=self.input_factor)
                         near = True
                     except RiccatiError:
                         near = False
                 if near:
                     self.stats["newton"] += 1
                     return P
-        P = solve_hinf_riccati(A, B, self.Q, self.R, self.rho, self.L, method=self.fallback)
+        P = solve_hinf_riccati(A, B, self.Q, self.R, self.rho, self.L, method=self.fallback,
+                               input_factor=self.input_factor)
         self.stats["fallback"] += 1
         return P

@@ -51,6 +51,8 @@ MAX_PAYLOAD_KG = 50.0
 MAX_SCALE = 100.0
 MAX_SEED = 2**63 - 1
 TS_RANGE = (1e-5, 0.1)
+#: what the filter may estimate beside the state (EstimatorConfig.disturbance)
+DISTURBANCE_MODELS = ("none", "parameters", "forces", "parameters+forces")
 #: the parameters robot.scale may change (ScaraParameters.scaled keys; not geometry or gravity)
 SCALE_KEYS = ("m", "m1", "m2", "m3", "m4", "I", "I1", "I2", "I3", "I4", "b", "b1", "b2", "b3", "b4")
 
@@ -82,10 +84,15 @@ class _Frozen:
         raise dataclasses.FrozenInstanceError(f"cannot delete field {name!r}")
 
     def replace(self, **changes):
-        """A copy with ``changes`` (field names) applied."""
+        """A copy with ``changes`` (field names) applied. A dict given for a nested
+        configuration (``robot={"payload_kg": 2.0}``) changes only the fields it names."""
         unknown = sorted(set(changes) - {f.name for f in dataclasses.fields(self)})
         if unknown:
             raise ScenarioError(f"{type(self).__name__} has no field(s) {', '.join(unknown)}")
+        for name, value in changes.items():
+            current = getattr(self, name)
+            if isinstance(value, dict) and isinstance(current, _Frozen):
+                changes[name] = current.replace(**value)
         return dataclasses.replace(self, **changes)
 
 
@@ -117,12 +124,18 @@ class EstimatorConfig(_Frozen):
     """The H-infinity Kalman filter (eq. 103-104) that estimates the state from y.
 
     Attributes:
+        disturbance: what the filter estimates beside the state: ``none`` (the paper's
+            8-state filter), ``parameters`` (p1..p5, b1..b4 through the regressor: masses,
+            payload, friction), ``forces`` (generalized disturbance forces, random walks) or
+            ``parameters+forces``; None: the controller's default (the registry: ``hinf``
+            estimates the parameters, the others none).
         theta: the H-infinity parameter theta of eq. (103) (0: the standard Kalman filter).
         R: measurement noise variance [rad^2, m^2] (None: noise_std^2, at least 1e-10).
         gate: innovation gate in standard deviations of the innovation.
         resync_after: a channel gated this many samples in a row is accepted again.
     """
 
+    disturbance: str | None = None
     theta: float = 0.01
     R: float | None = None
     gate: float = 10.0
@@ -259,6 +272,8 @@ class Scenario(_Frozen):
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed <= MAX_SEED:
             bad("seed", self.seed, f"must be an integer in [0, {MAX_SEED}]")
         e = self.estimator
+        if e.disturbance is not None and e.disturbance not in DISTURBANCE_MODELS:
+            bad("estimator.disturbance", e.disturbance, f"choose one of {', '.join(DISTURBANCE_MODELS)}")
         if not (_finite(e.theta) and e.theta >= 0):
             bad("estimator.theta", e.theta, "must be finite and >= 0")
         if e.R is not None and not (_finite(e.R) and e.R > 0):

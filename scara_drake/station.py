@@ -12,6 +12,8 @@ and exports its ports; estimators and controllers are added outside and wired to
 Ports of the station diagram:
 
 * input ``u`` (4): the commanded joint torques [N m, N m, N, N m];
+* output ``u_applied`` (4): the torques the actuators apply (the command, lowered by
+  torque-limit faults): what a drive's current measurement reports, and what the filter is told;
 * output ``y`` (4): the measured joint positions (noise and sensor faults included);
 * output ``x`` (8): the true state in the paper's order (eq. 11), for logging and analysis;
 * output ``plant_state`` (8): the same in Drake's [q; v] order;
@@ -29,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 from pydrake.geometry import MeshcatVisualizer
 from pydrake.systems.framework import DiagramBuilder
-from pydrake.systems.primitives import MatrixGain
+from pydrake.systems.primitives import MatrixGain, PassThrough
 
 from scara_drake.faults import parse_faults
 from scara_drake.model import ScaraModel
@@ -91,13 +93,17 @@ def add_scara_station(builder, scenario, *, q0=None, meshcat=None, nominal_param
     to_paper.set_name("paper_order")
     inner.Connect(plant.get_state_output_port(), to_paper.get_input_port())
 
+    command = inner.AddNamedSystem("command", PassThrough(4))
+    inner.ExportInput(command.get_input_port(), "u")
     actuators = None
     if any(f.kind == "torque-limit" for f in faults):
         actuators = inner.AddSystem(ActuatorLimiter(nominal.effort_limit, faults, scenario.Ts))
-        inner.Connect(actuators.GetOutputPort("u"), plant.get_actuation_input_port())
-        inner.ExportInput(actuators.GetInputPort("u_cmd"), "u")
+        inner.Connect(command.get_output_port(), actuators.GetInputPort("u_cmd"))
+        applied = actuators.GetOutputPort("u")
     else:
-        inner.ExportInput(plant.get_actuation_input_port(), "u")
+        applied = command.get_output_port()
+    inner.Connect(applied, plant.get_actuation_input_port())
+    inner.ExportOutput(applied, "u_applied")
     limits = None
     if scenario.joint_limits and scenario.plant_time_step == 0:  # a discrete plant enforces them itself
         limits = inner.AddSystem(JointLimitForces(ScaraModel(nominal)))

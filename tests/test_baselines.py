@@ -13,6 +13,7 @@ from scara_drake.simulate import simulate
 from scara_drake.state import join, split
 from scara_drake.systems import ComputedTorqueController, LqrController, PdGravityController
 from scara_drake.systems.held_torque import mid_range_state
+from scara_drake.tuning import hinf_tuning
 
 CLASSES = {"computed-torque": ComputedTorqueController, "lqr": LqrController, "pd": PdGravityController}
 
@@ -35,15 +36,16 @@ def test_computed_torque_update_by_hand(model):
 
 
 def test_lqr_update_by_hand(model):
-    """K = R^-1 B^T S from scipy's CARE on A, B at the nominal point (u = G there)."""
+    """K = R^-1 B^T S from scipy's CARE on A, B at the nominal point (u = G there), with the
+    tuned Q (data/hinf_tuning.json, lqr_Q) and R = M^-T M^-1 there."""
     c = LqrController(model)
     u, V, _ = one_update(c, fixed_context(c))
     x_nom = mid_range_state(model)
     G = np.array([0.0, 0.0, model.params.p[3] * model.params.g, 0.0])
     A, B = model.jacobians(x_nom, G)
-    Q = np.diag(np.tile([100.0, 1.0], 4))
+    Q = np.diag(hinf_tuning(model).lqr_Q)
     minv = model.mass_matrix_inverse(split(x_nom)[0])
-    R = 100.0 / 10.0**4 * minv.T @ minv
+    R = minv.T @ minv
     S = solve_continuous_are(A, B, Q, R)
     K = np.linalg.solve(R, B.T @ S)
     e = X_HAT - X_REF
@@ -71,12 +73,13 @@ def test_default_gains(model):
     np.testing.assert_array_equal(ct.Kp, 100.0)
     np.testing.assert_array_equal(ct.Kd, 20.0)
     pd = PdGravityController(model)
-    m_diag = np.diag(model.mass_matrix(split(mid_range_state(model))[0]))
-    np.testing.assert_allclose(pd.Kp, 100.0 * m_diag)
+    M = model.mass_matrix(model.params.q_mid)
+    np.testing.assert_allclose(pd.Kp, 100.0 * M, rtol=1e-14)
+    np.testing.assert_allclose(pd.Kd, 20.0 * M - np.diag(model.params.b), rtol=1e-14, atol=1e-15)
     # every default baseline is stable at rest at the nominal point, with |p| Ts well below 1;
-    # measured fastest poles: CT 10, LQR 11.7, PD 202 rad/s (the wrist, coupled to the arm
-    # through -p5, sees more than its diagonal inertia p5)
-    for c, fastest in ((ct, 10.0), (pd, 202.46), (LqrController(model), 11.7)):
+    # measured fastest poles: CT 10, PD 10 (its matrix gains are M(q_mid) wn^2, ...), LQR 13.17
+    # rad/s (its Q is fitted to wn = 10, zeta = 1 per joint, not pole-placed)
+    for c, fastest in ((ct, 10.0), (pd, 10.0), (LqrController(model), 13.17)):
         poles = np.linalg.eigvals(c.closed_loop_jacobian(mid_range_state(model)))
         assert np.all(poles.real < 0), (c.get_name(), poles)
         assert c.check_feasible(mid_range_state(model)) == pytest.approx(fastest, rel=1e-2)

@@ -28,7 +28,8 @@ def test_ports_hold_and_period(controller):
     assert isinstance(controller, HeldTorqueController)
     inputs = [controller.get_input_port(i) for i in range(controller.num_input_ports())]
     outputs = [controller.get_output_port(i) for i in range(controller.num_output_ports())]
-    assert [(p.get_name(), p.size()) for p in inputs] == [("x_hat", 8), ("x_ref", 8), ("a_ref", 4)]
+    assert [(p.get_name(), p.size()) for p in inputs] == [("x_hat", 8), ("x_ref", 8), ("a_ref", 4),
+                                                          ("theta_hat", 9), ("d_hat", 4)]
     assert [(p.get_name(), p.size()) for p in outputs] == [("u", 4), ("V", 1)]
     # zero-order hold: u and V are states, so there is no direct feedthrough
     assert not controller.HasAnyDirectFeedthrough()
@@ -57,7 +58,7 @@ def test_nonfinite_estimate_keeps_the_last_finite_torque(controller, bad):
 
 def test_torque_is_clamped_to_the_effort_limits(controller, model):
     far = X_REF.copy()
-    far[0] += 3.0  # Kp e = 300 rad/s^2 on the shoulder: ~690 N m > 150 N m
+    far[0] += 4.0  # wn^2 e = 400 rad/s^2 on the shoulder: ~900 N m > 150 N m
     far[4] += 0.2
     u, _, counters = one_update(controller, fixed_context(controller, x_hat=far))
     limit = np.array(model.params.effort_limit)
@@ -97,6 +98,31 @@ def test_a_controller_instance_is_accepted(model):
         from pydrake.systems.primitives import ConstantVectorSource
 
         build_closed_loop(controller=ConstantVectorSource(np.zeros(4)), log=False)
+
+
+def test_the_estimate_serves_every_controller(controller, model, params):
+    """theta_hat (the filter's parameter estimate) and d_hat (its disturbance forces) reach every
+    controller's law: the torque changes with them, and d_hat is taken off one for one. The
+    robot feels u + d, so the reference update holds u0 + d_hat (the H-infinity law linearizes
+    at the force the robot felt)."""
+    d_hat = np.array([0.5, -0.2, 3.0, 0.01])
+    reference = fixed_context(controller)
+    controller.set_held_torque(reference, controller.GetOutputPort("u").Eval(reference) + d_hat)
+    u_nominal, _, _ = one_update(controller, reference)
+    context = fixed_context(controller)
+    controller.GetInputPort("d_hat").FixValue(context, d_hat)
+    u_d, _, _ = one_update(controller, context)
+    np.testing.assert_allclose(u_d, u_nominal - d_hat, rtol=1e-9, atol=1e-9)
+    from scara_drake.model import ScaraModel
+
+    u_nominal, _, _ = one_update(controller, fixed_context(controller))
+    context = fixed_context(controller)
+    controller.GetInputPort("theta_hat").FixValue(context, ScaraModel(params.with_payload(2.0)).theta_params)
+    u_theta, _, _ = one_update(controller, context)
+    if getattr(controller, "law_name", "") == "paper":  # u = -K e: theta moves only the gain
+        assert np.abs(u_theta - u_nominal).max() > 1e-3
+    else:
+        assert abs(u_theta[2] - u_nominal[2]) > 10.0  # 2 kg more on the quill: ~20 N more (gravity)
 
 
 def test_a_ref_is_an_input_of_every_law(controller):

@@ -1,4 +1,4 @@
-"""Errata E20-E26: sections 4-5 (H-infinity control, the H-infinity Kalman filter) and the
+"""Errata E20-E27: sections 4-5 (H-infinity control, the H-infinity Kalman filter) and the
 printed tables. Each test evaluates the printed form and shows that it fails where the
 corrected form works; docs/ERRATA.md quotes the numbers measured here."""
 
@@ -36,7 +36,7 @@ def test_E20_printed_law_cannot_hold_the_quill(model, hold_runs):
     feedforward law u = u_ref - K e holds it to < 1e-6 m."""
     paper, ff = hold_runs["paper"], hold_runs["feedforward"]
     x_end = paper.x[-1]
-    controller = NonlinearHinfController(model)
+    controller = NonlinearHinfController(model, design="printed", law="paper")  # what hinf-printed runs
     A, B = model.jacobians(x_end, paper.u[-1])
     P = solve_hinf_riccati(A, B, controller.Q, controller.R, controller.rho)
     K = np.linalg.solve(controller.R, B.T @ P)
@@ -165,3 +165,80 @@ def test_E25_printed_tables_disagree_with_themselves():
         assert sum(a == b for a, b in zip(t1[other], t2["0"])) < 6
     x1 = [t2[k][0] for k in ["40", "50", "60"]]
     assert x1[1] > x1[0] > x1[2]
+
+
+def test_E26_eq82_is_not_the_riccati_equation_of_cost_80(model):
+    """For J = 1/2 int(e'Qe + u'Ru - rho^2 d'd) (eq. 80, R in place of r I) and V = 1/2 e'Pe, the
+    Isaacs equation min_u max_d [1/2 e'Qe + 1/2 u'Ru - 1/2 rho^2 d'd + e'P(Ae + Bu + Ld)] = 0
+    has the saddle point u = -R^-1 B'P e, d = L'P e / rho^2 and the Riccati equation
+    A'P + PA + Q - P (B R^-1 B' - L L' / rho^2) P = 0. The printed eq. (82) has 2 B R^-1 B':
+    it is that equation for the input weight R/2, whose saddle-point gain is 2 R^-1 B'P, so
+    the printed law (81) applies half the gain its own equation designs.
+
+    Measured at mid-range (Q = diag(100, 1) per joint, R = M^-T M^-1, rho = 1.3 rho_min): the
+    Isaacs residual of the consistent P is ~1e-12 of 1/2 e'Qe, of the printed P 0.5-1.5; the
+    printed P(R) equals the consistent P(R/2) to round-off; the applied loop's per-joint
+    natural frequency is 1/sqrt(2) of the designed one (wn^2, the stiffness, is half)."""
+    from scara_drake.tuning import joint_modes, mid_range_point
+
+    x, u = mid_range_point(model)
+    A, B = model.jacobians(x, u)
+    Q = np.diag(np.tile([100.0, 1.0], 4))
+    minv = model.mass_matrix_inverse(model.params.q_mid)
+    R = minv.T @ minv
+    rho = 1.3 * min_feasible_rho(A, B, Q, R, input_factor=1.0)
+    P_consistent = solve_hinf_riccati(A, B, Q, R, rho, input_factor=1.0)
+    P_printed = solve_hinf_riccati(A, B, Q, R, rho, input_factor=2.0)
+
+    def isaacs_residual(P, e):
+        u_star = -np.linalg.solve(R, B.T @ P @ e)
+        d_star = P @ e / rho**2
+        hamiltonian = 0.5 * e @ Q @ e + 0.5 * u_star @ R @ u_star - 0.5 * rho**2 * d_star @ d_star \
+            + e @ P @ (A @ e + B @ u_star + d_star)
+        return hamiltonian / (0.5 * e @ Q @ e)
+
+    rng = np.random.default_rng(0)
+    errors = rng.normal(size=(20, 8))
+    consistent = max(abs(isaacs_residual(P_consistent, e)) for e in errors)
+    printed = [abs(isaacs_residual(P_printed, e)) for e in errors]
+    assert consistent < 1e-9  # measured 4e-12
+    assert min(printed) > 0.3 and max(printed) < 3.0  # measured 0.50 .. 1.49
+    # eq. (82) with R is the consistent equation with R/2
+    np.testing.assert_allclose(P_printed, solve_hinf_riccati(A, B, Q, R / 2, rho, input_factor=1.0), rtol=1e-8)
+    # the applied gain R^-1 B'P is half of the printed equation's own saddle-point gain 2 R^-1 B'P:
+    # the stiffness (wn^2) of the applied loop is half the designed one
+    applied = joint_modes(A - B @ np.linalg.solve(R, B.T @ P_printed))
+    designed = joint_modes(A - B @ (2 * np.linalg.solve(R, B.T @ P_printed)))
+    ratio = np.array([a[0] / d[0] for a, d in zip(applied, designed)])
+    np.testing.assert_allclose(ratio**2, 0.5, rtol=0.05)  # measured 0.49-0.51 (friction, coupling)
+
+
+def _operating_point_run(op, duration):
+    return simulate("setpoint3", duration_s=duration, noise_std=0.0, figures=False,
+                    controller_options={"operating_point": op})
+
+
+def test_E27_linearizing_at_the_last_torque_chatters_while_it_saturates():
+    """Section 4.2 linearizes at (x(t), u(t - Ts)). The gain then depends on the torque it just
+    produced, a one-sample loop u -> A(u) -> K -> u, and while the shoulder saturates in the
+    initial transient of setpoint3 it oscillates at the Nyquist frequency. Measured, no noise,
+    first 0.3 s: max |second difference of u| 111.9 N m at u(t - Ts), 10 saturated updates;
+    0.0068 N m and none at u_ref (the reference's torque on the model). Bounds 50 and 0.1."""
+    d2 = {}
+    for op in ("previous", "reference"):
+        r = _operating_point_run(op, 0.3)
+        d2[op] = (np.abs(np.diff(r.u, n=2, axis=0)).max(), r.counters["controller_saturated_updates"])
+    assert d2["previous"][0] > 50.0 and d2["previous"][1] > 0
+    assert d2["reference"][0] < 0.1 and d2["reference"][1] == 0
+
+
+@pytest.mark.slow
+def test_E27_the_reference_operating_point_tracks_the_same():
+    """5 s of setpoint3 without noise: the 2nd-half RMSE per position at u_ref equals the one
+    at u(t - Ts) to 1e-3 relative (measured: 4.97e-7, 5.50e-7, 6.6e-8, 8.00e-7 both ways)."""
+    rmse = {}
+    for op in ("previous", "reference"):
+        r = _operating_point_run(op, 5.0)
+        n = len(r.t) // 2
+        rmse[op] = np.sqrt(((r.x[n:] - r.x_ref[n:])[:, [0, 2, 4, 6]] ** 2).mean(axis=0))
+    np.testing.assert_allclose(rmse["reference"], rmse["previous"], rtol=1e-3)

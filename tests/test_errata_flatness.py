@@ -57,10 +57,10 @@ class PrintedEq115(FlatnessController):
     """eq. (115) as printed: u = g58^-1 [z_{5,8}^d - f58 - K2 e58] (v1 itself, no dot),
     with eq. (114) corrected."""
 
-    def control(self, x_hat, x_ref, a_ref):
+    def control(self, x_hat, x_ref, a_ref, model=None):
         z, z_d = z_from_x(x_hat), z_from_x(x_ref)
         v1 = self.virtual_input(z[:4], z_d[:4], z_d[4:])
-        u = self.real_input(z, v1, v1)  # the bracket's first term is v1 where v1' belongs
+        u = self.real_input(z, v1, v1, model)  # the bracket's first term is v1 where v1' belongs
         e14, e58 = z[:4] - z_d[:4], z[4:] - v1
         return u, 0.5 * float(e14 @ e14 + e58 @ e58)
 
@@ -69,11 +69,11 @@ class WithG14(FlatnessController):
     """eq. (115) with the g_{1,4}^-1 = I that eq. (117) writes in its place: the bracket
     (an acceleration) is applied as the torque."""
 
-    def real_input(self, z, z58_d, z58_d_dot):
+    def real_input(self, z, z58_d, z58_d_dot, model=None):
         z = np.asarray(z)
         x = np.empty(8)
         x[Z_FROM_X] = z
-        f58 = self.model.f(x)[VELOCITY_INDICES]
+        f58 = (model or self.model).f(x)[VELOCITY_INDICES]
         return np.asarray(z58_d_dot) - f58 - self.K2 * (z[4:] - np.asarray(z58_d))
 
 

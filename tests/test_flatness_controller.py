@@ -119,7 +119,7 @@ def test_equals_computed_torque_with_kp_k1k2_kd_k1_plus_k2(model):
 
 
 def test_feasibility_check(model):
-    c = FlatnessController(model)
+    c = FlatnessController(model, K1=5.0, K2=20.0)  # distinct poles (the default K1 = K2 repeats them)
     # at rest the linearized closed loop has the poles -K1 and -K2 (per joint)
     poles = np.sort(np.abs(np.linalg.eigvals(c.closed_loop_jacobian(X_REF))))
     np.testing.assert_allclose(poles, np.sort(np.tile([5.0, 20.0], 4)), rtol=1e-5)

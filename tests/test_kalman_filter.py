@@ -5,7 +5,6 @@ import pytest
 
 from scara_drake.systems.hinf_kalman_filter import (
     C_POSITIONS,
-    KF_COUNTERS,
     HinfKalmanFilter,
     ThetaTooLargeError,
     discretize,
@@ -21,18 +20,28 @@ def _context(kf, y, u=U, steps=0):
     kf.GetInputPort("y").FixValue(context, y)
     kf.GetInputPort("u").FixValue(context, u)
     if steps:
-        context.SetDiscreteState(2, [steps] + [0] * (len(KF_COUNTERS) - 1))
+        kf.set_posterior(context, updates=steps)
     return context
+
+
+def _after(kf, context):
+    """A copy of the context after the periodic update (read through the named accessors)."""
+    after = context.Clone()
+    after.SetDiscreteState(kf.EvalUniquePeriodicDiscreteUpdate(context))
+    return after
 
 
 def test_ports(model):
     kf = HinfKalmanFilter(model, x0=X0)
     assert [kf.get_input_port(i).get_name() for i in range(2)] == ["y", "u"]
-    assert kf.GetOutputPort("x_hat").size() == 8
+    assert [(kf.get_output_port(i).get_name(), kf.get_output_port(i).size()) for i in range(3)] == [
+        ("x_hat", 8), ("theta_hat", 9), ("d_hat", 4)]
     # x_hat at t_k uses y(t_k) and the torque held over the last period
     assert kf.HasDirectFeedthrough(kf.GetInputPort("y").get_index(), kf.GetOutputPort("x_hat").get_index())
-    assert not kf.HasDirectFeedthrough(kf.GetInputPort("y").get_index(),
-                                       kf.GetOutputPort("x_hat_latched").get_index())
+    # without parameter states the controller is given the nominal parameters and no force
+    context = _context(kf, X0[[0, 2, 4, 6]])
+    np.testing.assert_array_equal(kf.GetOutputPort("theta_hat").Eval(context), model.theta_params)
+    np.testing.assert_array_equal(kf.GetOutputPort("d_hat").Eval(context), np.zeros(4))
 
 
 def _by_hand(model, kf, x, P, y, u, theta, propagate=True):
@@ -52,26 +61,28 @@ def test_one_update_by_hand(model, theta):
     kf = HinfKalmanFilter(model, x0=X0, theta=theta, R=1e-6)
     y = X0[[0, 2, 4, 6]] + np.array([1e-3, -2e-3, 5e-4, 1e-3])
     context = _context(kf, y, steps=5)  # not the first sample: the time update runs
-    state = kf.EvalUniquePeriodicDiscreteUpdate(context)
+    after = _after(kf, context)
     x_expected, P_expected = _by_hand(model, kf, X0, kf.P0, y, U, theta)
-    np.testing.assert_allclose(state.get_vector(0).get_value(), x_expected, rtol=1e-12, atol=1e-14)
-    np.testing.assert_allclose(state.get_vector(1).get_value().reshape(8, 8), P_expected, rtol=1e-9, atol=1e-18)
-    np.testing.assert_allclose(kf.GetOutputPort("x_hat").Eval(context), x_expected, rtol=1e-12, atol=1e-14)
-    assert dict(zip(KF_COUNTERS, state.get_vector(2).get_value()))["updates"] == 6
+    z, P = kf.posterior(after)
+    # the Joseph form + the H-inf correction equal eq. (103)'s D form to round-off
+    np.testing.assert_allclose(z, x_expected, rtol=1e-10, atol=1e-14)
+    np.testing.assert_allclose(P, P_expected, rtol=1e-8, atol=1e-18)
+    np.testing.assert_allclose(kf.GetOutputPort("x_hat").Eval(context), x_expected, rtol=1e-10, atol=1e-14)
+    assert kf.counters(after)["updates"] == 6
 
 
 def test_first_sample_is_measurement_update_only(model):
     kf = HinfKalmanFilter(model, x0=X0, theta=0.0, R=1e-6)
     y = X0[[0, 2, 4, 6]] + 1e-3
     x_expected, _ = _by_hand(model, kf, X0, kf.P0, y, U, 0.0, propagate=False)
-    np.testing.assert_allclose(kf.GetOutputPort("x_hat").Eval(_context(kf, y)), x_expected, rtol=1e-12)
+    np.testing.assert_allclose(kf.GetOutputPort("x_hat").Eval(_context(kf, y)), x_expected, rtol=1e-10)
 
 
 def test_theta_zero_is_the_standard_kalman_filter(model):
     """With theta = 0, P(k) = (P^-^-1 + C^T R^-1 C)^-1: the standard information form."""
     kf = HinfKalmanFilter(model, x0=X0, theta=0.0, R=1e-6)
     y = X0[[0, 2, 4, 6]]
-    _, P = kf.measurement_update(X0, kf.P0, y)[:2]
+    _, P = kf.measurement_update(X0, kf.P0, y)[:2]  # the Joseph form of the full Kalman gain
     info = np.linalg.inv(kf.P0) + C_POSITIONS.T @ np.linalg.inv(kf.Rn) @ C_POSITIONS
     np.testing.assert_allclose(P, np.linalg.inv(info), rtol=1e-9)
 
@@ -94,38 +105,33 @@ def test_too_large_theta_fails_clearly(model):
 
 def test_too_large_theta_at_run_time_falls_back_and_counts(model):
     kf = HinfKalmanFilter(model, x0=X0, theta=1e6)
-    state = kf.EvalUniquePeriodicDiscreteUpdate(_context(kf, X0[[0, 2, 4, 6]], steps=3))
-    stats = dict(zip(KF_COUNTERS, state.get_vector(2).get_value()))
-    assert stats["theta_violations"] == 1
-    assert np.all(np.isfinite(state.get_vector(0).get_value()))
-
-
-def _stats(state):
-    return dict(zip(KF_COUNTERS, state.get_vector(2).get_value()))
+    after = _after(kf, _context(kf, X0[[0, 2, 4, 6]], steps=3))
+    assert kf.counters(after)["theta_violations"] == 1
+    assert np.all(np.isfinite(kf.posterior(after)[0]))
 
 
 def test_nonfinite_channel_is_rejected_and_the_others_used(model):
     kf = HinfKalmanFilter(model, x0=X0, R=1e-6)
     y = X0[[0, 2, 4, 6]] + 1e-3
     y[1] = np.nan
-    state = kf.EvalUniquePeriodicDiscreteUpdate(_context(kf, y, steps=2))
-    assert _stats(state)["rejected_measurements"] == 1 and _stats(state)["dropouts"] == 0
+    after = _after(kf, _context(kf, y, steps=2))
+    assert kf.counters(after)["rejected_measurements"] == 1 and kf.counters(after)["dropouts"] == 0
     # by hand: eq. (103) with C and R restricted to the three finite channels
     x_prior, P_prior = kf.time_update(X0, kf.P0, U)
     keep = [0, 2, 3]
     C, Rinv = C_POSITIONS[keep], np.linalg.inv(kf.Rn[np.ix_(keep, keep)])
     D = np.linalg.inv(np.eye(8) - kf.theta * kf.W @ P_prior + C.T @ Rinv @ C @ P_prior)
     x_expected = x_prior + P_prior @ D @ C.T @ Rinv @ (y[keep] - C @ x_prior)
-    np.testing.assert_allclose(state.get_vector(0).get_value(), x_expected, rtol=1e-10)
+    np.testing.assert_allclose(kf.posterior(after)[0], x_expected, rtol=1e-10)
 
 
 def test_dropout_is_predict_only(model):
     kf = HinfKalmanFilter(model, x0=X0)
-    state = kf.EvalUniquePeriodicDiscreteUpdate(_context(kf, np.full(4, np.nan), steps=2))
-    assert _stats(state)["dropouts"] == 1
-    np.testing.assert_allclose(state.get_vector(0).get_value(), rk4_step(model, X0, U, kf.Ts), rtol=1e-12)
-    P_prior = kf.time_update(X0, kf.P0, U)[1]
-    np.testing.assert_allclose(state.get_vector(1).get_value().reshape(8, 8), P_prior, rtol=1e-12)
+    after = _after(kf, _context(kf, np.full(4, np.nan), steps=2))
+    assert kf.counters(after)["dropouts"] == 1
+    z, P = kf.posterior(after)
+    np.testing.assert_allclose(z, rk4_step(model, X0, U, kf.Ts), rtol=1e-12)
+    np.testing.assert_allclose(P, kf.time_update(X0, kf.P0, U)[1], rtol=1e-12)
 
 
 def test_spike_is_gated(model):
@@ -134,10 +140,10 @@ def test_spike_is_gated(model):
     x_prior = kf.time_update(X0, kf.P0, U)[0]
     y = x_prior[[0, 2, 4, 6]].copy()
     y[2] += 0.05
-    state = kf.EvalUniquePeriodicDiscreteUpdate(_context(kf, y, steps=2))
-    assert _stats(state)["gated_measurements"] == 1
-    assert abs(state.get_vector(0).get_value()[4] - x_prior[4]) < 1e-9  # the spike did not move the quill
-    assert state.get_vector(3).get_value()[2] == 1  # one gated sample in a row on channel 3
+    after = _after(kf, _context(kf, y, steps=2))
+    assert kf.counters(after)["gated_measurements"] == 1
+    assert abs(kf.posterior(after)[0][4] - x_prior[4]) < 1e-9  # the spike did not move the quill
+    assert kf.gated_run(after)[2] == 1  # one gated sample in a row on channel 3
 
 
 def test_gated_channel_resyncs_after_a_run_of_rejections(model):
@@ -146,11 +152,11 @@ def test_gated_channel_resyncs_after_a_run_of_rejections(model):
     y = x_prior[[0, 2, 4, 6]].copy()
     y[2] += 0.05
     context = _context(kf, y, steps=2)
-    context.SetDiscreteState(3, [0, 0, 3, 0])  # channel 3 already gated 3 times in a row
-    state = kf.EvalUniquePeriodicDiscreteUpdate(context)
-    assert _stats(state)["gate_resyncs"] == 1 and _stats(state)["gated_measurements"] == 0
+    kf.set_posterior(context, gated_run=[0, 0, 3, 0])  # channel 3 already gated 3 times in a row
+    after = _after(kf, context)
+    assert kf.counters(after)["gate_resyncs"] == 1 and kf.counters(after)["gated_measurements"] == 0
     # accepted: with prior and noise variances equal (1e-10) the estimate moves half of the 0.05 jump
-    assert state.get_vector(0).get_value()[4] - x_prior[4] > 0.02
+    assert kf.posterior(after)[0][4] - x_prior[4] > 0.02
 
 
 def test_estimates_velocities_from_positions(model):

@@ -13,7 +13,7 @@ from scara_drake import ScaraModel
 from scara_drake.bench import format_table, recorded_trajectory
 from scara_drake.riccati import HinfRiccatiSolver, hinf_gain, lyapunov, solve_hinf_riccati
 from scara_drake.simulate import simulate
-from scara_drake.systems.hinf_controller import default_hinf_weights
+from scara_drake.systems.hinf_controller import NonlinearHinfController
 
 
 def test_lapack_lyapunov_solves_the_equation():
@@ -27,20 +27,21 @@ def test_lapack_lyapunov_solves_the_equation():
 
 
 def test_fast_riccati_step_equals_the_reference_along_a_real_run():
-    """Along a recorded setpoint5 run (x_hat, u(t - Ts)) the warm-started, certified Newton
-    step gives the gain of scipy's validated solution to 5e-7 relative (measured), bound 5e-6;
-    every step took the fast path."""
+    """Along a recorded setpoint5 run (x_hat, u_ref: where it linearizes) the warm-started, certified Newton
+    step on the default controller's Riccati problem (the scheduled design: B = E, R = I, the
+    tuned Q and rho) gives the gain of scipy's validated solution to 5e-7 relative (measured),
+    bound 5e-6; every step took the fast path."""
     model = ScaraModel()
-    Q, R, rho = default_hinf_weights(model)
-    solver = HinfRiccatiSolver(Q, R, rho)
+    c = NonlinearHinfController(model)
+    solver = HinfRiccatiSolver(c.Q, c.R, c.rho, L=c.L, input_factor=c.solver.input_factor)
     x_hat, u_prev = recorded_trajectory(duration=1.0)
     P = None
     worst = 0.0
     for k, (x, u) in enumerate(zip(x_hat, u_prev)):
-        A, B = model.jacobians(x, u)
+        A, B = c.linearized(x, u)
         P = solver.solve(A, B, P)
         if k % 20 == 0:
-            P_ref = solve_hinf_riccati(A, B, Q, R, rho)
+            P_ref = solve_hinf_riccati(A, B, c.Q, c.R, c.rho, c.L, input_factor=c.solver.input_factor)
             K_ref = hinf_gain(B, solver.R, P_ref)
             worst = max(worst, np.abs(solver.gain(B, P) - K_ref).max() / np.abs(K_ref).max())
     assert worst < 5e-6

@@ -46,7 +46,6 @@ def _run(faults, reference="setpoint2", duration=3.0, **kw):
 @pytest.mark.parametrize("fault,counter,expected", [
     ("sensor-nan:joint=2:t=1.0", "kf_rejected_measurements", 1),
     ("sensor-inf:joint=1:t=1..1.0105", "kf_rejected_measurements", 11),
-    ("dropout:t=1..1.5", "kf_dropouts", 501),
     ("spike:joint=3:t=1.2:value=0.05", "kf_gated_measurements", 1),
 ])
 def test_sensor_faults_are_rejected_counted_and_harmless(fault, counter, expected):
@@ -59,14 +58,31 @@ def test_sensor_faults_are_rejected_counted_and_harmless(fault, counter, expecte
     assert np.abs(r.x - r.x_ref)[half:, ::2].max() < 1.5 * np.abs(clean.x - clean.x_ref)[half:, ::2].max() + 1e-5
 
 
+def test_a_dropout_is_counted_bounded_and_recovered():
+    """0.5 s without measurements: the filter predicts on its model alone (its parameter
+    estimate), so the robot drifts; when the measurements return the loop pulls it back at its
+    bandwidth (wn = 10 rad/s). Measured: worst position error 2.35e-4 during and just after the
+    dropout (the clean run: 1.8e-5), back to the clean run's level from t = 2.5 s (3.44e-6
+    against 3.48e-6). Bounds: 1e-3 while blind, 1.5x clean + 1e-5 from 2.5 s."""
+    r, m = _run(["dropout:t=1..1.5"])
+    clean, _ = _run([])
+    assert m["counters"]["kf_dropouts"] == 501
+    error, clean_error = np.abs(r.x - r.x_ref)[:, ::2], np.abs(clean.x - clean.x_ref)[:, ::2]
+    assert error[(r.t >= 1.0) & (r.t < 2.0)].max() < 1e-3
+    late = r.t >= 2.5
+    assert error[late].max() < 1.5 * clean_error[late].max() + 1e-5
+
+
 def test_torque_limit_fault_keeps_the_robot_bounded():
     """The shoulder delivers 5 N m instead of up to 150: it cannot track (measured error
-    1e-2 rad) but the run finishes, the robot stays within its stops, and the counters say
-    what happened (the actuator clipped, the filter re-synchronized)."""
+    0.38 rad) but the run finishes, the robot stays within its stops, and the counters say
+    what happened (the actuator clipped 487 updates)."""
     _, m = _run(["torque-limit:joint=1:value=5"])
     assert m["counters"]["actuator1_limited_updates"] > 100
     assert m["counters"]["actuator2_limited_updates"] == 0
-    assert m["counters"]["kf_gate_resyncs"] > 0
+    # the filter predicts with the torque the station applied (u_applied), so it never loses
+    # the robot: measured |x - x_hat| <= 2.0e-5 (the noise level), nothing gated
+    assert m["counters"]["kf_gated_measurements"] == 0
 
 
 def test_wrist_actuator_failure():
@@ -91,24 +107,26 @@ def test_quill_on_its_lower_stop():
 
 
 def test_riccati_failure_mid_run_keeps_the_last_gain(monkeypatch):
-    from scara_drake.riccati import HinfRiccatiSolver, RiccatiError
+    """300 periods in which neither rho nor any back-off rho has a solution (the injected
+    failure is per period, after the back-offs): the last gain is kept and counted."""
+    from scara_drake.systems.hinf_controller import NonlinearHinfController
 
-    real_solve = HinfRiccatiSolver.solve
+    real_solve = NonlinearHinfController._solve
     calls = {"n": 0}
 
-    def flaky(self, A, B, P_guess=None):
+    def flaky(self, A, B, P, counters):
         calls["n"] += 1
         if 500 <= calls["n"] < 800:  # 300 periods without a solution
-            raise RiccatiError("injected")
-        return real_solve(self, A, B, P_guess)
+            return None
+        return real_solve(self, A, B, P, counters)
 
-    monkeypatch.setattr(HinfRiccatiSolver, "solve", flaky)
+    monkeypatch.setattr(NonlinearHinfController, "_solve", flaky)
     r, m = _run([], duration=2.0)
     assert m["counters"]["controller_riccati_failures"] == 300
-    # measured: worst position error over the 2nd second 5.2e-3 rad (4.9e-3 without the
-    # failures: the tail of the initial transient), 1.5e-4 over the last 0.1 s in both
-    assert np.abs(r.x - r.x_ref)[1000:, ::2].max() < 1e-2
-    assert np.abs(r.x - r.x_ref)[-100:, ::2].max() < 5e-4
+    # measured: worst position error over the 2nd second 1.67e-4 rad (1.71e-4 without the
+    # failures: the tail of the initial transient), 2.96e-6 over the last 0.1 s in both
+    assert np.abs(r.x - r.x_ref)[1000:, ::2].max() < 1e-3
+    assert np.abs(r.x - r.x_ref)[-100:, ::2].max() < 3e-5
 
 
 @pytest.mark.parametrize("args,message", [

@@ -124,9 +124,8 @@ def test_simulator_on_the_bare_diagram_simulates_the_scenario_robot():
     assert plant.GetBodyByName("arm2").get_mass(context) == pytest.approx(8.0)
     assert plant.GetBodyByName("tool").get_mass(context) == pytest.approx(2.5)
     np.testing.assert_array_equal(plant.GetPositions(context), loop.x0[0::2])
-    x_hat0 = loop.estimator.GetOutputPort("x_hat_latched").Eval(loop.estimator.GetMyContextFromRoot(
-        simulator.get_context()))
-    np.testing.assert_array_equal(x_hat0, loop.x0)
+    x_hat0, _ = loop.estimator.posterior(loop.estimator.GetMyContextFromRoot(simulator.get_context()))
+    np.testing.assert_array_equal(x_hat0[:8], loop.x0)
     # the bare Simulator and the project's one integrate the same robot: they agree to the
     # difference of their integrators (Drake's default RK3 with error control vs fixed steps)
     simulator.AdvanceTo(0.2)
@@ -167,7 +166,7 @@ def test_a_perturbed_scenario_file_runs_through_every_command(tmp_path, cli):
 
 def test_the_station_composes_the_drake_way(model):
     """A script wires its own loop around the station, as with manipulation's station."""
-    scenario = Scenario(reference="setpoint1", controller="pd")
+    scenario = Scenario(reference="setpoint1", controller="computed-torque")
     builder = DiagramBuilder()
     station = add_scara_station(builder, scenario, q0=[0.2, 0.5, 0.06, 0.3])
     for name, size in (("y", 4), ("x", 8), ("plant_state", 8)):
@@ -175,7 +174,7 @@ def test_the_station_composes_the_drake_way(model):
     assert station.GetInputPort("u").size() == 4
     x0 = np.array([0.2, 0, 0.5, 0, 0.06, 0, 0.3, 0])
     estimator = builder.AddSystem(make_estimator(scenario, model, x0))
-    controller = builder.AddSystem(registry.create("pd", model, scenario.Ts))
+    controller = builder.AddSystem(registry.create("computed-torque", model, scenario.Ts))
     from scara_drake.reference import setpoint
 
     source = builder.AddSystem(ReferenceSource(setpoint(1)))
@@ -184,7 +183,7 @@ def test_the_station_composes_the_drake_way(model):
     simulator = Simulator(diagram)
     simulator.AdvanceTo(3.0)
     x = station.GetOutputPort("x").Eval(station.diagram.GetMyContextFromRoot(simulator.get_context()))
-    np.testing.assert_allclose(x[0::2], [0.5, 0.8, 0.10, 0.6], atol=5e-3)  # PD settles near setpoint1
+    np.testing.assert_allclose(x[0::2], [0.5, 0.8, 0.10, 0.6], atol=5e-3)  # settles at setpoint1
 
 
 def test_a_piecewise_polynomial_is_a_reference():

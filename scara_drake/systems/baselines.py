@@ -18,15 +18,16 @@ from pydrake.systems.controllers import LinearQuadraticRegulator
 
 from scara_drake.errors import ConfigError
 from scara_drake.state import split
-from scara_drake.systems.held_torque import HeldTorqueController, diagonal_gain, mid_range_state
+from scara_drake.systems.held_torque import HeldTorqueController, diagonal_gain, gain_matrix, mid_range_state
+from scara_drake.tuning import WN, ZETA, acceleration_weight, computed_torque_gains, hinf_tuning, pd_gains
 
 
 class ComputedTorqueController(HeldTorqueController):
     """Computed torque: u = M(q)(q_d'' - Kd e' - Kp e) + C(q, q') + G + d~(q').
 
     On the model-matched plant the joint errors obey e'' + Kd e' + Kp e = 0 (decoupled, per
-    joint). Defaults: Kp = omega^2, Kd = 2 zeta omega with omega = 10 rad/s, zeta = 1, the
-    per-joint bandwidth of the default H-inf weights. This is the flatness controller
+    joint). Defaults: Kp = omega^2, Kd = 2 zeta omega with (omega, zeta) the project's one
+    bandwidth (:mod:`scara_drake.tuning`: 10 rad/s, 1). This is the flatness controller
     (eq. 114-115, corrected) with Kp = K1 K2, Kd = K1 + K2.
 
     V = 1/2 e'^T e' + 1/2 e^T Kp e (so V' = -e'^T Kd e' on the matched plant).
@@ -40,31 +41,33 @@ class ComputedTorqueController(HeldTorqueController):
           joints then obey e'' + Kd e' + Kp e = 0 exactly and the passive ones are left free.
     """
 
-    def __init__(self, model, *, Kp=None, Kd=None, omega: float = 10.0, zeta: float = 1.0,
+    def __init__(self, model, *, Kp=None, Kd=None, omega: float = WN, zeta: float = ZETA,
                  passive: str = "drop", **kwargs):
         kwargs.setdefault("name", "computed_torque_controller")
         super().__init__(model, **kwargs)
         if passive not in ("drop", "collocated"):
             raise ConfigError(f"passive = {passive!r}: must be 'drop' or 'collocated'")
         self.passive = passive
-        self.Kp = diagonal_gain(omega**2 if Kp is None else Kp, "Kp")
-        self.Kd = diagonal_gain(2 * zeta * omega if Kd is None else Kd, "Kd")
+        kp, kd = computed_torque_gains(omega, zeta)
+        self.Kp = diagonal_gain(kp if Kp is None else Kp, "Kp")
+        self.Kd = diagonal_gain(kd if Kd is None else Kd, "Kd")
 
-    def control(self, x_hat, x_ref, a_ref):
+    def control(self, x_hat, x_ref, a_ref, model=None):
+        m = model or self.model
         q, v = split(x_hat)
         q_d, v_d = split(x_ref)
         e, de = q - q_d, v - v_d
         a = np.asarray(a_ref) - self.Kd * de - self.Kp * e
         act = self.actuated
         if self.passive == "collocated" and not act.all():
-            M = self.model.mass_matrix(q)
-            h = self.model.bias(q, v)
+            M = m.mass_matrix(q)
+            h = m.bias(q, v)
             pas = ~act
             a = a.copy()
             a[pas] = -np.linalg.solve(M[np.ix_(pas, pas)], M[np.ix_(pas, act)] @ a[act] + h[pas])
             e, de = e[act], de[act]
             return M @ a + h, 0.5 * (de @ de + e @ (self.Kp[act] * e))
-        u = self.model.inverse_dynamics(q, v, a)
+        u = m.inverse_dynamics(q, v, a)
         return u, 0.5 * (de @ de + e @ (self.Kp * e))
 
 
@@ -75,24 +78,23 @@ class LqrController(HeldTorqueController):
     G = [0, 0, p4 g, 0] is added back as gravity compensation. No feedforward of the
     reference: a moving reference is followed with a lag.
 
-    Default weights (cost integral of e^T Q e + u^T R u): Q = diag(100, 1) per joint as for
-    the H-inf controller, R = (100 / omega^4) M^-T M^-1 at the nominal point, which gives
-    every joint natural frequency ``omega`` (10 rad/s) at that point.
+    Default weights (cost integral of e^T Q e + u^T R u): R = M^-T M^-1 at the nominal point
+    (every joint the same normalized double integrator) and Q = diag(q_p, q_v) per joint
+    fitted so that A - B K there has the project's one bandwidth per joint
+    (:mod:`scara_drake.tuning`: 10 rad/s, zeta 1, friction and coupling included).
     V = e^T S e, the LQR cost-to-go (S from the same Riccati equation).
     """
 
-    def __init__(self, model, *, Q=None, R=None, x_nominal=None, omega: float = 10.0, **kwargs):
+    def __init__(self, model, *, Q=None, R=None, x_nominal=None, urdf=None, **kwargs):
         kwargs.setdefault("name", "lqr_controller")
         super().__init__(model, **kwargs)
         x_nom = mid_range_state(model) if x_nominal is None else np.asarray(x_nominal, dtype=float)
         q_nom, v_nom = split(x_nom)
-        q_position = 100.0
         if Q is None:
-            Q = np.tile([q_position, 1.0], 4)
+            Q = np.asarray(hinf_tuning(model, urdf).lqr_Q, dtype=float)
         Q = np.diag(Q) if np.ndim(Q) == 1 else np.asarray(Q, dtype=float)
         if R is None:
-            minv = model.mass_matrix_inverse(q_nom)
-            R = q_position / omega**4 * (minv.T @ minv)
+            R = acceleration_weight(model, q_nom)
         R = np.diag(R) if np.ndim(R) == 1 else np.asarray(R, dtype=float)
         self.x_nominal = x_nom
         self.u_nominal = model.inverse_dynamics(q_nom, v_nom, np.zeros(4))
@@ -101,31 +103,38 @@ class LqrController(HeldTorqueController):
         self.K, self.S = LinearQuadraticRegulator(self.A, self.B, self.Q, self.R)
         self.gravity = model.gravity(q_nom)
 
-    def control(self, x_hat, x_ref, a_ref):
+    def control(self, x_hat, x_ref, a_ref, model=None):
         e = np.asarray(x_hat) - np.asarray(x_ref)
-        return -self.K @ e + self.gravity, float(e @ self.S @ e)
+        gravity = self.gravity if model is None else model.gravity(self.x_nominal[0::2])
+        return -self.K @ e + gravity, float(e @ self.S @ e)
 
 
 class PdGravityController(HeldTorqueController):
-    """u = -Kp e - Kd e' + G(q): joint PD plus gravity compensation (no model otherwise).
+    """u = -Kp e - Kd e' + G(q): PD plus gravity compensation with constant gains (no model
+    otherwise).
 
-    Defaults: Kp = omega^2 diag M(q_mid), Kd = 2 zeta omega diag M(q_mid) [N m/rad, N m s/rad;
-    N/m, N s/m for the quill] with omega = 10 rad/s, zeta = 1. For a constant setpoint this
-    is globally asymptotically stable for any positive Kp, Kd (Takegaki-Arimoto), with
-    V = 1/2 e'^T M(q) e' + 1/2 e^T Kp e; a moving reference is followed with a lag.
+    Kp, Kd: scalars, 4 values (decentralized) or symmetric positive definite 4 x 4 matrices.
+    Defaults: Kp = omega^2 M(q_mid), Kd = 2 zeta omega M(q_mid) - diag(b) and the project's one
+    bandwidth (:func:`scara_drake.tuning.pd_gains`: omega = 10 rad/s, zeta = 1), so at
+    mid-range the loop is e'' + 2 zeta omega e' + omega^2 e = 0 per joint; elsewhere M(q)
+    differs from M(q_mid) and so does the bandwidth.
+    For a constant setpoint this is globally asymptotically stable for any positive definite
+    Kp, Kd (Takegaki-Arimoto), with V = 1/2 e'^T M(q) e' + 1/2 e^T Kp e; a moving reference is
+    followed with a lag.
     """
 
-    def __init__(self, model, *, Kp=None, Kd=None, omega: float = 10.0, zeta: float = 1.0, **kwargs):
+    def __init__(self, model, *, Kp=None, Kd=None, omega: float = WN, zeta: float = ZETA, **kwargs):
         kwargs.setdefault("name", "pd_controller")
         super().__init__(model, **kwargs)
-        m_diag = np.diag(model.mass_matrix(split(mid_range_state(model))[0]))
-        self.Kp = diagonal_gain(omega**2 * m_diag if Kp is None else Kp, "Kp")
-        self.Kd = diagonal_gain(2 * zeta * omega * m_diag if Kd is None else Kd, "Kd")
+        kp, kd = pd_gains(model, omega, zeta)
+        self.Kp = gain_matrix(kp if Kp is None else Kp, "Kp")
+        self.Kd = gain_matrix(kd if Kd is None else Kd, "Kd")
 
-    def control(self, x_hat, x_ref, a_ref):
+    def control(self, x_hat, x_ref, a_ref, model=None):
+        m = model or self.model
         q, v = split(x_hat)
         q_d, v_d = split(x_ref)
         e, de = q - q_d, v - v_d
-        u = -self.Kp * e - self.Kd * de + self.model.gravity(q)
-        V = 0.5 * de @ self.model.mass_matrix(q) @ de + 0.5 * e @ (self.Kp * e)
+        u = -self.Kp @ e - self.Kd @ de + m.gravity(q)
+        V = 0.5 * de @ m.mass_matrix(q) @ de + 0.5 * e @ self.Kp @ e
         return u, float(V)

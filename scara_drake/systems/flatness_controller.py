@@ -7,6 +7,7 @@ import numpy as np
 
 from scara_drake.state import POSITION_INDICES, VELOCITY_INDICES
 from scara_drake.systems.held_torque import HeldTorqueController, diagonal_gain
+from scara_drake.tuning import flatness_gains
 
 #: z = x[Z_FROM_X] (eq. 107): z1..z4 = x1, x3, x5, x7 (positions), z5..z8 = x2, x4, x6, x8.
 Z_FROM_X = np.concatenate([POSITION_INDICES, VELOCITY_INDICES])
@@ -46,17 +47,19 @@ class FlatnessController(HeldTorqueController):
     cascade V' = -e_{1,4}^T K1 e_{1,4} + e_{1,4}^T e_{5,8} - e_{5,8}^T K2 e_{5,8} < 0 for
     (e_{1,4}, e_{5,8}) != 0 iff 4 k1_ii k2_ii > 1 (E36, E37), which the defaults satisfy.
 
-    Defaults K1 = 5, K2 = 20 rad/s (inner loop four times faster than the outer one;
-    Kp = 100, Kd = 25), measured on all eight setpoint tests.
+    Defaults: (s + K1)(s + K2) = s^2 + 2 zeta wn s + wn^2 with the project's one bandwidth
+    (:func:`scara_drake.tuning.flatness_gains`: wn = 10 rad/s, zeta = 1, so K1 = K2 = 10 rad/s,
+    Kp = 100, Kd = 20, the computed-torque gains); 4 K1 K2 = 400 > 1 (E37).
     Ports, zero-order hold, clamping and counters: :class:`HeldTorqueController`; from the
     second update on, the law is evaluated at the middle of the hold interval (``midpoint``).
     """
 
-    def __init__(self, model, *, K1=5.0, K2=20.0, **kwargs):
+    def __init__(self, model, *, K1=None, K2=None, **kwargs):
         kwargs.setdefault("name", "flatness_controller")
         super().__init__(model, **kwargs)
-        self.K1 = diagonal_gain(K1, "K1")
-        self.K2 = diagonal_gain(K2, "K2")
+        k1, k2 = flatness_gains()
+        self.K1 = diagonal_gain(k1 if K1 is None else K1, "K1")
+        self.K2 = diagonal_gain(k2 if K2 is None else K2, "K2")
 
     # ---------------------------------------------------------------- the two loops
     def virtual_input(self, z14, z14_d, z14_d_dot):
@@ -69,14 +72,14 @@ class FlatnessController(HeldTorqueController):
         z_{1,4}' = z_{5,8} (eq. 110): analytic, from the reference acceleration."""
         return np.asarray(z14_d_ddot) - self.K1 * (np.asarray(z58) - np.asarray(z14_d_dot))
 
-    def real_input(self, z, z58_d, z58_d_dot):
+    def real_input(self, z, z58_d, z58_d_dot, model=None):
         """u = g_{5,8}^-1 [z_{5,8}^d' - f_{5,8} - K2 (z_{5,8} - z_{5,8}^d)], eq. (115) with
         the derivative restored (E32); g_{5,8}^-1 = M and -g_{5,8}^-1 f_{5,8} = C + G + d~,
         so this is ``inverse_dynamics(q, q', z_{5,8}^d' - K2 e_{5,8})``."""
         z = np.asarray(z)
         q, v = z[..., :4], z[..., 4:]
         a = np.asarray(z58_d_dot) - self.K2 * (v - np.asarray(z58_d))
-        return self.model.inverse_dynamics(q, v, a)
+        return (model or self.model).inverse_dynamics(q, v, a)
 
     def errors(self, x_hat, x_ref):
         """(e_{1,4}, e_{5,8}) of eq. (118)-(120) at the estimate, with z_{5,8}^d = v1."""
@@ -85,10 +88,10 @@ class FlatnessController(HeldTorqueController):
         e58 = z[4:] - self.virtual_input(z[:4], z_d[:4], z_d[4:])
         return e14, e58
 
-    def control(self, x_hat, x_ref, a_ref):
+    def control(self, x_hat, x_ref, a_ref, model=None):
         z, z_d = z_from_x(x_hat), z_from_x(x_ref)
         z58_d = self.virtual_input(z[:4], z_d[:4], z_d[4:])
         z58_d_dot = self.virtual_input_rate(z[4:], z_d[4:], a_ref)
-        u = self.real_input(z, z58_d, z58_d_dot)
+        u = self.real_input(z, z58_d, z58_d_dot, model)
         e14, e58 = z[:4] - z_d[:4], z[4:] - z58_d
         return u, 0.5 * float(e14 @ e14 + e58 @ e58)

@@ -17,6 +17,8 @@ from scara_drake.state import join, split
 
 #: Counters every controller keeps (subclasses append theirs with ``COUNTERS``).
 BASE_COUNTERS = ("updates", "nonfinite_outputs", "saturated_updates")
+_ZERO4 = np.zeros(4)
+_ZERO4.flags.writeable = False
 
 
 def diagonal_gain(value, name: str) -> np.ndarray:
@@ -25,6 +27,19 @@ def diagonal_gain(value, name: str) -> np.ndarray:
     if not np.all(np.isfinite(k)) or np.any(k <= 0):
         raise ConfigError(f"{name} = {value!r}: the diagonal gains must be finite and > 0")
     return k
+
+
+def gain_matrix(value, name: str) -> np.ndarray:
+    """A gain given as a scalar, 4 values (the diagonal) or a symmetric positive definite
+    4 x 4 matrix -> the 4 x 4 matrix."""
+    k = np.asarray(value, dtype=float)
+    if k.ndim < 2:
+        return np.diag(diagonal_gain(k, name))
+    if k.shape != (4, 4) or not np.all(np.isfinite(k)) or not np.allclose(k, k.T, rtol=1e-12, atol=0.0):
+        raise ConfigError(f"{name}: a 4 x 4 gain matrix must be finite and symmetric, got shape {k.shape}")
+    if np.linalg.eigvalsh(0.5 * (k + k.T)).min() <= 0:
+        raise ConfigError(f"{name}: the gain matrix must be positive definite")
+    return 0.5 * (k + k.T)
 
 
 def mid_range_state(model) -> np.ndarray:
@@ -36,16 +51,22 @@ class HeldTorqueController(LeafSystem):
     """A controller sampled every Ts whose torque is held until the next sample.
 
     Input ports ``x_hat`` (8, paper order, eq. 11), ``x_ref`` (8), ``a_ref`` (4, reference
-    joint accelerations); output ports ``u`` (4) and ``V`` (1, the law's Lyapunov function),
-    both ``DeclareStateOutputPort``: the torque computed at t_k is held on [t_k, t_k + Ts), so
-    there is no direct feedthrough and no algebraic loop with the estimator.
+    joint accelerations) and, optional, the estimator's model of the robot: ``theta_hat`` (9,
+    p1..p5, b1..b4: the law uses the model at these parameters) and ``d_hat`` (4, generalized
+    disturbance forces: the law's torque is reduced by them). Unconnected (and not fixed),
+    they mean the nominal model and no disturbance. Output ports ``u`` (4) and ``V`` (1, the
+    law's Lyapunov function), both ``DeclareStateOutputPort``: the torque computed at t_k is
+    held on [t_k, t_k + Ts), so there is no direct feedthrough and no algebraic loop with the
+    estimator.
 
     Discrete state: ``u``, ``V`` and one ``memory`` vector [a_ref of the previous update (4),
     the counters, the law's own state (``law_state_size`` values, e.g. the H-inf gain and
     Riccati solution)]; :meth:`counters` names the counters (``COUNTERS``, a namedview).
 
-    Subclasses implement :meth:`control` ``(x_hat, x_ref, a_ref) -> (u, V)``, or override
-    :meth:`law` when they need more (the previous torque, their own state, counters).
+    Subclasses implement :meth:`control` ``(x_hat, x_ref, a_ref, model) -> (u, V)``, or
+    override :meth:`law` when they need more (the previous torque, their own state, counters).
+    ``model`` is the :class:`~scara_drake.model.ScaraModel` at the estimated parameters
+    (``self.model``, the nominal one, without an estimate).
 
     Run-time safety: a non-finite torque is replaced by the last finite one (or zero) and
     counted (``nonfinite_outputs``); a non-finite V keeps the last V; torques are clamped to
@@ -86,6 +107,9 @@ class HeldTorqueController(LeafSystem):
         self._x_hat = self.DeclareVectorInputPort("x_hat", 8)
         self._x_ref = self.DeclareVectorInputPort("x_ref", 8)
         self._a_ref = self.DeclareVectorInputPort("a_ref", 4)
+        self._theta_hat = self.DeclareVectorInputPort("theta_hat", 9)
+        self._d_hat = self.DeclareVectorInputPort("d_hat", 4)
+        self._estimated = (None, model)  # (theta bytes, the model at that theta): one per estimate
         self._u = self.DeclareDiscreteState(u0)
         self._V = self.DeclareDiscreteState(1)
         self._nc = len(self.COUNTERS)
@@ -99,18 +123,35 @@ class HeldTorqueController(LeafSystem):
         self.DeclarePeriodicDiscreteUpdateEvent(period_sec=self.Ts, offset_sec=0.0, update=self._update)
 
     # ---------------------------------------------------------------- the law
-    def control(self, x_hat, x_ref, a_ref):  # pragma: no cover - interface
-        """(u, V): the torque (4) before masking and clamping, and the Lyapunov function."""
+    def control(self, x_hat, x_ref, a_ref, model=None):  # pragma: no cover - interface
+        """(u, V): the torque (4) before masking, the disturbance and clamping, and the Lyapunov
+        function, on ``model`` (default: the nominal ``self.model``)."""
         raise NotImplementedError
 
-    def law(self, x_hat, x_ref, a_ref, a_prev, u_prev, law_state, counters):
-        """(u, V) at t_k. ``a_prev`` is the previous update's a_ref (None at the first update),
-        ``u_prev`` the torque held until now, ``law_state`` this controller's own state
-        (a writable view, stored after the update), ``counters`` the writable named counters.
+    def law(self, x_hat, x_ref, a_ref, a_prev, u_prev, law_state, counters, model, d_hat):
+        """(u, V) at t_k, before the disturbance estimate is taken off. ``a_prev`` is the
+        previous update's a_ref (None at the first update), ``u_prev`` the torque held until
+        now, ``law_state`` this controller's own state (a writable view, stored after the
+        update), ``counters`` the writable named counters, ``model`` the model at the estimated
+        parameters, ``d_hat`` the estimated disturbance forces (the robot feels u + d).
         The default: :meth:`control` at the middle of the hold interval."""
         if self.use_midpoint and a_prev is not None:
-            x_hat, x_ref, a_ref = self.midpoint(x_hat, x_ref, a_ref, a_prev, u_prev)
-        return self.control(x_hat, x_ref, a_ref)
+            x_hat, x_ref, a_ref = self.midpoint(x_hat, x_ref, a_ref, a_prev, u_prev + d_hat, model)
+        return self.control(x_hat, x_ref, a_ref, model)
+
+    def estimated_model(self, context):
+        """(model at theta_hat, d_hat) from the optional inputs (the nominal model and zeros
+        when they are not connected)."""
+        model = self.model
+        if self._theta_hat.HasValue(context):
+            theta = self._theta_hat.Eval(context)
+            if not np.array_equal(theta, model.theta_params):
+                key = theta.tobytes()
+                if self._estimated[0] != key:
+                    self._estimated = (key, self.model.with_theta(theta))
+                model = self._estimated[1]
+        d_hat = self._d_hat.Eval(context) if self._d_hat.HasValue(context) else _ZERO4
+        return model, d_hat
 
     def _update(self, context, discrete_state):
         x_hat = self._x_hat.Eval(context)
@@ -123,9 +164,11 @@ class HeldTorqueController(LeafSystem):
         counters = self.Counters(memory[4:4 + self._nc])
         counters.updates += 1
         a_prev = None if counters.updates == 1 else memory[:4].copy()
+        model, d_hat = self.estimated_model(context)
         with np.errstate(all="ignore"):  # a non-finite estimate is caught below, not warned about
-            u, V = self.law(x_hat, x_ref, a_ref, a_prev, u_prev, memory[4 + self._nc:], counters)
-        u = np.where(self.actuated, np.asarray(u, dtype=float), 0.0)
+            u, V = self.law(x_hat, x_ref, a_ref, a_prev, u_prev, memory[4 + self._nc:], counters, model, d_hat)
+            u = np.asarray(u, dtype=float) - d_hat  # the robot feels u + d: command u - d_hat
+        u = np.where(self.actuated, u, 0.0)
         if not np.all(np.isfinite(u)):
             counters.nonfinite_outputs += 1
             u = u_prev.copy() if np.all(np.isfinite(u_prev)) else np.zeros(4)
@@ -138,13 +181,13 @@ class HeldTorqueController(LeafSystem):
         discrete_state.get_mutable_vector(self._V).SetFromVector([V])
         discrete_state.get_mutable_vector(self._memory).SetFromVector(memory)
 
-    def midpoint(self, x_hat, x_ref, a_ref, a_prev, u_prev):
+    def midpoint(self, x_hat, x_ref, a_ref, a_prev, u_prev, model=None):
         """(x, x_ref, a_ref) half a period ahead, at t_k + Ts/2: x + Ts/2 x'(x, u_prev) on the
         model, the reference by its Taylor expansion, a_ref + (a_ref - a_prev) / 2."""
         h = 0.5 * self.Ts
         q_d, v_d = split(x_ref)
         x_ref_mid = join(q_d + h * v_d + 0.5 * h * h * a_ref, v_d + h * a_ref)
-        x_mid = x_hat + h * self.model.xdot(x_hat, u_prev)
+        x_mid = x_hat + h * (model or self.model).xdot(x_hat, u_prev)
         return x_mid, x_ref_mid, a_ref + 0.5 * (a_ref - a_prev)
 
     # ---------------------------------------------------------------- inspection
@@ -152,6 +195,11 @@ class HeldTorqueController(LeafSystem):
         """The run-time counters (name -> count) from this system's (sub)context."""
         memory = context.get_discrete_state(self._memory).get_value()
         return {name: int(v) for name, v in zip(self.COUNTERS, memory[4:4 + self._nc])}
+
+    def set_held_torque(self, context, u) -> None:
+        """Set the torque held until the next update (what the law takes as u_prev, the
+        linearization's input for the H-infinity controller)."""
+        context.get_mutable_discrete_state(self._u).SetFromVector(np.asarray(u, dtype=float).reshape(4))
 
     def law_state(self, context) -> np.ndarray:
         """This controller's own state (a copy) from its (sub)context."""

@@ -6,32 +6,35 @@ import numpy as np
 
 from scara_drake.errors import ConfigError
 from scara_drake.riccati import (
+    PRINTED_INPUT_FACTOR,
     HinfRiccatiSolver,
     RiccatiError,
-    hinf_gain,
     min_feasible_rho,
     solve_hinf_riccati,
 )
-from scara_drake.state import split
+from scara_drake.state import POSITION_INDICES, VELOCITY_INDICES, split
 from scara_drake.systems.held_torque import HeldTorqueController, check_sampled_pole
+from scara_drake.tuning import CONSISTENT, acceleration_weight, hinf_tuning
+
+#: the velocity rows of x: B = E M^-1 (eq. 10, corrected: ERRATA E7)
+E_VELOCITY = np.zeros((8, 4))
+E_VELOCITY[VELOCITY_INDICES, np.arange(4)] = 1.0
+DESIGNS = ("consistent", "printed")
+#: where the model is linearized: the paper's (x(t), u(t - Ts)), or (x(t), u_ref) (ERRATA E27)
+OPERATING_POINTS = ("previous", "reference")
 
 
 def default_hinf_weights(model, omega: float = 10.0, q_position: float = 100.0, q_velocity: float = 1.0):
-    """Default (Q, R, rho) that work on all eight setpoint tests.
-
-    Q = diag(q_position, q_velocity, ...) per joint. A scalar r cannot serve all joints:
-    the wrist (I4 ~ 1e-3 kg m^2) is ~500 times lighter than the shoulder, and with
-    r = 0.01, Q = 10 I the fastest pole is ~2e4 rad/s, beyond a 1 ms sampled loop.
-    For theta'' = M^-1 u the paper's Riccati equation (input weight r/2, eq. 82) gives a
-    double integrator of natural frequency (2 q_position / r)^(1/4) per joint when
-    B R^-1 B^T is the identity on the velocities; so
+    """The weights of the printed design (``design="printed"``, the ``hinf-printed`` controller):
+    (Q, R, rho) with Q = diag(q_position, q_velocity) per joint,
 
         R = (2 q_position / omega^4) M^-T M^-1   at mid-range joint positions,
 
-    which gives every joint natural frequency ``omega`` there (measured over the
-    workspace: closed-loop poles between 1.7 and 35 rad/s, |p| Ts < 0.04 at Ts = 1 ms).
-    rho = 2 sqrt(max Q_ii): with L = I the smallest feasible rho is ~sqrt(max Q_ii)
-    (measured 1.03, 3.17, 10.0, 31.6 for Q = 1, 10, 100, 1000 times I).
+    which with the printed eq. (82) (input weight r/2) gives a double integrator of natural
+    frequency ``omega`` per joint for the gain K = 2 R^-1 B^T P, i.e. omega / sqrt(2) (~7.1
+    rad/s) for the gain (81) applies, K = R^-1 B^T P (ERRATA E26), and rho = 2 sqrt(max Q_ii)
+    (the smallest feasible is ~sqrt(max Q_ii)). A scalar r cannot serve all joints: the wrist
+    (I4 ~ 1e-3 kg m^2) is ~500 times lighter than the shoulder.
     """
     minv = model.mass_matrix_inverse(model.params.q_mid)
     R = 2.0 * q_position / omega**4 * (minv.T @ minv)
@@ -41,50 +44,80 @@ def default_hinf_weights(model, omega: float = 10.0, q_position: float = 100.0, 
 
 
 class NonlinearHinfController(HeldTorqueController):
-    """u = u_ff - K (x_hat - x_ref), K = R^-1 B^T P re-solved every sampling period.
+    """u = u_ref - K (x_hat - x_ref), K re-solved every sampling period from eq. (82)/(90).
 
-    At every period Ts the model is linearized at the operating point
-    (x_hat(t), u(t - Ts)) with ``ScaraModel.jacobians`` (eq. 16-17, section 4.2), the
-    Riccati equation (82)/(90) is solved for P, and the torque is held until the next
-    update (zero-order hold, :class:`~scara_drake.systems.held_torque.HeldTorqueController`).
+    At every period Ts the model is linearized at an operating point (x_hat(t), u_op) with
+    ``ScaraModel.jacobians`` (eq. 16-17), the Riccati equation is solved for
+    P (warm-started Newton-Kleinman from the last period's P, certified, else scipy's solver),
+    and the torque is held until the next update (zero-order hold,
+    :class:`~scara_drake.systems.held_torque.HeldTorqueController`). With an estimator that
+    estimates the robot's parameters (``theta_hat``) or disturbance forces (``d_hat``), the
+    linearization, the gain and the feedforward use the model at the estimate and the torque
+    is reduced by d_hat.
 
-    Control laws (``law``, or equivalently ``feedforward=True/False``):
+    ``design="consistent"`` (default, the ``hinf`` controller): the Riccati equation of the
+    cost (80) itself,
+
+        A^T P + P A + Q - P (B R^-1 B^T - L L^T / rho^2) P = 0,   K = R^-1 B^T P
+
+    (the printed eq. (82) has 2 B R^-1 B^T: the equation of the input weight R/2, whose own
+    gain is twice the one eq. (81) applies; ERRATA E26). R(q) = M(q)^-T M(q)^-1 is scheduled
+    every period, so B R^-1 B^T = E E^T (the velocity rows) and K = M(q_hat) E^T P: the
+    design acts on the acceleration-normalized plant, and the loop has the same bandwidth in
+    every configuration and for every parameter estimate. Q, rho: :mod:`scara_drake.tuning`
+    (per joint wn = 10 rad/s, zeta = 1 at mid-range; rho = 1.2 x the smallest rho feasible
+    along the eight references). Where eq. (82) has no solution at rho (fast motion raises
+    rho_min through the Coriolis terms), the period is solved at ``rho_backoff`` x rho in turn
+    (counted as ``rho_backoffs``) instead of keeping a stale gain; only when every one fails is
+    the last gain kept (``riccati_failures``).
+
+    ``design="printed"`` (the ``hinf-printed`` controller, with ``law="paper"``): eq. (82) as
+    printed, fixed R, the weights of :func:`default_hinf_weights`.
+
+    ``operating_point``: ``"previous"`` is the paper's u_op = u(t - Ts) (section 4.2; the
+    default of the printed design), ``"reference"`` (the default of the consistent design)
+    u_op = u_ref, the torque of the reference on the estimated model. Linearizing at the
+    torque just applied closes a one-sample loop u -> A -> K -> u that oscillates at the
+    Nyquist frequency while the torque saturates (second difference of u up to 184 N m in the
+    first 0.3 s of setpoint3 with a payload; ERRATA E27); at u_ref it is gone and the
+    tracking is the same.
+
+    Control laws (``law``, or ``feedforward=True/False``):
         * ``"paper"``: u = -K e, eq. (81)/(91) exactly as printed;
         * ``"feedforward"`` (default): u = u_ref - K e with u_ref = M(q_d) q_d'' + C + G + d~
-          along the reference, evaluated at the middle of the hold interval
-          (``feedforward_midpoint``, see :meth:`feedforward`). The paper's derivation
-          (eq. 72-76) assumes the reference is produced by an input u*
-          (x_d' = A x_d + B u* + d2); without it the feedback alone
-          must hold the quill against gravity and it sags by ~p4 g / K (docs/ERRATA.md E20).
+          along the reference at the middle of the hold interval (``feedforward_midpoint``,
+          :meth:`feedforward`). The paper's derivation (eq. 72-76) assumes the reference is
+          produced by an input u*; without it the feedback alone must hold the quill against
+          gravity and it sags by ~p4 g / K (ERRATA E20).
 
-    Input ports: ``x_hat`` (8, paper order), ``x_ref`` (8), ``a_ref`` (4, reference joint
-    accelerations, used by the feedforward law).
-    Output ports: ``u`` (4), ``V`` (1, the Lyapunov function V = 1/2 e^T P e, eq. 85).
+    Under-actuation (the paper's claim (i)): ``actuated`` selects the inputs that exist (B
+    keeps their columns, R is fixed at mid-range, the absent ones output 0); ``tracked`` the
+    states in the error and the Riccati equation: an uncontrollable mode (the wrist angle
+    without its motor) must be left out (ERRATA E23).
 
-    Under-actuation (the paper's claim (i)): ``actuated`` selects the inputs that exist;
-    B keeps only their columns, R is their weight, and the absent ones output 0.
-    ``tracked`` selects the states in the error e and the Riccati equation: a state whose
-    mode is uncontrollable (the wrist angle without its motor) must be left out, since
-    no stabilizing P exists otherwise (docs/ERRATA.md E23).
-
-    Run-time safety: if the Riccati equation has no valid solution the last valid gain is
-    kept and ``riccati_failures`` counted; the base class guards against non-finite torques
-    and clamps to ``u_limit`` (default: the URDF effort limits), so the next linearization
-    point is the torque really applied. The gain K and the solution P are the law's state
-    (:meth:`gain_and_solution`).
+    The law's state (:meth:`gain_and_solution`) holds K and P; V = 1/2 e^T P e (eq. 85).
     """
 
-    COUNTERS = HeldTorqueController.COUNTERS + ("riccati_failures",)
+    COUNTERS = HeldTorqueController.COUNTERS + ("riccati_failures", "rho_backoffs")
+    #: options whose default is None but whose value is a word (the registry checks the others are numbers)
+    TEXT_OPTIONS = ("operating_point", "urdf")
 
-    def __init__(self, model, *, Q=None, R=None, rho=None, L=None, Ts: float = 1e-3,
-                 law: str = "feedforward", riccati_method: str = "scipy", warm_start: bool = True,
-                 u_limit=None, u0=None, actuated=(True, True, True, True), tracked=(True,) * 8,
-                 feedforward_midpoint: bool = True, feedforward: bool | None = None,
-                 name: str = "hinf_controller"):
+    def __init__(self, model, *, design: str = "consistent", Q=None, R=None, rho=None, L=None, Ts: float = 1e-3,
+                 law: str = "feedforward", rho_backoff=None, riccati_method: str = "scipy",
+                 warm_start: bool = True, u_limit=None, u0=None, actuated=(True, True, True, True),
+                 tracked=(True,) * 8, feedforward_midpoint: bool = True, feedforward: bool | None = None,
+                 operating_point: str | None = None, urdf=None, name: str = "hinf_controller"):
         if feedforward is not None:  # the boolean spelling: feedforward=False is the printed law
             law = "feedforward" if feedforward else "paper"
         if law not in ("paper", "feedforward"):
             raise ConfigError(f"law = {law!r}: must be 'paper' or 'feedforward'")
+        if design not in DESIGNS:
+            raise ConfigError(f"design = {design!r}: must be one of {', '.join(DESIGNS)}")
+        if operating_point is None:
+            operating_point = "reference" if design == "consistent" else "previous"
+        if operating_point not in OPERATING_POINTS:
+            raise ConfigError(f"operating_point = {operating_point!r}: must be one of {', '.join(OPERATING_POINTS)}")
+        self.operating_point = operating_point
         actuated_mask = np.asarray(actuated, dtype=bool)
         if actuated_mask.shape != (4,) or not actuated_mask.any():
             raise ConfigError(f"actuated = {actuated!r}: four booleans, at least one True")
@@ -95,60 +128,91 @@ class NonlinearHinfController(HeldTorqueController):
         super().__init__(model, Ts=Ts, u_limit=u_limit, u0=u0, actuated=actuated, midpoint=feedforward_midpoint,
                          name=name, law_state_size=self._n * self._m + self._n * self._n)
         n, m = self._n, self._m
-        dQ, dR, drho = default_hinf_weights(model)
+        self.design = design
+        self.input_factor = CONSISTENT if design == "consistent" else PRINTED_INPUT_FACTOR
+        self._full = bool(self.tracked.all() and self.actuated.all())
+        # scheduled R (the acceleration-normalized design) needs every input
+        self.scheduled = design == "consistent" and R is None and bool(self.actuated.all())
+        if design == "consistent":
+            tuning = hinf_tuning(model, urdf)
+            dQ, drho = np.asarray(tuning.Q, float), tuning.rho
+            dR = acceleration_weight(model)
+            backoff = (1.5, 3.0) if rho_backoff is None else tuple(rho_backoff)
+        else:
+            dQ, dR, drho = default_hinf_weights(model)
+            backoff = () if rho_backoff is None else tuple(rho_backoff)
         dR = dR[np.ix_(self.actuated, self.actuated)]
         dQ = dQ[self.tracked]
-        if L is None:
-            L = np.eye(n)
+        L = np.eye(n) if L is None else L
+        Rw = np.eye(m) if self.scheduled else (dR if R is None else R)
+        rho = drho if rho is None else rho
+
+        def solver(r, warm):
+            return HinfRiccatiSolver(dQ if Q is None else Q, Rw, r, L, n=n, m=m, fallback=riccati_method,
+                                     warm_start=warm, input_factor=self.input_factor)
+
         # Weights are validated once, here; the per-step solver warm-starts from the last P.
-        self.solver = HinfRiccatiSolver(dQ if Q is None else Q, dR if R is None else R,
-                                        drho if rho is None else rho, L, n=n, m=m, fallback=riccati_method,
-                                        warm_start=warm_start)
+        self.solver = solver(rho, warm_start)
+        self.backoff = [solver(f * self.solver.rho, False) for f in backoff]
         self.Q, self.R, self.rho, self.L = self.solver.Q, self.solver.R, self.solver.rho, self.solver.L
         self.law_name = law
         self.riccati_method = riccati_method
         self.feedforward_midpoint = bool(feedforward_midpoint)
-        self._full = bool(self.tracked.all() and self.actuated.all())
+
+    # ---------------------------------------------------------------- the linearization
+    def linearized(self, x, u, model=None):
+        """(A, B) of the Riccati problem at (x, u): the Jacobians restricted to the tracked
+        states and the existing actuators, with B = E (the velocity rows) for the scheduled
+        design (the torque gain is then M(q) K)."""
+        A, B = (model or self.model).jacobians(x, u)
+        if self.scheduled:
+            B = E_VELOCITY
+        if self._full:
+            return A, B
+        t = self.tracked
+        return A[np.ix_(t, t)], B[np.ix_(t, self.actuated)]
+
+    def torque_gain(self, K, x, model=None):
+        """The gain from the error to the torque: M(q) K for the scheduled design, else K."""
+        if not self.scheduled:
+            return K
+        return (model or self.model).mass_matrix(np.asarray(x)[POSITION_INDICES]) @ K
 
     # ---------------------------------------------------------------- configuration
     def check_feasible(self, x, u=None, max_pole_ts: float = 0.5):
         """Raise a clear error if the controller cannot work at state ``x``.
 
         Raises :class:`RiccatiError` (with the smallest feasible rho) when eq. (82) has no
-        stabilizing solution, and ``ConfigError`` when the fastest closed-loop pole p gives
-        |p| Ts > ``max_pole_ts``: a loop sampled at Ts cannot follow it. Returns the
+        stabilizing solution at rho, and ``ConfigError`` when the fastest closed-loop pole p
+        gives |p| Ts > ``max_pole_ts``: a loop sampled at Ts cannot follow it. Returns the
         fastest pole magnitude [rad/s].
         """
-        u = np.zeros(4) if u is None else u
-        A, B = self._reduced(*self.model.jacobians(np.asarray(x, float), np.asarray(u, float)))
+        x = np.asarray(x, float)
+        u = np.zeros(4) if u is None else u  # the first update's operating point: u(t - Ts) = u0 = 0
+        A, B = self.linearized(x, np.asarray(u, float))
         try:
-            P = solve_hinf_riccati(A, B, self.Q, self.R, self.rho, self.L, method=self.riccati_method)
+            P = solve_hinf_riccati(A, B, self.Q, self.R, self.rho, self.L, method=self.riccati_method,
+                                   input_factor=self.input_factor)
         except RiccatiError as err:
             try:
-                rho_min = min_feasible_rho(A, B, self.Q, self.R, self.L)
+                rho_min = min_feasible_rho(A, B, self.Q, self.R, self.L, input_factor=self.input_factor)
                 hint = f"; the smallest feasible rho at the initial state is {rho_min:.4g}"
             except RiccatiError:
                 hint = "; no rho up to 1e4 is feasible"
             raise RiccatiError(f"{err}{hint}") from err
-        K = hinf_gain(B, self.R, P)
+        K = self.solver.gain(B, P)
         fastest = float(np.abs(np.linalg.eigvals(A - B @ K)).max())
         return check_sampled_pole(fastest, self.Ts, max_pole_ts,
                                   "increase R (the input weight r), lower Q or shorten Ts")
 
-    def _reduced(self, A, B):
-        """A, B restricted to the tracked states and the existing actuators."""
-        if self._full:
-            return A, B
-        t = self.tracked
-        return A[np.ix_(t, t)], B[np.ix_(t, self.actuated)]
-
     def gain_and_solution(self, context):
-        """(K, P) of the last update, from this system's (sub)context."""
+        """(K, P) of the last update (K of the Riccati problem: the acceleration gain for the
+        scheduled design), from this system's (sub)context."""
         n, m = self._n, self._m
         law = self.law_state(context)
         return law[:n * m].reshape(m, n), law[n * m:].reshape(n, n)
 
-    def feedforward(self, x_ref, a_ref, a_prev=None):
+    def feedforward(self, x_ref, a_ref, a_prev=None, model=None):
         """u_ref = M(q_d) q_d'' + C(q_d, q_d') + G + d~(q_d') along the reference.
 
         With ``a_prev`` (the reference acceleration one period earlier) the reference is
@@ -157,36 +221,70 @@ class NonlinearHinfController(HeldTorqueController):
         reference by half a sample (measured on setpoint3 without noise: 2nd-half RMSE
         7e-5 rad at t_k, 7e-7 rad at the midpoint).
         """
+        m = model or self.model
         q_d, v_d = split(x_ref)
         if a_prev is None:
-            return self.model.inverse_dynamics(q_d, v_d, a_ref)
+            return m.inverse_dynamics(q_d, v_d, a_ref)
         h = 0.5 * self.Ts
         a_mid = a_ref + 0.5 * (a_ref - a_prev)
-        return self.model.inverse_dynamics(q_d + h * v_d + 0.5 * h * h * a_ref, v_d + h * a_ref, a_mid)
+        return m.inverse_dynamics(q_d + h * v_d + 0.5 * h * h * a_ref, v_d + h * a_ref, a_mid)
+
+    def control(self, x_hat, x_ref, a_ref, model=None):
+        """The law with a gain solved afresh at x_hat (no warm start, no midpoint): for
+        inspection (``closed_loop_jacobian``, ``tuning.joint_modes``)."""
+        m = model or self.model
+        u_op = m.inverse_dynamics(np.asarray(x_hat)[POSITION_INDICES], np.zeros(4), np.zeros(4))
+        A, B = self.linearized(np.asarray(x_hat, float), u_op, m)
+        P = solve_hinf_riccati(A, B, self.Q, self.R, self.rho, self.L, input_factor=self.input_factor)
+        e = (np.asarray(x_hat) - np.asarray(x_ref))[self.tracked]
+        u = np.zeros(4)
+        u[self.actuated] = -self.torque_gain(self.solver.gain(B, P), x_hat, m) @ e
+        if self.law_name == "feedforward":
+            u[self.actuated] += self.feedforward(x_ref, a_ref, None, m)[self.actuated]
+        return u, 0.5 * e @ P @ e
 
     # ---------------------------------------------------------------- the update
-    def law(self, x_hat, x_ref, a_ref, a_prev, u_prev, law_state, counters):
-        """Relinearize at (x_hat, u_prev), solve eq. (82) warm-started from the last P, and
-        apply u = [u_ref] - K e (the error e at t_k, the feedforward at the midpoint)."""
+    def _solve(self, A, B, P, counters):
+        """P at (A, B): the warm-started solver at rho, then the back-off rhos; None if all fail."""
+        try:
+            return self.solver.solve(A, B, P if P.any() else None)
+        except RiccatiError:
+            pass
+        for solver in self.backoff:
+            try:
+                P_new = solver.solve(A, B)
+                counters.rho_backoffs += 1
+                return P_new
+            except RiccatiError:
+                continue
+        return None
+
+    def law(self, x_hat, x_ref, a_ref, a_prev, u_prev, law_state, counters, model, d_hat):
+        """Relinearize at (x_hat, u_op) on the estimated model, solve eq. (82) warm-
+        started from the last P, and apply u = [u_ref] - K e (the error at t_k, the
+        feedforward at the midpoint)."""
         n, m = self._n, self._m
         K = law_state[:n * m].reshape(m, n)
         P = law_state[n * m:].reshape(n, n)
         if np.all(np.isfinite(x_hat)):
-            # operating point (x(t), u(t - Ts)); an absent actuator is an absent column of B
-            A, B = self._reduced(*self.model.jacobians(x_hat, u_prev))
-            try:
-                P_new = self.solver.solve(A, B, P if P.any() else None)
+            if self.operating_point == "reference":  # u_ref on the estimated model (E27)
+                u_op = self.feedforward(x_ref, a_ref, None, model)
+            else:  # (x(t), u(t - Ts)): the generalized force the robot felt
+                u_op = u_prev + d_hat
+            A, B = self.linearized(x_hat, u_op, model)
+            P_new = self._solve(A, B, P, counters)
+            if P_new is None:
+                counters.riccati_failures += 1  # keep the last valid gain
+            else:
                 K[:] = self.solver.gain(B, P_new)
                 P[:] = P_new
-            except RiccatiError:
-                counters.riccati_failures += 1  # keep the last valid gain
         else:
             counters.riccati_failures += 1
         e = (x_hat - x_ref)[self.tracked]
         u = np.zeros(4)
-        u[self.actuated] = -K @ e
+        u[self.actuated] = -self.torque_gain(K, x_hat, model) @ e
         if self.law_name == "feedforward":
             # the first update has no previous sample: a constant acceleration is assumed
             a_mid = (a_ref if a_prev is None else a_prev) if self.feedforward_midpoint else None
-            u[self.actuated] += self.feedforward(x_ref, a_ref, a_mid)[self.actuated]
+            u[self.actuated] += self.feedforward(x_ref, a_ref, a_mid, model)[self.actuated]
         return u, 0.5 * e @ P @ e
