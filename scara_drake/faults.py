@@ -7,6 +7,7 @@ A fault is written ``KIND[:key=value]...``, e.g.::
     sensor-inf:joint=1:t=1..1.01      +Inf instead of the measurement
     spike:joint=3:t=2.5:value=0.05    0.05 (rad or m) added to joint 3's measurement
     dropout:t=2..2.5                  no measurement at all (every joint NaN)
+    freeze:joint=2:t=1..3             joint 2's sensor repeats its reading of t = 1 s until 3 s
     torque-limit:joint=1:value=5      the actuator of joint 1 delivers at most 5 (N m or N)
     torque-limit:joint=4:value=0:t=2..10   the wrist actuator fails (0) from 2 s to 10 s
 
@@ -22,8 +23,8 @@ import numpy as np
 from scara_drake.errors import FaultError
 from scara_drake.numbers import MAX_MAGNITUDE
 
-KINDS = ("sensor-nan", "sensor-inf", "spike", "dropout", "torque-limit")
-_NEEDS_JOINT = ("sensor-nan", "sensor-inf", "spike", "torque-limit")
+KINDS = ("sensor-nan", "sensor-inf", "spike", "dropout", "freeze", "torque-limit")
+_NEEDS_JOINT = ("sensor-nan", "sensor-inf", "spike", "freeze", "torque-limit")
 _NEEDS_VALUE = ("spike", "torque-limit")
 
 
@@ -88,7 +89,7 @@ def parse_fault(text: str) -> Fault:
             raise FaultError(f"fault {text!r}: t={args['t']!r} must satisfy 0 <= T0 <= T1")
         if t1 > MAX_MAGNITUDE:  # a huge finite time is a typo (or an overflow waiting to happen)
             raise FaultError(f"fault {text!r}: t={args['t']!r}: times must be <= {MAX_MAGNITUDE:g} s")
-    elif kind in ("sensor-nan", "sensor-inf", "spike", "dropout"):
+    elif kind in ("sensor-nan", "sensor-inf", "spike", "dropout", "freeze"):
         raise FaultError(f"fault {text!r}: '{kind}' needs t=T or t=T0..T1")
     value = 0.0
     if kind in _NEEDS_VALUE:
@@ -110,11 +111,14 @@ def parse_faults(items) -> list[Fault]:
     return [parse_fault(f) for f in (items or [])]
 
 
-def corrupt_measurement(y: np.ndarray, t: float, faults) -> np.ndarray:
-    """The measurement as the faulty sensor reports it at time t."""
+def corrupt_measurement(y: np.ndarray, t: float, faults, held: dict | None = None) -> np.ndarray:
+    """The measurement as the faulty sensor reports it at time t. ``held`` (the sensor's own
+    dict) keeps what a ``freeze`` fault repeats: the first reading inside its interval."""
     out = y
-    for f in faults:
+    for i, f in enumerate(faults):
         if not f.active(t) or f.kind == "torque-limit":
+            if held and t < f.t0:
+                held.pop(i, None)  # a rerun from before the fault freezes afresh
             continue
         if out is y:
             out = y.copy()
@@ -126,6 +130,10 @@ def corrupt_measurement(y: np.ndarray, t: float, faults) -> np.ndarray:
             out[f.joint] = np.inf
         elif f.kind == "spike":
             out[f.joint] += f.value
+        elif f.kind == "freeze":
+            if held is None:
+                raise FaultError(f"fault {f.describe()!r}: a frozen reading needs the sensor's memory (held=)")
+            out[f.joint] = held.setdefault(i, float(out[f.joint]))
     return out
 
 

@@ -82,16 +82,32 @@ def summarize(results, bound: float) -> dict:
         m = r["metrics"]
         worst = max(m["rmse_second_half"][k] for k in ("x1", "x3", "x5", "x7"))
         robot = {**r["spec"]["scale"], "payload": r["spec"]["payload_kg"]}
+        counters = m["counters"]
+        attenuation = (m.get("attenuation") or {}).get("run") or {}
         rows.append({"seed": r["spec"]["seed"], "robot": robot, "worst_position_rmse": worst,
                      "finite": m["finite"], "saturation_time_s": m.get("saturation_time_s", 0.0),
-                     "riccati_failures": m["counters"].get("controller_riccati_failures", 0)})
+                     "riccati_failures": counters.get("controller_riccati_failures", 0),
+                     "rejected_or_gated_share": (m.get("measurements") or {}).get("rejected_or_gated_share"),
+                     "on_a_stop": any(counters.get(f"joint{j}_at_limit_updates", 0) for j in range(1, 5)),
+                     "degraded": m.get("degraded"), "degraded_reasons": m.get("degraded_reasons", []),
+                     "gamma2": attenuation.get("gamma2"), "rho2": attenuation.get("rho2"),
+                     "attenuation_holds": attenuation.get("holds")})
     within = [row for row in rows if row["finite"] and row["worst_position_rmse"] <= bound]
     ordered = sorted(rows, key=lambda row: -row["worst_position_rmse"] if row["finite"] else -np.inf)
+    shares = [row["rejected_or_gated_share"] for row in rows if row["rejected_or_gated_share"] is not None]
+    checked = [row for row in rows if row["attenuation_holds"] is not None]
     return {
         "runs": len(rows),
         "bound_rad_or_m": bound,
         "fraction_within_bound": len(within) / len(rows) if rows else 0.0,
         "median_worst_position_rmse": float(np.median([r["worst_position_rmse"] for r in rows])) if rows else None,
+        "max_worst_position_rmse": float(max(r["worst_position_rmse"] for r in rows)) if rows else None,
+        "nonfinite_runs": sum(not r["finite"] for r in rows),
+        "runs_on_a_stop": sum(r["on_a_stop"] for r in rows),
+        "degraded_runs": sum(bool(r["degraded"]) for r in rows),
+        "max_rejected_or_gated_share": max(shares) if shares else None,
+        "attenuation_checked_runs": len(checked),
+        "attenuation_holds_runs": sum(bool(r["attenuation_holds"]) for r in checked),
         "worst_cases": ordered[:5],
         "all": rows,
     }
@@ -137,7 +153,15 @@ def run_montecarlo(out, runs: int, jobs: int = 1, scheduler=None, seed: int = 0,
              f"Masses x U{MASS_RANGE}, payload U{PAYLOAD_RANGE} kg, friction x U{FRICTION_RANGE}; "
              f"bound: worst 2nd-half position RMSE <= {bound:g} rad or m.", "",
              f"* fraction within the bound: {summary['fraction_within_bound']:.1%}",
-             f"* median worst RMSE: {summary['median_worst_position_rmse']:.3g}", "", "Worst cases:", "",
+             f"* median worst RMSE: {summary['median_worst_position_rmse']:.3g}, "
+             f"largest: {summary['max_worst_position_rmse']:.3g}",
+             f"* runs with a non-finite value: {summary['nonfinite_runs']}; on a joint stop: "
+             f"{summary['runs_on_a_stop']}; degraded (health.py): {summary['degraded_runs']}",
+             "* most measurements rejected or gated in one run: "
+             + ("n/a" if summary["max_rejected_or_gated_share"] is None
+                else f"{summary['max_rejected_or_gated_share']:.3%}"),
+             f"* attenuation bound (eq. 100) holds in {summary['attenuation_holds_runs']} of "
+             f"{summary['attenuation_checked_runs']} runs checked", "", "Worst cases:", "",
              "| seed | worst RMSE | m1..m4 factors | payload kg |", "|---|---|---|---|"]
     for row in summary["worst_cases"]:
         robot = row["robot"]

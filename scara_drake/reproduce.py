@@ -51,6 +51,9 @@ class Plan:
     m2_changes: list
     duration: float
     base: Scenario = field(default_factory=Scenario)
+    studies: bool = False  # the equal-bandwidth comparison and the rho sweep (robustness.py)
+    study_duration: float = 5.0
+    rho_runs: int = 40
 
     @property
     def noise_std(self) -> float:
@@ -67,28 +70,46 @@ class Plan:
             robot = robot.replace(scale=scale)
         return self.base.replace(reference=test, controller=controller, duration_s=self.duration, robot=robot)
 
-    def specs(self) -> list[Run]:
+    def keyed(self) -> list[tuple[str, object, Run]]:
+        """[(section, key, Run)]: "tables" runs (key None: found by their spec), "compare" runs
+        keyed (column, perturbation) and "rho" runs keyed (rho factor, robot index)."""
         out = []
         for variant in self.variants:
             for test in self.tests:
-                out.append(Run.of(self.scenario(variant, test), label=f"{variant}/{test}"))
+                out.append(("tables", None, Run.of(self.scenario(variant, test), label=f"{variant}/{test}")))
             for change in self.m2_changes:
                 if change != 0.0:
-                    out.append(Run.of(self.scenario(variant, M2_TEST, change),
-                                      label=f"{variant}/{M2_TEST}/m2{change:+.0%}"))
+                    out.append(("tables", None, Run.of(self.scenario(variant, M2_TEST, change),
+                                                       label=f"{variant}/{M2_TEST}/m2{change:+.0%}")))
+        if self.studies:
+            from scara_drake.model import ScaraModel
+            from scara_drake.robustness import comparison_specs, rho_specs
+
+            out += [("compare", key, run) for key, run in comparison_specs(self.base, self.study_duration)]
+            out += [("rho", key, run) for key, run in
+                    rho_specs(self.base, ScaraModel(), self.rho_runs, self.study_duration, seed=self.seed)]
         return out
 
+    def specs(self) -> list[Run]:
+        return [run for _, _, run in self.keyed()]
 
-def make_plan(quick: bool = False, variants=None, base: Scenario | None = None) -> Plan:
+
+def make_plan(quick: bool = False, variants=None, base: Scenario | None = None, studies: bool | None = None) -> Plan:
+    """The full reproduction (10 s runs, m2 0..60 % in steps of 10; the studies with 40 Monte
+    Carlo robots of 5 s per rho) or ``quick`` (3 s, m2 0/30/60 %, 3 robots of 3 s). ``studies``
+    defaults to True when every controller is reproduced (no ``variants``)."""
     available = registry.names()
     unknown = [v for v in (variants or []) if v not in available]
     if unknown:
         raise ConfigError(f"unknown controller(s) {', '.join(unknown)}; choose from {', '.join(available)}")
     chosen = list(variants) if variants else available
     base = (base or Scenario()).validate()
+    studies = (not variants) if studies is None else bool(studies)
     if quick:
-        return Plan(chosen, setpoint_names(), [0.0, 0.3, 0.6], duration=3.0, base=base)
-    return Plan(chosen, setpoint_names(), [round(0.1 * k, 1) for k in range(7)], duration=10.0, base=base)
+        return Plan(chosen, setpoint_names(), [0.0, 0.3, 0.6], duration=3.0, base=base, studies=studies,
+                    study_duration=3.0, rho_runs=3)
+    return Plan(chosen, setpoint_names(), [round(0.1 * k, 1) for k in range(7)], duration=10.0, base=base,
+                studies=studies)
 
 
 def _lookup(results, variant, reference, m2=0.0):
@@ -100,13 +121,15 @@ def _lookup(results, variant, reference, m2=0.0):
 
 
 def table_rows(results, plan: Plan, variant: str, kind: str, scale: float):
-    """{row label: {column: value in the table's printed unit}} for one variant."""
+    """{row label: {column: value in the table's printed unit}} for one variant. ``kind`` is a
+    metrics.json key, or ``rmse_m2`` / ``rmse_m2_second_half`` for the m2 sweep."""
     rows = {}
-    if kind == "rmse_m2":
+    if kind.startswith("rmse_m2"):
+        metric = "rmse_second_half" if kind.endswith("second_half") else "rmse"
         for change in plan.m2_changes:
             r = _lookup(results, variant, M2_TEST, change)
             if r:
-                rows[str(int(round(change * 100)))] = {k: _scaled(v, scale) for k, v in r["metrics"]["rmse"].items()}
+                rows[str(int(round(change * 100)))] = {k: _scaled(v, scale) for k, v in r["metrics"][metric].items()}
         return rows
     for i, test in enumerate(plan.tests, start=1):
         r = _lookup(results, variant, test)
@@ -151,39 +174,55 @@ def write_table(out_dir: Path, stem: str, caption: str, rows: dict, paper: dict 
     return md
 
 
+#: the paper's H-infinity tables (I-V) are shown a second time for the printed law
+PRINTED_LAW = "hinf-printed"
+
+
+def _paper_table(results, plan, tables_dir, number, variant, reference_dir, stem_prefix=""):
+    """{number: markdown, number + 0.5: the 2nd-half reading} of one paper table for ``variant``."""
+    fname, _, kind, scale, caption = PAPER_TABLES[number]
+    paper = read_paper_table(fname, reference_dir)
+    stem = stem_prefix + Path(fname).stem.replace("paper_", "")
+    who = f" - {variant}" if stem_prefix else ""
+    row_title = "m2 change %" if kind == "rmse_m2" else "test"
+    out = {number: write_table(tables_dir, stem, f"Table {ROMAN[number]}{who}: {caption} (ours / paper (ratio))",
+                               table_rows(results, plan, variant, kind, scale), paper, row_title)}
+    if kind in ("rmse", "rmse_m2"):  # the printed values look like post-transient errors: show that reading too
+        second = "rmse_second_half" if kind == "rmse" else "rmse_m2_second_half"
+        out[number + 0.5] = write_table(
+            tables_dir, stem + "_second_half",
+            f"Table {ROMAN[number]}{who}, our RMSE over the second half of each run (ours / paper (ratio))",
+            table_rows(results, plan, variant, second, scale), paper, row_title)
+    return out
+
+
 def write_tables(results, plan: Plan, out_dir: Path, reference_dir=None):
+    """(paper tables of the default controllers {number: md}, the same H-infinity tables for the
+    printed law {number: md}, the other controllers' tables {(variant, kind): md})."""
     tables_dir = ensure_writable_dir(out_dir / "tables")
-    markdown = {}
-    for number, (fname, variant, kind, scale, caption) in PAPER_TABLES.items():
-        if variant not in plan.variants:
-            continue
-        rows = table_rows(results, plan, variant, kind, scale)
-        paper = read_paper_table(fname, reference_dir)
-        title = f"Table {ROMAN[number]}: {caption} (ours / paper (ratio))"
-        row_title = "m2 change %" if kind == "rmse_m2" else "test"
-        markdown[number] = write_table(tables_dir, Path(fname).stem.replace("paper_", ""), title, rows, paper,
-                                       row_title)
-        if kind == "rmse":  # the printed values look like post-transient errors: show that reading too
-            rows2 = table_rows(results, plan, variant, "rmse_second_half", scale)
-            markdown[number + 0.5] = write_table(
-                tables_dir, Path(fname).stem.replace("paper_", "") + "_second_half",
-                f"Table {ROMAN[number]}, our RMSE over the second half of each run (ours / paper (ratio))",
-                rows2, paper, row_title)
+    markdown, printed = {}, {}
+    for number, (_, variant, _, _, _) in PAPER_TABLES.items():
+        if variant in plan.variants:
+            markdown.update(_paper_table(results, plan, tables_dir, number, variant, reference_dir))
+        if variant == "hinf" and PRINTED_LAW in plan.variants:
+            printed.update(_paper_table(results, plan, tables_dir, number, PRINTED_LAW, reference_dir,
+                                        stem_prefix="printed_law_"))
     extra = {}
-    kinds = [("rmse", 1e-3, "tracking RMSE x 1e-3"), ("rmse_m2", 1e-3, "RMSE x 1e-3, m2 changed (setpoint3)"),
+    kinds = [("rmse", 1e-3, "tracking RMSE x 1e-3"), ("rmse_second_half", 1e-3, "tracking RMSE x 1e-3, 2nd half"),
+             ("rmse_m2_second_half", 1e-3, "RMSE x 1e-3, 2nd half, m2 changed (setpoint3)"),
              ("estimation_rmse", 1e-5, "KF estimation RMSE x 1e-5"),
              ("convergence_time_s", 1.0, "convergence time [s]"),
              ("energy_share_percent", 1.0, "actuator energy [%]")]
     for variant in plan.variants:
-        if variant in ("hinf", "flatness"):
+        if variant in ("hinf", "flatness", PRINTED_LAW):
             continue
         for kind, scale, caption in kinds:
             rows = table_rows(results, plan, variant, kind, scale)
             if rows:
-                row_title = "m2 change %" if kind == "rmse_m2" else "test"
+                row_title = "m2 change %" if kind.startswith("rmse_m2") else "test"
                 extra[(variant, kind)] = write_table(tables_dir, f"{variant}_{kind}", f"{variant}: {caption}",
                                                      rows, None, row_title)
-    return markdown, extra
+    return markdown, printed, extra
 
 
 def _max_or_unsettled(rows):
@@ -284,18 +323,22 @@ def _check_outputs(out, doc, plan: Plan, figures: bool, figure_format: str) -> N
 
 def run_reproduce(out, quick: bool = False, jobs: int = 1, scheduler=None, variants=None, use_cache=True,
                   reference_dir=None, doc=None, progress=print, figures: bool = True, base: Scenario | None = None,
-                  bar: bool | None = None, figure_format: str = "png"):
+                  bar: bool | None = None, figure_format: str = "png", studies: bool | None = None):
     """Everything ``scara-drake reproduce`` does; returns a summary dictionary.
 
     ``out=None`` writes into a temporary folder (the benchmark's use); ``progress=None``
-    prints nothing; ``bar`` as in :func:`~scara_drake.executor.run_all`. The output paths and
-    one scenario per controller (built in this process) are checked before any run."""
+    prints nothing; ``bar`` as in :func:`~scara_drake.executor.run_all`; ``studies`` as in
+    :func:`make_plan`. The output paths and one scenario per controller (built in this process)
+    are checked before any run."""
+    from scara_drake.claims import paper_claims
     from scara_drake.experiments import preflight
+    from scara_drake.model import ScaraModel
     from scara_drake.plots import FIGURE_FORMATS
+    from scara_drake.robustness import comparison_table, plot_rho_sweep, rho_sweep
 
     if figure_format not in FIGURE_FORMATS:
         raise ConfigError(f"figure format {figure_format!r}: choose one of {', '.join(FIGURE_FORMATS)}")
-    plan = make_plan(quick=quick, variants=variants, base=base)
+    plan = make_plan(quick=quick, variants=variants, base=base, studies=studies)
     reference_dir = tables_dir(reference_dir)  # a missing folder fails before the runs, not after
     _check_outputs(out, doc, plan, figures, figure_format)
     if scheduler:
@@ -308,14 +351,32 @@ def run_reproduce(out, quick: bool = False, jobs: int = 1, scheduler=None, varia
         out = tempfile.mkdtemp(prefix="scara_reproduce_")
     out = ensure_writable_dir(out)
     cache = ResultCache(out / "cache") if use_cache else None
+    keyed = plan.keyed()
     start = time.perf_counter()
-    results = run_all(plan.specs(), cache=cache, jobs=jobs, scheduler=scheduler, progress=progress, bar=bar)
+    results = run_all([run for _, _, run in keyed], cache=cache, jobs=jobs, scheduler=scheduler, progress=progress,
+                      bar=bar)
     wall = time.perf_counter() - start
-    markdown, extra = write_tables(results, plan, out, reference_dir)
-    paths = write_figures(results, plan, out, figure_format=figure_format) if figures else []
-    comparison = comparison_rows(results, plan)
+    sections = {"tables": [], "compare": [], "rho": []}
+    for (section, key, _), result in zip(keyed, results):
+        sections[section].append(result if key is None else (key, result))
+    tables = sections["tables"]
+    markdown, printed, extra = write_tables(tables, plan, out, reference_dir)
+    paths = write_figures(tables, plan, out, figure_format=figure_format) if figures else []
+    comparison = comparison_rows(tables, plan)
+    model = ScaraModel()
+    studies_out = {}
+    if plan.studies:
+        studies_out["compare"] = comparison_table(sections["compare"])
+        studies_out["rho"] = rho_sweep(sections["rho"], model)
+        if figures and studies_out["rho"]:
+            paths.append(plot_rho_sweep(studies_out["rho"], ensure_writable_dir(out / "figures") / "rho_sweep",
+                                        figure_format))
+    claims = paper_claims(lambda v, t, m2=0.0: _lookup(tables, v, t, m2), plan.tests, plan.m2_changes, M2_TEST,
+                          compare=studies_out.get("compare"), rho_rows=studies_out.get("rho"),
+                          noise_std=plan.noise_std, effort_limits=model.params.effort_limit)
     doc_path = Path(doc) if doc else out / "REPRODUCTION.md"
-    atomic_write_text(doc_path, render(plan, markdown, extra, comparison, out, doc_path.parent, wall, quick,
-                                       reference_dir.is_dir(), figure_format=figure_format))
+    atomic_write_text(doc_path, render(plan, markdown, printed, extra, comparison, out, doc_path.parent, wall, quick,
+                                       reference_dir.is_dir(), figure_format=figure_format, claims=claims,
+                                       studies=studies_out, model=model))
     return {"out": out, "doc": doc_path, "runs": len(results), "wall_s": wall, "figures": len(paths),
-            "tables": sorted(markdown), "comparison": comparison}
+            "tables": sorted(markdown), "comparison": comparison, "claims": claims, "studies": studies_out}

@@ -5,6 +5,8 @@ from __future__ import annotations
 import os
 from datetime import datetime, timezone
 
+from scara_drake import registry
+from scara_drake.claims import claims_markdown
 from scara_drake.paper_tables import PAPER_TABLES
 
 
@@ -12,8 +14,82 @@ def _rel(path, doc_dir):
     return os.path.relpath(path, doc_dir).replace(os.sep, "/")
 
 
-def render(plan, markdown: dict, extra: dict, comparison: dict, out, doc_dir, wall_s: float, quick: bool,
-           have_paper: bool, figure_format: str = "png") -> str:
+def _g(v, digits=3):
+    return "-" if v is None else f"{v:.{digits}g}"
+
+
+def tuning_lines(model) -> list[str]:
+    """The one place the gains are stated (they come from scara_drake/tuning.py)."""
+    from scara_drake.tuning import WN, ZETA, computed_torque_gains, flatness_gains, hinf_tuning
+
+    t = hinf_tuning(model)
+    kp, kd = computed_torque_gains()
+    k1, k2 = flatness_gains()
+    q = ", ".join(f"{v:.4g}" for v in t.Q)
+    return [
+        f"Every controller is tuned to the same closed loop at mid-range joint positions: natural frequency "
+        f"wn = {WN:g} rad/s and damping zeta = {ZETA:g} per joint, derived from the gain each one actually "
+        "applies (`scara_drake/tuning.py`):",
+        "",
+        f"* `hinf`, `hinf-nominal`: the Riccati equation of cost (80) (ERRATA E26) on the acceleration-normalized "
+        f"plant, Q = diag({q}) (fitted so that A - B K has wn, zeta per joint), rho = {t.rho:.4g} = {t.margin:g} x "
+        f"the smallest rho feasible along the eight references ({t.rho_envelope:.4g}; at rest at mid-range "
+        f"{t.rho_min_mid:.4g}): the paper's rule (section 7.1) with a stated margin; linearized at u_ref (E27).",
+        "* `hinf-printed`: eq. (82) as printed (factor 2), R = (2 q_p / wn^4) M^-T M^-1 at mid-range, "
+        "Q = diag(100, 1) per joint, rho = 20, u = -K e: half the stiffness its weights design (E26).",
+        f"* `computed-torque`: Kp = {kp:g} 1/s^2, Kd = {kd:g} 1/s on the model's M, C, G.",
+        f"* `flatness`: two loops with K1 = {k1:g}, K2 = {k2:g} 1/s (the roots of s^2 + 2 zeta wn s + wn^2).",
+        "* `pd`: Kp = wn^2 M(q_mid), Kd = 2 zeta wn M(q_mid) - diag(b) (matrix gains: a decentralized PD "
+        "would leave a 1 rad/s mode through M^-1's coupling).",
+        "* `lqr`: the H-infinity design with rho -> infinity and its own Q fitted to the same wn, zeta.",
+        "",
+    ]
+
+
+def _study_lines(studies, out, doc_dir, figure_format):
+    lines = []
+    compare = studies.get("compare")
+    if compare:
+        cols = list(next(iter(compare.values())).keys())
+        lines += ["## Robustness at equal bandwidth: H-infinity and computed torque, with and without the observer",
+                  "",
+                  "setpoint3, worst 2nd-half position RMSE [rad or m]. *Observer*: the filter's estimate of the "
+                  "robot's parameters (p1..p5 and the frictions, through the regressor) used by the controller's "
+                  "model; without it both controllers keep the nominal model and the paper's 8-state filter. "
+                  "Heavy corner: masses x 1.6, frictions x 1.5, 2 kg payload.", "",
+                  "| robot | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
+        for name, row in compare.items():
+            lines.append(f"| {name} | " + " | ".join(_g(row.get(c)) for c in cols) + " |")
+        lines.append("")
+    rho_rows = studies.get("rho")
+    if rho_rows:
+        lines += ["## What the H-infinity term buys: the rho sweep", "",
+                  f"The same {rho_rows[0]['runs']} Monte Carlo robots (masses x U(0.4, 1.6), payload U(0, 2) kg, "
+                  "frictions x U(0.5, 1.5); setpoint3) under `hinf` at each rho, the tuned Q kept. The gain "
+                  "distance is |K(rho) - K_LQR| / |K_LQR| of the torque gain at mid-range.", "",
+                  f"![rho sweep]({_rel(out / 'figures' / f'rho_sweep.{figure_format}', doc_dir)})", "",
+                  "| rho | rho / smallest feasible | gain distance from LQR | within "
+                  f"{rho_rows[0]['bound']:g} | median worst RMSE | largest | rho back-offs | degraded runs |",
+                  "|---|---|---|---|---|---|---|---|"]
+        for r in rho_rows:
+            lines.append(f"| {r['rho']:.4g} | {r['rho_factor']:g} | {r['gain_distance_from_lqr']:.3g} | "
+                         f"{r['fraction_within_bound']:.0%} | {r['median_worst_rmse']:.3g} | {r['max_worst_rmse']:.3g} | "
+                         f"{r['rho_backoff_share']:.2%} | {r['degraded_runs']} |")
+        default = next((r for r in rho_rows if r["rho_factor"] == 1.2), None)
+        if default:
+            lines += ["", f"At the default rho ({default['rho']:.4g}) this is the Monte Carlo of the default "
+                      f"controller: {default['fraction_within_bound']:.0%} of {default['runs']} robots within "
+                      f"{default['bound']:g}, median worst 2nd-half RMSE {default['median_worst_rmse']:.3g}, largest "
+                      f"{default['max_worst_rmse']:.3g}, {default['nonfinite_runs']} non-finite. The larger study: "
+                      "`scara-drake montecarlo --runs 200 --jobs 2 --duration 5 --bound 1e-3`."]
+        lines.append("")
+    return lines
+
+
+def render(plan, markdown: dict, printed: dict, extra: dict, comparison: dict, out, doc_dir, wall_s: float,
+           quick: bool, have_paper: bool, figure_format: str = "png", claims=None, studies=None, model=None) -> str:
+    studies = studies or {}
+    described = "\n".join(f"| `{name}` | {registry.get(name).description} |" for name in plan.variants)
     lines = [
         "# Reproduction of Rigatos et al. (2023), Tables I-X",
         "",
@@ -21,6 +97,10 @@ def render(plan, markdown: dict, extra: dict, comparison: dict, out, doc_dir, wa
         + (" --quick" if quick else "") + f"` on {datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC "
         f"in {wall_s:.0f} s of wall time ({len(plan.specs())} runs; cached runs count zero). Do not edit by hand.",
         "",
+    ]
+    if claims:
+        lines += ["## The paper's claims, measured", "", claims_markdown(claims), ""]
+    lines += [
         "## Setup",
         "",
         f"* Runs: {len(plan.tests)} setpoint tests (`scara_drake/data/setpoints.json`) of {plan.duration:g} s, "
@@ -28,26 +108,43 @@ def render(plan, markdown: dict, extra: dict, comparison: dict, out, doc_dir, wa
         "`scara_drake/models/scara.urdf` (Cobra 600 class, the project's assumption: the paper's ref. [2] "
         "parameters are not available).",
         f"* m2 sweep (Tables II, VII): the real m2 is changed by {', '.join(f'{c:.0%}' for c in plan.m2_changes)} "
-        "on setpoint3 while controllers and filter keep the nominal model; the paper's 0 % row equals its "
-        "Table I test 3 (up to the misprints of ERRATA E25).",
-        "* Controllers, all with the H-infinity Kalman filter in the loop: `hinf` = the paper's printed law "
-        "u = -K e (eq. 81); `hinf-ff` = u = u_ref - K e (the project's default, ERRATA E20); `flatness` = "
-        "eq. (114)-(115); baselines `computed-torque`, `lqr`, `pd`.",
+        "on setpoint3 while the controllers' nominal model stays; the paper's 0 % row equals its Table I test 3 "
+        "in most columns (ERRATA E25).",
         "* Units as printed: RMSE x 1e-3, KF RMSE x 1e-5, seconds, percent. Each cell is *ours / paper "
-        "(ratio)*. RMSE is over the whole run, from the offset start (metrics.py; README 'Metrics').",
+        "(ratio)*. Every table of RMSE comes twice: over the whole run (from the offset start) and over the "
+        "second half, after the initial transient (metrics.py; README 'Metrics'). Convergence time: the first "
+        "time after which the error stays inside its band (5 % of its largest value, with a floor), from the "
+        "initial offset; `unsettled` if it never does.",
+        "* Controllers, all with the H-infinity Kalman filter in the loop:",
+        "",
+        "| name | what it is |",
+        "|---|---|",
+        described,
         "",
     ]
+    if model is not None:
+        lines += ["### Tuning", ""] + tuning_lines(model)
     if not have_paper:
-        lines += ["*The printed tables (../shared/reference) were not found: only our values are shown.*", ""]
-    lines += ["## The paper's tables", ""]
+        lines += ["*The printed tables were not found: only our values are shown.*", ""]
+    lines += ["## The paper's tables: the default controllers", "",
+              "Tables I-V are the default H-infinity controller `hinf`, Tables VI-X `flatness`; the printed law "
+              "has its own section below.", ""]
     for number in sorted(markdown):
         lines += [markdown[number], ""]
         variant = PAPER_TABLES[int(number)][1]
         if number in (1.5, 6.5):
             lyapunov = out / "figures" / variant / f"lyapunov_all_tests.{figure_format}"
-            lines += [f"Figures: [{variant} per test]({_rel(out / 'figures' / variant, doc_dir)}/), "
-                      f"[Lyapunov functions]({_rel(lyapunov, doc_dir)}).",
-                      ""]
+            lines += [f"Figures: [{variant}, all 8 tests]({_rel(out / 'figures' / variant, doc_dir)}/), "
+                      f"[Lyapunov functions]({_rel(lyapunov, doc_dir)}).", ""]
+    lines += _study_lines(studies, out, doc_dir, figure_format)
+    if printed:
+        lines += ["## The printed law (`hinf-printed`: eq. 81-82 as printed)", "",
+                  "u = -K e with the printed eq. (82): no feedforward, so the feedback alone holds the quill "
+                  "against gravity and it comes to rest on its lower stop (ERRATA E20); half the designed stiffness "
+                  "(E26); linearized at u(t - Ts) (E27).", ""]
+        for number in sorted(printed):
+            lines += [printed[number], ""]
+        lines += [f"Figures: [hinf-printed, all 8 tests]({_rel(out / 'figures' / 'hinf-printed', doc_dir)}/).", ""]
     lines += ["## Who wins where", "",
               f"![comparison]({_rel(out / 'figures' / f'comparison_rmse_second_half.{figure_format}', doc_dir)})", ""]
     if comparison:
@@ -67,23 +164,19 @@ def render(plan, markdown: dict, extra: dict, comparison: dict, out, doc_dir, wa
         "* **Setpoints and parameters are not the paper's.** The paper prints neither its setpoints (only "
         "figures) nor its parameters (its ref. [2]); ours are documented assumptions, so only orders of "
         "magnitude and trends compare.",
-        "* **The RMSE includes the initial transient.** Every test starts off its reference so that "
-        "convergence shows; a 0.1-0.8 rad initial error alone gives whole-run RMSEs of ~1e-2 rad, i.e. "
-        "~10 in the tables' x 1e-3 unit, while the printed values are 1e-4 to 1 (x 1e-3). The printed "
-        "values cannot include such transients (the paper's figures show them), so they are closer to our "
-        "second-half RMSE, which the comparison table and `metrics.json` report.",
-        "* **The printed law u = -K e cannot hold the quill** (ERRATA E20): under `hinf` the quill sags by "
-        "~0.2 m and its RMSE dominates Tables I-II; `hinf-ff` adds the reference's own input u* that the "
-        "paper's derivation (eq. 72-76) assumes, and tracks every joint.",
-        "* **Robustness to m2.** The paper reports almost no change up to +60 %; our proportional loops with "
-        "a nominal feedforward and a nominal filter model degrade visibly (Tables II, VII and the `*_rmse_m2` "
-        "tables), as a linear analysis of a constant torque error predicts.",
+        "* **The whole-run RMSE includes the initial transient.** Every test starts off its reference so that "
+        "convergence shows; a 0.1-0.8 rad initial error alone gives whole-run RMSEs of ~1e-2 rad, i.e. ~10 in the "
+        "tables' x 1e-3 unit, while the printed values are 1e-4 to 1 (x 1e-3). The printed values cannot include "
+        "such transients (the paper's figures show them), so they compare with our second-half tables.",
+        "* **Robustness to m2.** Table II (H-infinity) moves by less than 4 % per cell up to +60 %; Table VII "
+        "(flatness) grows by 32-84 %. Without the observer a loop at 10 rad/s on the nominal model degrades by "
+        "orders of magnitude after the transient (the 2nd-half tables of `hinf-nominal`); with the parameter "
+        "estimate the default controller stays within the table above.",
         "* **Noise and sampling** are not printed in the paper; ours (1e-5, 1 ms) set the floor of the "
-        "estimation RMSE (Tables III, VIII): ~4e-6 on positions and ~5e-4 on velocities.",
+        "estimation RMSE (Tables III, VIII).",
         "* **Energy shares** are dominated by the quill (gravity) in every controller, as in the paper's "
         "Tables V and X.",
-        "* **Convergence time** is defined in `scara_drake/metrics.py` (the last time the error leaves a "
-        "band of 5 % of its largest value); the paper does not define its own.",
+        "* **Convergence time** is not defined in the paper; ours is stated in the setup.",
         "",
     ]
     return "\n".join(lines)

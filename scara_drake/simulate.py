@@ -16,8 +16,10 @@ import numpy as np
 
 from scara_drake.closed_loop import build_closed_loop
 from scara_drake.errors import ScenarioError
+from scara_drake.health import assess
 from scara_drake.io import atomic_savez, atomic_write_json, atomic_write_text, ensure_writable_dir
 from scara_drake.metrics import compute_metrics
+from scara_drake.model import ScaraModel
 from scara_drake.plots import plot_result
 from scara_drake.systems.joint_limits import limit_counts
 
@@ -42,6 +44,7 @@ class SimulationResult:
     wall_time_s: float = 0.0
     scenario_yaml: str = ""
     events: tuple = ()  # the reference's step times (Trajectory.events)
+    attenuation: dict | None = None  # eq. (100) on this run (H-infinity controllers): attenuation.py
 
     def metrics(self) -> dict:
         m = compute_metrics(self.t, self.x, self.x_hat, self.x_ref, self.u, self.events)
@@ -54,6 +57,10 @@ class SimulationResult:
         duration = float(self.t[-1] - self.t[0] + (self.t[1] - self.t[0])) if len(self.t) > 1 else 0.0
         m["realtime_factor"] = duration / self.wall_time_s if self.wall_time_s > 0 else None
         m["finite"] = bool(all(np.all(np.isfinite(a)) for a in (self.x, self.x_hat, self.u, self.V)))
+        health = assess(self.counters, len(self.t))
+        m["measurements"] = health.pop("measurements")
+        m["degraded"], m["degraded_reasons"] = health["degraded"], health["reasons"]
+        m["attenuation"] = self.attenuation
         m["config"] = dict(self.config)
         return m
 
@@ -138,12 +145,14 @@ def simulate(scenario=None, *, controller=None, reference=None, meshcat=None, ou
     if loop.station.joint_limits is not None:
         params = loop.station.nominal_params
         counters.update(limit_counts(x[:n, 0::2], params.q_lower, params.q_upper))
+    bound = _attenuation(loop, times[:n], x[:n], x_ref[:n], u[1:n + 1], V[1:n + 1, 0])
     label = sc.controller if controller is None or isinstance(controller, str) else controller.get_name()
     config = {**sc.to_dict(), "controller": label, "reference": loop.trajectory.name, "duration_s": n * sc.Ts}
     result = SimulationResult(
         t=times[:n], x=x[:n], x_hat=x_hat[:n], x_ref=x_ref[:n], u=u[1:n + 1], V=V[1:n + 1, 0],
         counters=counters, wall_time_s=wall, config=config,
-        scenario_yaml=sc.replace(duration_s=n * sc.Ts).to_yaml(), events=loop.trajectory.events())
+        scenario_yaml=sc.replace(duration_s=n * sc.Ts).to_yaml(), events=loop.trajectory.events(),
+        attenuation=bound)
     if out is not None:
         result.save(out, figures=figures)
         if meshcat is not None:
@@ -151,3 +160,17 @@ def simulate(scenario=None, *, controller=None, reference=None, meshcat=None, ou
     return result
 
 
+
+
+def _attenuation(loop, t, x, x_ref, u, V):
+    """Eq. (100) on the run, for a controller with the H-infinity weights on every state (None
+    otherwise): the disturbance is the true robot's mismatch with the controller's nominal
+    model plus the sensor's noise."""
+    c = loop.controller
+    Q, rho = getattr(c, "Q", None), getattr(c, "rho", None)
+    if Q is None or rho is None or np.shape(Q) != (8, 8):
+        return None
+    from scara_drake.attenuation import attenuation
+
+    noise = loop.sensor.noise_samples(len(t)) if hasattr(loop.sensor, "noise_samples") else None
+    return attenuation(t, x, x_ref, u, V, Q, rho, loop.model, ScaraModel(loop.station.true_params), noise)

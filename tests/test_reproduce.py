@@ -2,6 +2,7 @@
 the cache and resuming."""
 
 import csv
+import re
 import subprocess
 import sys
 
@@ -19,7 +20,7 @@ VARIANTS = ["hinf", "flatness", "hinf-printed"]
 def quick(tmp_path_factory):
     out = tmp_path_factory.mktemp("reproduce")
     proc = subprocess.run([sys.executable, "-m", "scara_drake", "reproduce", "--out", str(out), "--quick",
-                           "--jobs", "2", "--variants", ",".join(VARIANTS)],
+                           "--jobs", "2", "--variants", ",".join(VARIANTS), "--studies"],
                           capture_output=True, text=True, timeout=1800)
     assert proc.returncode == 0, proc.stderr[-2000:]
     return out, proc
@@ -61,8 +62,11 @@ def test_every_table_has_its_shape_units_and_sane_values(quick):
             assert ours.max() <= 3.0  # a quick run lasts 3 s
     # units: RMSE is printed x 1e-3. Under the printed law the quill rests on its lower stop,
     # 0.05-0.18 m below the references: its RMSE must read 50-200 (measured median 119)
-    quill = [float(r["ours"]) for r in _rows(out / "tables" / "hinf-printed_rmse.csv") if r["column"] == "x5"]
+    printed = out / "tables" / "printed_law_table01_hinf_rmse_nominal.csv"
+    quill = [float(r["ours"]) for r in _rows(printed) if r["column"] == "x5"]
     assert 50 < np.median(quill) < 200
+    # the m2 tables come with their 2nd-half reading (issue #11)
+    assert len(_rows(out / "tables" / "table02_hinf_rmse_m2_change_second_half.csv")) == 3 * 8
 
 
 @pytest.mark.slow
@@ -70,6 +74,13 @@ def test_markdown_and_document(quick):
     out, proc = quick
     text = (out / "REPRODUCTION.md").read_text()
     assert "Table I:" in text and "Why our numbers differ" in text
+    # the claims table leads, every claim with a verdict; the printed law has its own section
+    claims = text[text.index("## The paper's claims, measured"):text.index("## Setup")]
+    assert claims.count("| **") == 9 and "not measured" not in claims
+    assert "## The printed law" in text and "### Tuning" in text and "rho = 32.34" in text
+    assert "## What the H-infinity term buys: the rho sweep" in text
+    assert "## Robustness at equal bandwidth" in text
+    assert (out / "figures" / "rho_sweep.png").stat().st_size > 10_000
     assert "T1, T2, T3, T4, T5" in proc.stdout
     md = (out / "tables" / "table01_hinf_rmse_nominal.md").read_text()
     assert md.count("\n| ") == 9  # header + 8 tests
@@ -81,13 +92,15 @@ def test_markdown_and_document(quick):
 @pytest.mark.slow
 def test_rerun_uses_the_cache_and_progress_lines(quick):
     out, proc = quick
-    n = proc.stdout.count("] ")
-    assert n >= 10 * len(VARIANTS)  # one progress line per finished run
+    total = int(re.search(r"0/(\d+) runs already in the cache, (\d+) to run", proc.stdout).group(1))
+    # 10 table runs per controller, 16 comparison runs, 6 rho x 3 robots (identical scenarios run once)
+    assert 10 * len(VARIANTS) + 16 + 18 - 2 <= total <= 10 * len(VARIANTS) + 16 + 18
+    assert proc.stdout.count("] ") == total  # one progress line per finished run
     again = subprocess.run([sys.executable, "-m", "scara_drake", "reproduce", "--out", str(out), "--quick",
-                            "--jobs", "2", "--variants", ",".join(VARIANTS), "--no-figures"],
+                            "--jobs", "2", "--variants", ",".join(VARIANTS), "--no-figures", "--studies"],
                            capture_output=True, text=True, timeout=600)
     assert again.returncode == 0
-    assert f"{10 * len(VARIANTS)}/{10 * len(VARIANTS)} runs already in the cache, 0 to run" in again.stdout
+    assert f"{total}/{total} runs already in the cache, 0 to run" in again.stdout
 
 
 def test_interrupted_sweep_resumes(tmp_path):

@@ -55,4 +55,9 @@ def run(args) -> int:
           f"{s['bound_rad_or_m']:g}; median worst RMSE {s['median_worst_position_rmse']:.3g}"
           + (f"; worst {worst['worst_position_rmse']:.3g} (seed {worst['seed']})" if worst else "")
           + f"; wrote {args.out}/montecarlo.json and montecarlo.md")
+    share = s["max_rejected_or_gated_share"]
+    print(f"non-finite runs {s['nonfinite_runs']}, on a joint stop {s['runs_on_a_stop']}, degraded "
+          f"{s['degraded_runs']}; most measurements rejected or gated in a run: "
+          + ("n/a" if share is None else f"{share:.3%}")
+          + f"; attenuation bound holds in {s['attenuation_holds_runs']}/{s['attenuation_checked_runs']}")
     return 0

@@ -23,6 +23,12 @@ def add_parser(sub):
                    help="where to write REPRODUCTION.md (default OUT/REPRODUCTION.md)")
     p.add_argument("--paper-tables", type=name_text, default=None,
                    help="folder of the printed tables (default: the copy shipped with the package)")
+    studies = p.add_mutually_exclusive_group()
+    studies.add_argument("--studies", dest="studies", action="store_true", default=None,
+                         help="also run the robustness studies (equal-bandwidth comparison, rho sweep); the default "
+                              "without --variants")
+    studies.add_argument("--no-studies", dest="studies", action="store_false",
+                         help="only the tables of the controllers")
     p.add_argument("--no-figures", action="store_true")
     p.add_argument("--figure-format", default="png", choices=("png", "svg", "pdf"),
                    help="format of the figures (default png)")
@@ -46,11 +52,14 @@ def run(args) -> int:
     summary = run_reproduce(args.out, quick=args.quick, jobs=args.jobs, scheduler=args.scheduler,
                             variants=variants, use_cache=not args.no_cache, reference_dir=args.paper_tables,
                             doc=args.doc, progress=lambda line: print(line, flush=True),
-                            figures=not args.no_figures, base=base, figure_format=args.figure_format)
+                            figures=not args.no_figures, base=base, figure_format=args.figure_format,
+                            studies=args.studies)
     printed = ", ".join(f"T{n}" for n in summary["tables"] if n == int(n))
     print(f"scara-drake reproduce: {summary['runs']} runs in {summary['wall_s']:.1f} s; "
           + (f"tables {printed} beside the paper's" if printed else "tables (the paper prints none for these "
              "controllers: hinf and flatness have paper columns)")
           + f" in {summary['out'] / 'tables'}; "
           f"{summary['figures']} figures; {summary['doc']}")
+    for claim in summary["claims"]:
+        print(f"claim: {claim['claim']}: {claim['holds']} ({claim['measured']})")
     return 0

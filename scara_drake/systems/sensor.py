@@ -15,7 +15,8 @@ class PositionSensor(LeafSystem):
     Input ``plant_state`` (8, Drake's [q; v] order); output ``y`` (4). The noise is
     white Gaussian with standard deviation ``noise_std`` (scalar or one per joint), held
     over each sampling interval k = floor(t / Ts), then corrupted by the injected sensor
-    faults (``faults``, :mod:`scara_drake.faults`). Sample k is a pure function of
+    faults (``faults``, :mod:`scara_drake.faults`; a ``freeze`` repeats the first reading inside
+    its interval, the one stateful fault). Otherwise sample k is a pure function of
     ``(seed, k)`` (drawn in blocks of 4096 from a generator seeded with (seed, block)), so
     results do not depend on how often or in which order the port is evaluated.
     """
@@ -33,6 +34,7 @@ class PositionSensor(LeafSystem):
         self.Ts = float(Ts)
         self.faults = [f for f in faults if f.kind != "torque-limit"]
         self._blocks = {}
+        self._held = {}  # what a freeze fault repeats (its first reading), by fault index
         self._state = self.DeclareVectorInputPort("plant_state", 8)
         self.DeclareVectorOutputPort("y", BasicVector(4), self._calc_y,
                                      prerequisites_of_calc={self.time_ticket(),
@@ -50,6 +52,14 @@ class PositionSensor(LeafSystem):
             self._blocks = {block: table}  # keep one block: memory stays bounded
         return table[offset]
 
+    def noise_samples(self, n: int) -> np.ndarray:
+        """(n, 4): n(0) .. n(n - 1), the same values as :meth:`noise` (for replaying a run)."""
+        if not self.noise_std.any():
+            return np.zeros((n, 4))
+        blocks = [np.random.default_rng([self.seed, b]).standard_normal((_BLOCK, 4)) * self.noise_std
+                  for b in range((n + _BLOCK - 1) // _BLOCK)]
+        return np.concatenate(blocks)[:n]
+
     def sample_index(self, t: float) -> int:
         return int(np.floor(t / self.Ts + 1e-6))
 
@@ -58,5 +68,5 @@ class PositionSensor(LeafSystem):
         k = self.sample_index(context.get_time())
         y = q + self.noise(k)
         if self.faults:
-            y = corrupt_measurement(y, k * self.Ts, self.faults)  # faults act per sample, too
+            y = corrupt_measurement(y, k * self.Ts, self.faults, self._held)  # faults act per sample, too
         output.SetFromVector(y)
