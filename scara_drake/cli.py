@@ -26,7 +26,8 @@ from scara_drake.errors import ScaraError
 from scara_drake.io import describe_os_error, forget_created_dirs, remove_created_dirs
 
 #: subcommand modules under scara_drake.commands, in the order ``--help`` lists them
-COMMANDS = ("check_model", "scenarios", "simulate", "cycle", "bench", "reproduce", "montecarlo", "diagrams", "meshcat")
+COMMANDS = ("check_model", "scenarios", "simulate", "cycle", "bench", "reproduce", "montecarlo", "tune", "diagrams",
+            "meshcat")
 
 #: exit code after Ctrl-C or SIGTERM (128 + SIGINT, the shell's convention for an interrupt)
 INTERRUPTED = 130

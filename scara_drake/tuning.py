@@ -8,8 +8,9 @@ checks every controller):
 * computed torque: Kp = WN^2, Kd = 2 ZETA WN (e'' + Kd e' + Kp e = 0 on the matched model);
 * flatness in successive loops (eq. 114-115, corrected): (s + K1)(s + K2) = s^2 + 2 ZETA WN s
   + WN^2, i.e. K1 = K2 = WN for ZETA = 1;
-* PD + gravity: Kp_j = WN^2 m_j, Kd_j = 2 ZETA WN m_j - b_j with m_j = 1 / (M^-1)_jj at
-  mid-range (what joint j's own row sees) and b_j its friction, which the PD does not cancel;
+* PD + gravity: Kp = WN^2 M, Kd = 2 ZETA WN M - diag(b) with M = M(q_mid) (matrix gains: the
+  diagonal alone leaves modes at 1 and 32 rad/s through M^-1's coupling), b the friction the
+  PD does not cancel;
 * LQR (fixed gain at mid-range): the H-infinity design below with rho = LQR_RHO (the
   disturbance term 1/rho^2 = 1e-8 vanishes), Q fitted to (WN, ZETA) the same way;
 * H-infinity (the consistent Riccati equation, ERRATA E26): R(q) = M(q)^-T M(q)^-1 scheduled

@@ -50,3 +50,17 @@ def test_the_stored_hinf_tuning_is_this_urdfs(model):
     assert 1.5 < stored.rho / stored.rho_min_mid < 2.0
     x, u = mid_range_point(model)
     assert rho_min_at(model, np.diag(stored.Q), x, u, rtol=1e-4) == pytest.approx(stored.rho_min_mid, rel=1e-3)
+
+
+def test_the_tune_command_states_the_one_bandwidth(cli):
+    """scara-drake tune prints the weights and every controller's modes at mid-range, measured
+    from the gain it applies: 10 rad/s and 1 for each, the printed design ~7.07 (ERRATA E26)."""
+    done = cli("tune")
+    assert done.code == 0, done.err
+    assert "rho = 32.339 = 1.2 x 26.949" in done.out
+    rows = {line.split()[0]: line for line in done.out.splitlines()[6:]}
+    for name in ("hinf", "hinf-nominal", "flatness", "computed-torque", "lqr", "pd"):
+        assert rows[name].count("10.000, 1.000") == 4, rows[name]
+    assert rows["hinf-printed"].count(" 7.0") == 4
+    refused = cli("tune", "--write")
+    assert refused.code == 2 and "--write stores a new fit: give --fit as well" in refused.err
