@@ -32,6 +32,7 @@ _TIME_LABEL = "time t [s]"
 #: the registry's names in words, for titles and legends
 CONTROLLER_TITLES = {
     "hinf": "nonlinear H-infinity",
+    "hinf-nominal": "nonlinear H-infinity on the nominal model",
     "hinf-printed": "H-infinity, the paper's printed law",
     "flatness": "flatness-based",
     "computed-torque": "computed torque",
@@ -51,6 +52,36 @@ def reference_title(name: str) -> str:
     return f"reference {text}"
 
 
+#: a figure line keeps at most this many points: ~2 per pixel column of an 8-inch figure at
+#: 100 dpi, with every bucket's minimum and maximum (a spike survives decimation)
+MAX_LINE_POINTS = 4000
+
+
+def envelope(t, y, max_points: int = MAX_LINE_POINTS):
+    """(t, y) decimated to at most ``max_points``: per bucket of samples its first minimum and
+    maximum, in time order. Short series are returned as they are."""
+    import numpy as np
+
+    t, y = np.asarray(t), np.asarray(y)
+    n = len(t)
+    if n <= max_points:
+        return t, y
+    buckets = max_points // 2
+    edges = np.linspace(0, n, buckets + 1).astype(int)
+    keep = np.empty(2 * buckets, dtype=int)
+    finite = np.where(np.isfinite(y), y, 0.0)
+    for b in range(buckets):
+        lo, hi = edges[b], edges[b + 1]
+        seg = finite[lo:hi]
+        i, j = lo + int(np.argmin(seg)), lo + int(np.argmax(seg))
+        keep[2 * b], keep[2 * b + 1] = min(i, j), max(i, j)
+    return t[keep], y[keep]
+
+
+def _line(ax, t, y, *args, **kwargs):
+    ax.plot(*envelope(t, y), *args, **kwargs)
+
+
 def _save(fig, path):
     fig.tight_layout()
     try:
@@ -63,9 +94,9 @@ def _save(fig, path):
 def plot_states(result, indices, path, title):
     fig, axes = plt.subplots(len(indices), 1, figsize=(8, 2.0 * len(indices)), sharex=True)
     for ax, i in zip(axes, indices):
-        ax.plot(result.t, result.x_ref[:, i], "r", lw=1.2, label="setpoint")
-        ax.plot(result.t, result.x[:, i], "b", lw=1.0, label="real")
-        ax.plot(result.t, result.x_hat[:, i], "g--", lw=0.8, label="estimate")
+        _line(ax, result.t, result.x_ref[:, i], "r", lw=1.2, label="setpoint")
+        _line(ax, result.t, result.x[:, i], "b", lw=1.0, label="real")
+        _line(ax, result.t, result.x_hat[:, i], "g--", lw=0.8, label="estimate")
         ax.set_ylabel(f"{_STATE_WORDS[i]}\n{_STATE_LABELS[i]}", fontsize=8)
         ax.grid(alpha=0.3)
     axes[0].legend(loc="upper right", fontsize=8)
@@ -91,7 +122,7 @@ def plot_result(result, out_dir, label: str = "", figure_format: str = "png") ->
     ]
     fig, axes = plt.subplots(4, 1, figsize=(8, 8), sharex=True)
     for i, ax in enumerate(axes):
-        ax.plot(result.t, result.u[:, i], "b", lw=1.0)
+        _line(ax, result.t, result.u[:, i], "b", lw=1.0)
         ax.set_ylabel(_INPUT_LABELS[i], fontsize=8)
         ax.grid(alpha=0.3)
     axes[0].set_title(f"{title}: control inputs (torques and force)")
@@ -99,17 +130,17 @@ def plot_result(result, out_dir, label: str = "", figure_format: str = "png") ->
     paths.append(_save(fig, out_dir / f"inputs.{ext}"))
     fig, axes = plt.subplots(4, 1, figsize=(8, 8), sharex=True)
     for k, (ax, i) in enumerate(zip(axes, [0, 2, 4, 6])):
-        ax.plot(result.t, result.x[:, i] - result.x_ref[:, i], "b", lw=1.0)
+        _line(ax, result.t, result.x[:, i] - result.x_ref[:, i], "b", lw=1.0)
         ax.set_ylabel(_ERROR_LABELS[k], fontsize=8)
         ax.grid(alpha=0.3)
     axes[0].set_title(f"{title}: tracking errors (real - setpoint)")
     axes[-1].set_xlabel(_TIME_LABEL)
     paths.append(_save(fig, out_dir / f"errors.{ext}"))
     fig, ax = plt.subplots(figsize=(8, 3))
-    ax.plot(result.t, result.V, "b", lw=1.0)
+    _line(ax, result.t, result.V, "b", lw=1.0)
     ax.set_yscale("symlog", linthresh=1e-8)
     ax.set_xlabel(_TIME_LABEL)
-    ax.set_ylabel(r"$V = e^T P e$ (dimensionless)")
+    ax.set_ylabel(r"$V = \frac{1}{2} e^T P e$ (dimensionless)")
     ax.set_title(f"{title}: Lyapunov function")
     ax.grid(alpha=0.3)
     paths.append(_save(fig, out_dir / f"lyapunov.{ext}"))

@@ -270,7 +270,7 @@ def write_figures(results, plan: Plan, out_dir: Path, per_run_variants=("hinf", 
             ax.set_yscale("symlog", linthresh=1e-8)
             ax.set_title(f"Lyapunov function, setpoint test {i}", fontsize=9)
             ax.set_xlabel("time t [s]", fontsize=8)
-            ax.set_ylabel("V = e^T P e (dimensionless)", fontsize=8)
+            ax.set_ylabel("V = 1/2 e^T P e (dimensionless)", fontsize=8)
             ax.grid(alpha=0.3)
             if variant in per_run_variants:
                 written += plot_result(series_to_result(r), ensure_writable_dir(vdir / test),
