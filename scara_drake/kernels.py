@@ -1,66 +1,49 @@
 """Compiled (numba) kernels for the per-sample arithmetic of the filter and the controller.
 
-Everything here is ``@njit(cache=True)`` on float64 arrays and scalars: no Python objects
-in the hot path, no allocation beyond small work arrays. Each kernel equals a numpy/scipy
-path of the project (tests/test_kernels.py checks it to <= 1e-12 relative);
-benchmarks/kernels.py times both in the same run.
+Everything here is ``@njit(cache=True)`` on float64 arrays and scalars. Each kernel equals a
+numpy/scipy path of the project to <= 1e-12 relative (tests/test_kernels.py); the numpy path
+is the reference and stays selectable (``kernels=False`` on the systems, or the environment
+variable ``SCARA_DRAKE_KERNELS=0``, :mod:`scara_drake.fastpath`).
 
-Parameters are explicit, so that a filter can estimate them:
+Parameters are explicit, so that the filter can estimate them:
 
     theta = (p1, p2, p3, p4, p5, b1, b2, b3, b4)      (:func:`theta_from_params`)
 
-with p1..p5 of eq. (2)-(3) (``ScaraParameters.p``) and the viscous friction b1..b4
-(``ScaraParameters.b``); the gravity g is a separate scalar. States are in the paper's
-order x = [q1, v1, q2, v2, q3, v3, q4, v4] (:mod:`scara_drake.state`).
+with p1..p5 of eq. (2)-(3) and the viscous friction b1..b4; the gravity g is a separate
+scalar. States are in the paper's order x = [q1, v1, q2, v2, q3, v3, q4, v4] (eq. 11).
 
-Model (equal to :class:`scara_drake.model.ScaraModel` built from the same parameters):
+Model (= :class:`scara_drake.model.ScaraModel` at the same parameters): ``accelerations``,
+``xdot`` (eq. 13), ``jacobians`` (eq. 16-17), ``inverse_dynamics`` (eq. 1), ``mass_matrix``
+(eq. 2), ``mass_matrix_inverse`` (eq. 4), ``regressor`` (Y theta = M a + C + G + d~),
+``accelerations_theta_jacobian`` (-M^-1 Y), ``rk4_step``; the ``*_d`` variants add a
+generalized disturbance force d to the input. ``augmented_*``: the filter's model on
+z = [x, d, theta].
 
-* ``accelerations(x, u, theta, g)`` (4,), ``xdot(x, u, theta, g)`` (8,),
-  ``jacobians(x, u, theta, g)`` -> (A (8, 8), B (8, 4)); the ``*_d`` variants take a
-  generalized disturbance force d (4,): q'' = M^-1 (u + d - h); d q''/d d = M^-1 = B rows.
-* ``inverse_dynamics(q, v, a, theta, g)`` (4,), ``mass_matrix(q, theta)``,
-  ``mass_matrix_inverse(q, theta)`` (4, 4).
-* ``regressor(q, v, a, g)`` Y (4, 9): Y @ theta = M(q) a + C(q, v) + G + d~(v).
-* ``accelerations_theta_jacobian(x, u, theta, g)`` (4, 9): d q''/d theta = -M^-1 Y(q, v, q'');
-  ``_d`` variant with d.
-* ``rk4_step(x, u, theta, g, h)`` (8,) (= hinf_kalman_filter.rk4_step), ``rk4_step_d``.
+Kalman filter (:class:`~scara_drake.systems.hinf_kalman_filter.HinfKalmanFilter`, eq.
+103-104 with the augmentation, Joseph form, partial update, NIS hold, projection and garrote):
+``kf_config(kf)`` packs the filter's constants, ``kf_step_into(cfg, memory, y, u, out)`` is
+one sample of ``HinfKalmanFilter.step`` + ``for_controller``, for the plain 8-state filter
+and with parameters, forces or both.
 
-Augmented filter state z = [x (8), d (4) if nd, theta (9) if npar] (random walks for the
-appended states): ``augmented_xdot``, ``augmented_rk4_step``, ``augmented_jacobians``
-(A (n, n) with the d and theta columns, B (n, 4)).
+Riccati (A^T P + P A + Q - P S P = 0, S = c B R^-1 B^T - L L^T / rho^2, eq. 82/90):
+``hinf_quadratic_term``, ``hinf_gain``, ``riccati_blocks`` (the decoupled components),
+``lyapunov_schur`` (Bartels-Stewart on a real Schur form computed here) and
+``lyapunov_kron`` (the symmetric Kronecker system), ``newton_kleinman``,
+``riccati_certified``, ``riccati_warm`` (the warm-started path of HinfRiccatiSolver.solve)
+and ``riccati_solve``, a Python drop-in for HinfRiccatiSolver.solve around it.
 
-Kalman filter, generic n (the measured channels are x1, x3, x5, x7):
-``discretize``, ``kf_covariance_update``, ``kf_time_update`` (n = 8),
-``kf_time_update_augmented``, ``kf_screen``, ``kf_measurement_update``, ``kf_step`` (the
-whole of HinfKalmanFilter._estimate).
+Controller (:class:`~scara_drake.systems.hinf_controller.NonlinearHinfController`, every
+state tracked and every input actuated; the consistent design at u_ref and the printed one
+at u(t - Ts)): ``controller_config(ctrl)``, ``controller_solve_inplace`` (linearize, warm
+Newton-Kleinman, certificate) and ``controller_output_inplace`` (gain, feedforward, the
+held-torque guard), and :class:`ControllerKernel` around them with the Python decisions
+(validation, scipy, rho back-off) for the rare periods the warm start does not settle.
 
-Riccati (A^T P + P A + Q - P S P = 0, S symmetric, possibly indefinite), any n (used with
-8, and 12 = 8 error states + 4 integral states): ``hinf_quadratic_term``, ``hinf_gain``,
-``riccati_blocks`` (the decoupled components: the quill with the default weights),
-``lyapunov_schur`` (Bartels-Stewart on a real Schur form computed in numba: Householder
-Hessenberg reduction + LAPACK dlahqr's double-shift QR, ported), ``lyapunov_kron`` (the
-n(n+1)/2 symmetric Kronecker system by LU), ``riccati_residual``, ``newton_kleinman``
-(per component; method LYAP_AUTO: Kronecker up to KRON_MAX states, Schur above),
-``riccati_certified``, ``riccati_warm`` (the warm-started path of HinfRiccatiSolver.solve);
-``riccati_solve`` is a Python drop-in for HinfRiccatiSolver.solve around it (the scipy
-fallback and the eigenvalue validation stay in Python). ``lyapunov_lapack`` (scipy's LAPACK
-dgees + dtrsyl called from numba) is for comparison only.
-
-Controller: ``feedforward`` (the midpoint feedforward), ``controller_linearize_solve``
-and ``controller_output`` (NonlinearHinfController._update for all states tracked and all
-inputs actuated, split where the scipy fallback may have to run).
-
-Hot path (one call per system and sample; numba's dispatch costs ~50 ns per array
-argument and ~350 ns per returned array, so the constants are packed in one vector and
-the results written into one preallocated buffer): ``kf_config`` / ``kf_out`` /
-``kf_step_into``; ``controller_config`` / ``controller_out`` / ``controller_step_into`` /
-``controller_output_into``, and ``ControllerStep`` around them with the Python fallback.
-``warm_up()`` compiles or loads them (call it once before starting worker processes).
-
-Importing this module only defines the kernels (numba compiles, or loads from the on-disk
-cache, each one on its first call); import it lazily where numba's import time matters.
-Numba's cache is per source file and does not notice a change in another file, so every
-kernel and everything it calls lives in this one file.
+Numba's dispatch costs ~50 ns per array argument, so the constants are packed in one vector
+and the results written into the caller's arrays. Importing this module compiles nothing;
+each kernel is compiled, or loaded from the on-disk cache, on its first call (``warm_up()``
+does all the hot-path ones). Numba's cache is per source file and does not notice a change
+in another file, so every kernel and everything it calls lives in this one file.
 """
 
 from __future__ import annotations
@@ -68,7 +51,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit, types
+from numba import njit
 
 _JIT = dict(cache=True, nogil=True, error_model="numpy")
 
@@ -76,32 +59,6 @@ _JIT = dict(cache=True, nogil=True, error_model="numpy")
 POSITIONS = np.array([0, 2, 4, 6])
 N_THETA = 9
 N_DIST = 4
-
-# ---------------------------------------------------------------------------- LAPACK
-# Only lyapunov_lapack (the reference implementation inside numba, for the benchmark) calls
-# LAPACK. Its symbols are registered with LLVM on the first call of that wrapper: compiling
-# or loading from the cache a kernel that references an unregistered symbol is a fatal LLVM
-# error, so no other kernel may call _lyapunov_lapack_into.
-_LAPACK = {"dgees": 15, "dtrsyl": 13}
-_PREFIX = "scara_drake_kernels_"
-_lapack_registered = False
-
-
-def _register_lapack():
-    """Make scipy's LAPACK dgees/dtrsyl (scipy.linalg.cython_lapack) known to LLVM by name."""
-    global _lapack_registered
-    if not _lapack_registered:
-        import llvmlite.binding as llvm
-        from numba.extending import get_cython_function_address
-
-        for name in _LAPACK:
-            llvm.add_symbol(_PREFIX + name, get_cython_function_address("scipy.linalg.cython_lapack", name))
-        _lapack_registered = True
-
-
-_vp = types.voidptr
-_dgees = types.ExternalFunction(_PREFIX + "dgees", types.void(*([_vp] * _LAPACK["dgees"])))
-_dtrsyl = types.ExternalFunction(_PREFIX + "dtrsyl", types.void(*([_vp] * _LAPACK["dtrsyl"])))
 
 
 def theta_from_params(params) -> np.ndarray:
@@ -732,238 +689,19 @@ def kf_covariance_update(P, A, Qn, Ts):
     return out
 
 
-@njit(**_JIT)
-def kf_time_update_augmented(z, P, u, theta_nom, g, Ts, Qn, nd, npar):
-    """(z^-, P^-) for the augmented state: RK4 over Ts for x (d, theta held), P^- with the
-    augmented Jacobian. nd = npar = 0 is HinfKalmanFilter.time_update."""
-    n = z.shape[0]
-    A = np.zeros((n, n))
-    B = np.zeros((n, 4))
-    _augmented_jacobians_into(z, u, theta_nom, g, nd, npar, A, B, np.empty((9, N_THETA)))
-    P_prior = np.empty((n, n))
-    _covariance_update_into(P, A, Qn, Ts, P_prior, np.empty((n, n)), np.empty((n, n)))
-    return augmented_rk4_step(z, u, theta_nom, g, Ts, nd, npar), P_prior
-
-
-@njit(**_JIT)
-def kf_time_update(x, P, u, theta, g, Ts, Qn):
-    """(x^-, P^-) = HinfKalmanFilter.time_update(x, P, u) (eq. 104 with the RK4 propagation)."""
-    return kf_time_update_augmented(x, P, u, theta, g, Ts, Qn, 0, 0)
-
-
-@njit(**_JIT)
-def kf_screen(x_prior, P_prior, y, Rn, gate, gated_run, resync_after):
-    """HinfKalmanFilter.screen: (use, nonfinite, gated, resync) boolean (4,) and the
-    innovation variances S (4,) = diag(C P^- C^T + R)."""
-    use = np.empty(4, np.bool_)
-    nonfinite = np.empty(4, np.bool_)
-    gated = np.empty(4, np.bool_)
-    resync = np.empty(4, np.bool_)
-    S = np.empty(4)
-    for c in range(4):
-        k = 2 * c
-        S[c] = P_prior[k, k] + Rn[c, c]
-        finite = np.isfinite(y[c])
-        outside = finite and abs(y[c] - x_prior[k]) > gate * math.sqrt(S[c])
-        rs = outside and gated_run[c] >= resync_after
-        gt = outside and not rs
-        use[c] = finite and not gt
-        nonfinite[c] = not finite
-        gated[c] = gt
-        resync[c] = rs
-    return use, nonfinite, gated, resync, S
-
-
-@njit(**_JIT)
-def _measurement_update_into(x_prior, P_prior, y, use, Rn, W, theta, x_out, P_out, work, piv):
-    """Information-form update into x_out, P_out. work: (5 n) x n floats at least, piv n ints.
-    Returns (theta_ok, ok): ok False where numpy.linalg.inv would raise."""
-    n = x_prior.shape[0]
-    info = work[0:n]
-    M = work[n:2 * n]
-    L = work[2 * n:3 * n]
-    Li = work[3 * n:4 * n]
-    small = work[4 * n:5 * n]  # R of the used channels, its LU, R^-1, the innovations
-    ch = np.empty(4, np.int64)
-    m = 0
-    for c in range(4):
-        if use[c]:
-            ch[m] = c
-            m += 1
-    flat = small.reshape(n * n)  # n >= 8: room for three 4x4 and a 4-vector
-    Rs = flat[0:m * m].reshape((m, m))
-    Rw = flat[16:16 + m * m].reshape((m, m))
-    Rinv = flat[32:32 + m * m].reshape((m, m))
-    innov = flat[48:48 + m]
-    for a in range(m):
-        for b in range(m):
-            Rs[a, b] = Rn[ch[a], ch[b]]
-    lu_piv = piv
-    if not _inv_into(Rs, Rinv, Rw, lu_piv):
-        return True, False
-    if not _inv_spd_into(P_prior, info, L, Li, lu_piv):
-        return True, False
-    for a in range(m):
-        for b in range(m):
-            info[2 * ch[a], 2 * ch[b]] += Rinv[a, b]
-    theta_ok = True
-    done = False
-    if theta > 0:
-        for i in range(n):
-            for j in range(n):
-                M[i, j] = info[i, j] - theta * W[i, j]
-        if _cholesky_ok(M, L):  # the positivity check of section 5.2; its factor gives M^-1
-            _inv_from_cholesky(L, P_out, Li)
-            done = True
-        else:
-            theta_ok = False
-    if not done and not _inv_spd_into(info, P_out, L, Li, lu_piv):
-        return theta_ok, False
-    # P_out is symmetric by construction: 0.5 (P + P^T) of the numpy path is a no-op here
-    # x = x^- + (P C^T R^-1) (y - C x^-)
-    for a in range(m):
-        innov[a] = y[ch[a]] - x_prior[2 * ch[a]]
-    for i in range(n):
-        s = 0.0
-        for b in range(m):
-            kib = 0.0
-            for a in range(m):
-                kib += P_out[i, 2 * ch[a]] * Rinv[a, b]
-            s += kib * innov[b]
-        x_out[i] = x_prior[i] + s
-    return theta_ok, True
-
-
-@njit(**_JIT)
-def kf_measurement_update(x_prior, P_prior, y, use, Rn, W, theta):
-    """HinfKalmanFilter.measurement_update(x_prior, P_prior, y, theta, channels=use) for any
-    n >= 8 (the measured channels are x1, x3, x5, x7): M = P^-^-1 - theta W + C^T R^-1 C
-    (theta = 0 and theta_ok False when the Cholesky of M fails), P = M^-1 symmetrized,
-    x = x^- + P C^T R^-1 (y - C x^-). Returns (x, P, theta_ok, ok); ok False where numpy
-    raises LinAlgError (a singular matrix)."""
-    n = x_prior.shape[0]
-    x = np.empty(n)
-    P = np.empty((n, n))
-    theta_ok, ok = _measurement_update_into(x_prior, P_prior, y, use, Rn, W, theta, x, P,
-                                            np.empty((5 * n, n)), np.empty(n, np.int64))
-    return x, P, theta_ok, ok
-
-
-@njit(**_JIT)
-def _kf_step_core(x, P, u, y, gated_run, first, theta_model, g, Ts, Qn, Rn, W, theta, gate, resync_after, P0,
-                  nd, npar, x_out, P_out, inc, run):
-    """kf_step into x_out (n), P_out (n, n), inc (7), run (4)."""
-    n = x.shape[0]
-    if first:
-        xp = x.copy()
-        Pp = P.copy()
-    else:
-        xp, Pp = kf_time_update_augmented(x, P, u, theta_model, g, Ts, Qn, nd, npar)
-    use, nonfinite, gated, resync, S = kf_screen(xp, Pp, y, Rn, gate, gated_run, resync_after)
-    theta_ok, ok = True, True
-    if use.any():
-        theta_ok, ok = _measurement_update_into(xp, Pp, y, use, Rn, W, theta, x_out, P_out,
-                                                np.empty((5 * n, n)), np.empty(n, np.int64))
-    else:
-        x_out[:] = xp
-        P_out[:, :] = Pp
-    reset = not (ok and np.all(np.isfinite(x_out)) and np.all(np.isfinite(P_out)))
-    if reset:  # restart from the measured positions with P0
-        if np.all(np.isfinite(x)):
-            x_out[:] = x
-        else:
-            x_out[:] = 0.0
-        for c in range(4):
-            if np.isfinite(y[c]):
-                x_out[2 * c] = y[c]
-        P_out[:, :] = P0
-    inc[0] = 1.0
-    inc[1] = 1.0 if nonfinite.any() else 0.0
-    inc[2] = 0.0 if theta_ok else 1.0
-    inc[3] = 1.0 if gated.any() else 0.0
-    inc[4] = 1.0 if nonfinite.all() else 0.0
-    inc[5] = 1.0 if resync.any() else 0.0
-    inc[6] = 1.0 if reset else 0.0
-    for c in range(4):
-        run[c] = gated_run[c] + 1.0 if gated[c] else 0.0
-
-
-@njit(**_JIT)
-def kf_step(x, P, u, y, gated_run, first, theta_model, g, Ts, Qn, Rn, W, theta, gate, resync_after,
-            P0, nd, npar):
-    """One sample of HinfKalmanFilter._estimate for the (optionally augmented) state.
-
-    Args: x (n), P (n, n): the last posterior; u (4), y (4); gated_run (4) consecutive gated
-    samples per channel; first: no time update (the first sample); theta_model (9): the
-    model parameters when npar = 0; Qn, W, P0 (n, n); Rn (4, 4); theta: the filter's theta.
-
-    Returns (x (n), P (n, n), increments (7) of KF_COUNTERS, gated_run (4)).
-    """
-    n = x.shape[0]
-    x_out = np.empty(n)
-    P_out = np.empty((n, n))
-    inc = np.empty(7)
-    run = np.empty(4)
-    _kf_step_core(x, P, u, y, gated_run, first, theta_model, g, Ts, Qn, Rn, W, theta, gate, resync_after, P0,
-                  nd, npar, x_out, P_out, inc, run)
-    return x_out, P_out, inc, run
-
-
-#: kf_config layout: n, nd, npar, g, Ts, theta, gate, resync_after, theta_model (9), then
-#: Qn (n*n), Rn (16), W (n*n), P0 (n*n)
-_KF_HEAD = 17
-
-
-def kf_config(Ts, theta, gate, resync_after, Qn, Rn, W, P0, theta_model, g, nd=0, npar=0) -> np.ndarray:
-    """The filter's constants packed in one float64 vector for :func:`kf_step_into` (one
-    argument to type-check instead of twelve)."""
-    n = 8 + (N_DIST if nd else 0) + (N_THETA if npar else 0)
-    mats = [np.asarray(M, float).reshape(-1) for M in (Qn, Rn, W, P0)]
-    if [m.size for m in mats] != [n * n, 16, n * n, n * n]:
-        raise ValueError(f"kf_config: Qn, W, P0 must be {n}x{n} and Rn 4x4")
-    head = [n, int(bool(nd)), int(bool(npar)), g, Ts, theta, gate, resync_after]
-    return np.concatenate([np.array(head, float), np.asarray(theta_model, float).reshape(9)] + mats)
-
-
-def kf_out(n: int):
-    """(out, x, P, inc, run): an output buffer for :func:`kf_step_into` and views of it."""
-    out = np.zeros(n + n * n + 11)
-    return out, out[:n], out[n:n + n * n].reshape(n, n), out[n + n * n:n + n * n + 7], out[n + n * n + 7:]
-
-
-@njit(**_JIT)
-def kf_step_into(cfg, x, P, u, y, gated_run, first, out):
-    """:func:`kf_step` with the constants from :func:`kf_config` and the results written to
-    out = [x (n), P (n*n), increments (7), gated_run (4)] (:func:`kf_out`): the hot path."""
-    n = int(cfg[0])
-    nd, npar = int(cfg[1]), int(cfg[2])
-    o = _KF_HEAD
-    Qn = cfg[o:o + n * n].reshape((n, n))
-    o += n * n
-    Rn = cfg[o:o + 16].reshape((4, 4))
-    o += 16
-    W = cfg[o:o + n * n].reshape((n, n))
-    o += n * n
-    P0 = cfg[o:o + n * n].reshape((n, n))
-    x_out = out[0:n]
-    P_out = out[n:n + n * n].reshape((n, n))
-    inc = out[n + n * n:n + n * n + 7]
-    run = out[n + n * n + 7:n + n * n + 11]
-    _kf_step_core(x, P, u, y, gated_run, first, cfg[8:17], cfg[3], cfg[4], Qn, Rn, W, cfg[5], cfg[6], cfg[7], P0,
-                  nd, npar, x_out, P_out, inc, run)
-
 
 # ============================================================================ Riccati
 @njit(**_JIT)
-def hinf_quadratic_term(B, Rinv, LLt_rho2):
-    """S (n, n) = 2 B R^-1 B^T - L L^T / rho^2 (HinfRiccatiSolver.quadratic_term)."""
+def hinf_quadratic_term(B, Rinv, LLt_rho2, factor):
+    """S (n, n) = c B R^-1 B^T - L L^T / rho^2, c = ``factor`` (2 as printed in eq. 82, 1 for
+    the cost (80) itself: HinfRiccatiSolver.quadratic_term)."""
     n, m = B.shape
     BR = np.empty((n, m))
     for i in range(n):
         for j in range(m):
             s = 0.0
             for k in range(m):
-                s += (2.0 * B[i, k]) * Rinv[k, j]
+                s += (factor * B[i, k]) * Rinv[k, j]
             BR[i, j] = s
     S = np.empty((n, n))
     _matmul_nt_into(BR, B, S)
@@ -981,7 +719,7 @@ def _gain_into(B, Rinv, P, K, BtP):
 
 @njit(**_JIT)
 def hinf_gain(B, Rinv, P):
-    """K (m, n) = R^-1 B^T P."""
+    """K (m, n) = R^-1 B^T P (eq. 81)."""
     n, m = B.shape
     K = np.empty((m, n))
     _gain_into(B, Rinv, P, K, np.empty((m, n)))
@@ -1405,75 +1143,6 @@ def lyapunov_kron(F, C):
     ok = _lyapunov_kron_into(F, C, X, np.empty((m, m)), np.empty(2 * m), np.empty(m, np.int64))
     return X, ok
 
-
-@njit(**_JIT)
-def _lyapunov_lapack_into(F, C, X, work):
-    """X with F^T X + X F = C by LAPACK dgees + dtrsyl, exactly the routines of
-    riccati.lyapunov (scipy's LAPACK). work: 4 n x n. Only for lyapunov_lapack."""
-    n = F.shape[0]
-    T = work[0:n]       # column-major F, then the Schur form T (column-major)
-    Zc = work[n:2 * n]  # column-major Schur vectors: Zc[j, i] = Z[i, j]
-    Ct = work[2 * n:3 * n]
-    tmp = work[3 * n:4 * n]
-    wr = np.empty(n)
-    wi = np.empty(n)
-    lwork = max(3 * n, 1)  # scipy's default
-    wk = np.empty(lwork)
-    ints = np.empty(8, np.int32)
-    ints[0] = n       # n, lda, ldvs
-    ints[1] = 0       # sdim
-    ints[2] = lwork
-    ints[3] = 0       # info
-    ints[4] = 1       # isgn
-    bwork = np.empty(max(n, 1), np.int32)  # also the (unreferenced) select argument
-    chars = np.empty(4, np.uint8)
-    chars[0] = 86  # 'V'
-    chars[1] = 78  # 'N'
-    chars[2] = 84  # 'T'
-    for i in range(n):
-        for j in range(n):
-            T[j, i] = F[i, j]
-    nptr = ints[0:1].ctypes
-    _dgees(chars[0:1].ctypes, chars[1:2].ctypes, bwork.ctypes, nptr, T.ctypes, nptr, ints[1:2].ctypes,
-           wr.ctypes, wi.ctypes, Zc.ctypes, nptr, wk.ctypes, ints[2:3].ctypes, bwork.ctypes,
-           ints[3:4].ctypes)
-    if ints[3] != 0:
-        return False
-    # Z^T C Z stored column-major for dtrsyl, i.e. the C array Z^T C^T Z = Zc (Zc C)^T
-    _matmul_into(Zc, C, tmp)
-    _matmul_nt_into(Zc, tmp, Ct)
-    scale = np.empty(1)
-    _dtrsyl(chars[2:3].ctypes, chars[1:2].ctypes, ints[4:5].ctypes, nptr, nptr, T.ctypes, nptr,
-            T.ctypes, nptr, Ct.ctypes, nptr, scale.ctypes, ints[3:4].ctypes)
-    if ints[3] < 0 or scale[0] == 0.0:
-        return False
-    # Ct holds Y column-major (the C array Y^T); X = Z (Y / scale) Z^T = Zc^T (Ct^T Zc) / scale
-    _matmul_tn_into(Ct, Zc, tmp)
-    _matmul_tn_into(Zc, tmp, X)
-    if scale[0] != 1.0:
-        for i in range(n):
-            for j in range(n):
-                X[i, j] /= scale[0]
-    return True
-
-
-@njit(**_JIT)
-def _lyapunov_lapack(F, C):
-    n = F.shape[0]
-    X = np.empty((n, n))
-    ok = _lyapunov_lapack_into(F, C, X, np.empty((4 * n, n)))
-    return X, ok
-
-
-def lyapunov_lapack(F, C):
-    """(X, ok): F^T X + X F = C by scipy's LAPACK dgees + dtrsyl called from numba (the
-    algorithm of riccati.lyapunov, without its Python overhead). A Python wrapper: the
-    LAPACK symbols are registered on the first call. For comparison; the Newton kernels
-    use :func:`lyapunov_schur`."""
-    _register_lapack()
-    return _lyapunov_lapack(F, C)
-
-
 @njit(**_JIT)
 def _fro2(M):
     s = 0.0
@@ -1651,7 +1320,7 @@ def newton_kleinman(A, S, Q, Q_norm, P0, tol, max_iter, method):
                 F[i, j] = A[i, j] - tmp[i, j]
                 Cm[i, j] = -Q[i, j] - PSP[i, j]
         if not _lyapunov_blocks_into(F, Cm, X, order, start, count, method, buf, ibuf):
-            return P, False, it + 1, False
+            return P, False, it, False  # as HinfRiccatiSolver._newton: a failed step is not counted
         for i in range(n):
             for j in range(n):
                 P[i, j] = 0.5 * (X[i, j] + X[j, i])
@@ -1696,7 +1365,7 @@ RICCATI_FALLBACK = 2
 
 
 @njit(**_JIT)
-def riccati_warm(A, B, Rinv, LLt_rho2, Q, Q_norm, P_guess, tol, max_newton, method):
+def riccati_warm(A, B, Rinv, LLt_rho2, Q, Q_norm, P_guess, tol, max_newton, method, factor):
     """The warm-started path of HinfRiccatiSolver.solve (P_guess finite).
 
     Returns (P, K, status, iterations): status RICCATI_ACCEPTED (0): Newton converged, P is
@@ -1704,7 +1373,7 @@ def riccati_warm(A, B, Rinv, LLt_rho2, Q, Q_norm, P_guess, tol, max_newton, meth
     certified but not near P_guess, accept only if validate_hinf_solution passes;
     RICCATI_FALLBACK (2): use the reference solver. K = R^-1 B^T P."""
     n, m = B.shape
-    S = hinf_quadratic_term(B, Rinv, LLt_rho2)
+    S = hinf_quadratic_term(B, Rinv, LLt_rho2, factor)
     P, converged, iters, ok = newton_kleinman(A, S, Q, Q_norm, P_guess, tol, max_newton, method)
     K = np.empty((m, n))
     if not (ok and converged and np.all(np.isfinite(P))):
@@ -1721,38 +1390,477 @@ def riccati_warm(A, B, Rinv, LLt_rho2, Q, Q_norm, P_guess, tol, max_newton, meth
     return P, K, status, iters
 
 
+
+# ============================================================================ Kalman filter step
+#: the filter's counters (hinf_kalman_filter.KF_COUNTERS), in its memory after z and P
+N_KF_COUNTERS = 10
+#: kf_config head: n, forces, parameters, g, Ts, theta, gate, resync_after, hold_nis, partial,
+#: significance, freeze_after; then theta_nominal, lower, upper bounds (9 each), Qn (n*n),
+#: Rn (16), W (n*n), P0 (n*n)
+_KF_HEAD = 12
+
+
+def kf_memory_size(n: int) -> int:
+    """The filter's memory: z (n), P (n*n), counters (10), gated run (4), blind (1), frozen
+    run (4), last y (4)."""
+    return n + n * n + N_KF_COUNTERS + 13
+
+
+def kf_out_size(n: int) -> int:
+    """kf_step_into's out: the new memory, theta_c (9), d_hat (4)."""
+    return kf_memory_size(n) + N_THETA + N_DIST
+
+
+def kf_config(kf) -> np.ndarray:
+    """The constants of a :class:`~scara_drake.systems.hinf_kalman_filter.HinfKalmanFilter`
+    packed in one float64 vector for :func:`kf_step_into`."""
+    lo, hi = kf.theta_bounds
+    if np.any(kf.W[8:]) or np.any(kf.W[:, 8:]):
+        raise ValueError("kf_config: W must act on the 8 states only")
+    head = [kf.n, float(kf.forces), float(kf.parameters), kf.model.params.g, kf.Ts, kf.theta, kf.gate,
+            kf.resync_after, kf.hold_nis, kf.partial, kf.significance, kf.freeze_after]
+    parts = [np.array(head, float), kf.theta_nominal, lo, hi, kf.Qn, kf.Rn, kf.W, kf.P0]
+    return np.concatenate([np.asarray(p, float).ravel() for p in parts])
+
+
+@njit(**_JIT)
+def _garrote_into(theta, P, t0, th_nom, k, out):
+    """theta_c = nominal + garrote(theta - nominal, sd, k), sd = sqrt(max(P_ii, 0)) on the
+    parameters' diagonal from row t0 (HinfKalmanFilter.for_controller)."""
+    for i in range(N_THETA):
+        var = P[t0 + i, t0 + i]
+        if var < 0.0:
+            var = 0.0
+        ksd = k * math.sqrt(var)
+        delta = theta[i] - th_nom[i]
+        factor = 0.0
+        if abs(delta) > ksd:
+            r = ksd / (delta if delta != 0.0 else 1.0)
+            factor = 1.0 - r * r
+        out[i] = th_nom[i] + delta * factor
+
+
+@njit(**_JIT)
+def plausible(th):
+    """ScaraModel.plausible: p1..p5 > 0, b >= 0 and the (theta1, theta2, theta4) block of M
+    positive definite at cos(theta2) = -1 and +1 (by Cholesky, as eigvalsh's min > 0)."""
+    for i in range(5):  # (NaN passes, as min() <= 0 in ScaraModel.plausible)
+        if th[i] <= 0.0:
+            return False
+    for i in range(5, 9):
+        if th[i] < 0.0:
+            return False
+    p1, p2, p3, p5 = th[0], th[1], th[2], th[4]
+    M = np.empty((3, 3))
+    L = np.empty((3, 3))
+    for c2 in (-1.0, 1.0):
+        M[0, 0], M[0, 1], M[0, 2] = p1 + p2 * c2, p3 + 0.5 * p2 * c2, -p5
+        M[1, 0], M[1, 1], M[1, 2] = M[0, 1], p3, -p5
+        M[2, 0], M[2, 1], M[2, 2] = -p5, -p5, p5
+        if not _cholesky_ok(M, L):
+            return False
+    return True
+
+
+@njit(**_JIT)
+def _small_lu_solve(S, b, m, LU, piv, row):
+    """x with S[:m, :m] x = b[:m] by LU with partial pivoting (np.linalg.solve), into b;
+    False when a pivot is exactly 0 (numpy's LinAlgError)."""
+    Lm = LU[:m, :m]
+    for i in range(m):
+        for j in range(m):
+            Lm[i, j] = S[i, j]
+    if not _lu_inplace(Lm, piv[:m], row):
+        return False
+    _lu_solve_inplace(Lm, piv[:m], b[:m])
+    return True
+
+
+@njit(**_JIT)
+def kf_step_into(cfg, mem, y, u, out):
+    """One sample of HinfKalmanFilter.step (eq. 103-104, augmented) from the stored memory,
+    y(t_k) and the torque u of the last period, with the constants of :func:`kf_config`.
+
+    out (kf_out_size(n)) receives the memory after the update (what ``_update`` stores: z, P,
+    counters incremented, gated run, blind, frozen run, y), then theta_c (9, the output
+    ``theta_hat``: the garrote of the estimate, HinfKalmanFilter.for_controller) and d_hat
+    (4, zeros without forces)."""
+    n = int(cfg[0])
+    nd = cfg[1] != 0.0
+    npar = cfg[2] != 0.0
+    g, Ts, theta = cfg[3], cfg[4], cfg[5]
+    gate, resync_after, hold_nis, partial, k_sig, freeze_after = cfg[6], cfg[7], cfg[8], cfg[9], cfg[10], cfg[11]
+    o = _KF_HEAD
+    th_nom = cfg[o:o + 9]
+    lo = cfg[o + 9:o + 18]
+    hi = cfg[o + 18:o + 27]
+    o += 27
+    nn = n * n
+    Qn = cfg[o:o + nn].reshape((n, n))
+    Rn = cfg[o + nn:o + nn + 16].reshape((4, 4))
+    W = cfg[o + nn + 16:o + 2 * nn + 16].reshape((n, n))
+    P0 = cfg[o + 2 * nn + 16:o + 3 * nn + 16].reshape((n, n))
+    t0 = 8 + (N_DIST if nd else 0)  # first parameter row
+
+    z_last = mem[0:n]
+    P_last = mem[n:n + nn].reshape((n, n))
+    c0 = n + nn
+    counters = mem[c0:c0 + 10]
+    grun = mem[c0 + 10:c0 + 14]
+    blind = mem[c0 + 14]
+    frun = mem[c0 + 15:c0 + 19]
+    y_last = mem[c0 + 19:c0 + 23]
+    msize = c0 + 23
+    z = out[0:n]
+    P = out[n:n + nn].reshape((n, n))
+    cnt_out = out[c0:c0 + 10]
+    grun_out = out[c0 + 10:c0 + 14]
+    frun_out = out[c0 + 15:c0 + 19]
+    ylast_out = out[c0 + 19:c0 + 23]
+    theta_c = out[msize:msize + 9]
+    d_out = out[msize + 9:msize + 13]
+
+    first = counters[0] == 0.0
+    frozen = np.zeros(4, np.bool_)
+    any_frozen = False
+    for c in range(4):
+        frun_out[c] = frun[c] + 1.0 if (np.isfinite(y[c]) and y[c] == y_last[c]) else 0.0
+        frozen[c] = freeze_after > 0 and frun_out[c] >= freeze_after
+        any_frozen = any_frozen or frozen[c]
+
+    # ---- time update (eq. 104; E22): z^- by RK4 at theta, P^- = Phi P Phi^T + Qn
+    zp = np.empty(n)
+    Pp = np.empty((n, n))
+    work = np.empty((n, n))
+    work2 = np.empty((n, n))
+    if first:
+        zp[:] = z_last
+        Pp[:, :] = P_last
+    else:
+        th = np.empty(9)
+        if npar:
+            if blind > 0:  # blind: the model at theta_c
+                _garrote_into(z_last[t0:t0 + 9], P_last, t0, th_nom, k_sig, th)
+            else:
+                th[:] = z_last[t0:t0 + 9]
+        else:
+            th[:] = th_nom
+        force = np.empty(4)
+        for i in range(4):
+            force[i] = u[i] + (z_last[8 + i] if nd else 0.0)
+        F = np.zeros((n, n))
+        Bx = np.zeros((8, 4))
+        _jacobians_into(z_last, force, _ZERO4, th, g, F, Bx)
+        if nd:  # dx'/dd = g(x)
+            for r in range(1, 8, 2):
+                for j in range(N_DIST):
+                    F[r, 8 + j] = Bx[r, j]
+        if npar:  # dx'/dtheta = [0; -M^-1 Y(q, v, q'')]
+            J = np.empty((4, N_THETA))
+            _dqdd_dtheta_into(z_last, force, _ZERO4, th, g, J, np.empty((4, N_THETA)), np.empty(4),
+                              np.empty(4))
+            for i in range(4):
+                for k in range(N_THETA):
+                    F[2 * i + 1, t0 + k] = J[i, k]
+        _covariance_update_into(P_last, F, Qn, Ts, Pp, work, work2)
+        zp[:] = z_last
+        rk = np.empty((5, 8))
+        _rk4_into(z_last, force, _ZERO4, th, g, Ts, zp, rk[0], rk[1], rk[2], rk[3], rk[4])
+
+    # ---- screen: finite, not frozen, inside the gate (or resynced); NIS of the used channels
+    fin = np.empty(4, np.bool_)
+    use = np.empty(4, np.bool_)
+    gated = np.empty(4, np.bool_)
+    nu = np.zeros(4)
+    ch = np.empty(4, np.int64)
+    m = 0
+    any_rejected, all_rejected, any_gated, any_resync = False, True, False, False
+    for c in range(4):
+        fin[c] = np.isfinite(y[c]) and not frozen[c]
+        if fin[c]:
+            nu[c] = y[c] - zp[2 * c]
+        outside = fin[c] and abs(nu[c]) > gate * math.sqrt(Pp[2 * c, 2 * c] + Rn[c, c])
+        rs = outside and grun[c] >= resync_after
+        gated[c] = outside and not rs
+        use[c] = fin[c] and not gated[c]
+        any_rejected = any_rejected or not fin[c]
+        all_rejected = all_rejected and not fin[c]
+        any_gated = any_gated or gated[c]
+        any_resync = any_resync or rs
+        if use[c]:
+            ch[m] = c
+            m += 1
+    Su = np.empty((4, 4))
+    for a in range(m):
+        for b in range(m):
+            Su[a, b] = Pp[2 * ch[a], 2 * ch[b]] + Rn[ch[a], ch[b]]
+    LU = np.empty((4, 4))
+    piv = np.empty(n, np.int64)
+    row = np.empty(n)
+    nis = 0.0
+    if m > 0:
+        xs = np.empty(4)
+        for a in range(m):
+            xs[a] = nu[ch[a]]
+        if _small_lu_solve(Su, xs, m, LU, piv, row):
+            for a in range(m):
+                nis += nu[ch[a]] * xs[a]
+        else:
+            nis = np.nan
+
+    # ---- measurement update (eq. 103): Joseph form, then the H-infinity correction
+    theta_ok, reset, projected, held = True, False, False, False
+    if m > 0:
+        held = npar and nis > hold_nis
+        # K0 = P^- C^T S^-1: solve S X = C P^- (m x n), K0 = X^T
+        X = np.empty((4, n))
+        if not _lu_inplace_m(Su, LU, m, piv, row):
+            reset = True
+        else:
+            for j in range(n):
+                for a in range(m):
+                    row[a] = Pp[2 * ch[a], j]
+                _lu_solve_inplace(LU[:m, :m], piv[:m], row[:m])
+                for a in range(m):
+                    X[a, j] = row[a]
+            K0 = np.empty((n, 4))
+            for i in range(n):
+                for a in range(m):
+                    K0[i, a] = X[a, i]
+            if npar:
+                scale = 0.0 if held else partial
+                for i in range(t0, t0 + N_THETA):
+                    for a in range(m):
+                        K0[i, a] *= scale
+            # P0 = (I - K0 C) P^- (I - K0 C)^T + K0 R K0^T
+            T = work
+            for i in range(n):
+                for j in range(n):
+                    s = Pp[i, j]
+                    for a in range(m):
+                        s -= K0[i, a] * Pp[2 * ch[a], j]
+                    T[i, j] = s
+            P0m = work2
+            KR = np.empty((n, 4))
+            for i in range(n):
+                for b in range(m):
+                    s = 0.0
+                    for a in range(m):
+                        s += K0[i, a] * Rn[ch[a], ch[b]]
+                    KR[i, b] = s
+            for i in range(n):
+                for j in range(n):
+                    s = T[i, j]
+                    for a in range(m):
+                        s -= T[i, 2 * ch[a]] * K0[j, a]
+                    for a in range(m):
+                        s += KR[i, a] * K0[j, a]
+                    P0m[i, j] = s
+            Kg = K0
+            Pn = P0m
+            if theta > 0:
+                Pn_buf = np.empty((n, n))
+                Kg_buf = np.empty((n, 4))
+                theta_ok, fine = _hinf_correction(P0m, K0, m, W, theta, Pn_buf, Kg_buf, piv, row)
+                if not fine:
+                    reset = True  # numpy's inv of P0 raises: the step resets
+                elif theta_ok:
+                    Kg = Kg_buf
+                    Pn = Pn_buf
+            if not reset:
+                for i in range(n):
+                    s = 0.0
+                    for a in range(m):
+                        s += Kg[i, a] * (y[ch[a]] - zp[2 * ch[a]])
+                    z[i] = zp[i] + s
+                for i in range(n):
+                    for j in range(n):
+                        P[i, j] = 0.5 * (Pn[i, j] + Pn[j, i])
+                if npar:  # bounds and plausibility, else the prior's theta (HinfKalmanFilter._project)
+                    tc = np.empty(9)
+                    for i in range(N_THETA):
+                        v = z[t0 + i]  # np.clip: NaN stays NaN
+                        if v < lo[i]:
+                            v = lo[i]
+                        if v > hi[i]:
+                            v = hi[i]
+                        tc[i] = v
+                    if np.isnan(tc[0]) or np.isnan(tc[1]) or np.isnan(tc[2]) or np.isnan(tc[4]):
+                        reset = True  # numpy's eigvalsh of M raises on NaN: the step resets
+                    else:
+                        if not plausible(tc):
+                            tc[:] = zp[t0:t0 + 9]
+                        for i in range(N_THETA):
+                            if tc[i] != z[t0 + i]:
+                                projected = True
+                            z[t0 + i] = tc[i]
+    else:
+        z[:] = zp
+        P[:, :] = Pp
+
+    if not reset:
+        reset = not (np.all(np.isfinite(z)) and np.all(np.isfinite(P)))
+    if reset:  # restart from the measured positions with P0 and the nominal parameters
+        if np.all(np.isfinite(z_last)):
+            z[:] = z_last
+        else:
+            z[:] = 0.0
+        for c in range(4):
+            if np.isfinite(y[c]):
+                z[2 * c] = y[c]
+        if nd:
+            z[8:12] = 0.0
+        if npar:
+            z[t0:t0 + 9] = th_nom
+        P[:, :] = P0
+
+    cnt_out[0] = counters[0] + 1.0
+    cnt_out[1] = counters[1] + (1.0 if any_rejected else 0.0)
+    cnt_out[2] = counters[2] + (0.0 if theta_ok else 1.0)
+    cnt_out[3] = counters[3] + (1.0 if any_gated else 0.0)
+    cnt_out[4] = counters[4] + (1.0 if (all_rejected and not any_frozen) else 0.0)
+    cnt_out[5] = counters[5] + (1.0 if any_resync else 0.0)
+    cnt_out[6] = counters[6] + (1.0 if reset else 0.0)
+    cnt_out[7] = counters[7] + (1.0 if held else 0.0)
+    cnt_out[8] = counters[8] + (1.0 if projected else 0.0)
+    cnt_out[9] = counters[9] + (1.0 if any_frozen else 0.0)
+    for c in range(4):
+        grun_out[c] = grun[c] + 1.0 if gated[c] else 0.0
+        ylast_out[c] = y[c]
+        d_out[c] = z[8 + c] if nd else 0.0
+    out[c0 + 14] = blind + 1.0 if m == 0 else 0.0
+    if npar:
+        _garrote_into(z[t0:t0 + 9], P, t0, th_nom, k_sig, theta_c)
+    else:
+        theta_c[:] = th_nom
+
+
+@njit(**_JIT)
+def _hinf_correction(P0, K0, m, W, theta, P_out, K_out, piv, row):
+    """P = (P0^-1 - theta W)^-1 = G P0 and K = G K0 with G = (I - theta P0 W)^-1 (eq. 103),
+    for W zero outside the 8 x 8 state block (as the filter's): then I - theta P0 W is block
+    lower triangular and G = [[G8, 0], [theta P0_r8 W8 G8, I]], G8 = (I - theta P0_88 W8)^-1.
+    The positivity of P0^-1 - theta W (section 5.2) is checked on its Schur complement:
+    for P0 > 0 it holds iff P0_88^-1 - theta W8 > 0 (Cholesky of the symmetrized matrix, as
+    the numpy path does on the full inverse). Returns (theta_ok, fine): fine False where P0_88
+    is exactly singular (the numpy path's inv raises), theta_ok False where the check fails
+    or G8 is singular (the numpy path then keeps K0, P0)."""
+    n = P0.shape[0]
+    info = np.empty((8, 8))
+    LU = np.empty((8, 8))
+    P88 = np.empty((8, 8))
+    for i in range(8):
+        for j in range(8):
+            P88[i, j] = P0[i, j]
+    if not _inv_into(P88, info, LU, piv[:8]):
+        return True, False
+    for i in range(8):
+        for j in range(8):
+            info[i, j] -= theta * W[i, j]
+    for i in range(8):
+        for j in range(i + 1):
+            v = 0.5 * (info[i, j] + info[j, i])
+            info[i, j] = v
+            info[j, i] = v
+    if not _cholesky_ok(info, LU):
+        return False, True
+    TW = np.empty((n, 8))  # theta P0[:, :8] W8
+    for i in range(n):
+        for j in range(8):
+            s = 0.0
+            for k in range(8):
+                s += (theta * P0[i, k]) * W[k, j]
+            TW[i, j] = s
+    Gm = np.empty((8, 8))
+    for i in range(8):
+        for j in range(8):
+            Gm[i, j] = (1.0 if i == j else 0.0) - TW[i, j]
+    G8 = info
+    if not _inv_into(Gm, G8, LU, piv[:8]):
+        return False, True
+    for i in range(8):  # rows of the states: G8 [P0_8*, K0_8*]
+        for j in range(n):
+            s = 0.0
+            for k in range(8):
+                s += G8[i, k] * P0[k, j]
+            P_out[i, j] = s
+        for a in range(m):
+            s = 0.0
+            for k in range(8):
+                s += G8[i, k] * K0[k, a]
+            K_out[i, a] = s
+    for i in range(8, n):  # the other rows: theta P0_r8 W8 (G8 X_8*) + X_r*
+        for j in range(n):
+            s = P0[i, j]
+            for k in range(8):
+                s += TW[i, k] * P_out[k, j]
+            P_out[i, j] = s
+        for a in range(m):
+            s = K0[i, a]
+            for k in range(8):
+                s += TW[i, k] * K_out[k, a]
+            K_out[i, a] = s
+    return True, True
+
+
+@njit(**_JIT)
+def _lu_inplace_m(S, LU, m, piv, row):
+    """LU of S[:m, :m] into LU[:m, :m] (partial pivoting); False on an exactly zero pivot."""
+    for i in range(m):
+        for j in range(m):
+            LU[i, j] = S[i, j]
+    return _lu_inplace(LU[:m, :m], piv[:m], row)
+
+
+@njit(**_JIT)
+def _matmul_skip_right_into(A, W, c, out):
+    """out = (c A) @ W, skipping the zero entries of W (exact for finite A: the filter's W is
+    zero outside the 8 states)."""
+    n = A.shape[0]
+    k = W.shape[0]
+    mcols = W.shape[1]
+    for i in range(n):
+        for j in range(mcols):
+            out[i, j] = 0.0
+    for p in range(k):
+        for j in range(mcols):
+            w = W[p, j]
+            if w == 0.0:
+                continue
+            for i in range(n):
+                out[i, j] += (c * A[i, p]) * w
+
+
 def _riccati_decide(solver, A, B, P, K, status, iters):
-    """The Python half of HinfRiccatiSolver.solve after :func:`riccati_warm` (status and
-    iterations from it; status RICCATI_FALLBACK without a warm start): validation or the
-    reference solver, and the solver's ``stats``. Returns (P, K); raises RiccatiError."""
-    from scara_drake.riccati import RiccatiError, solve_hinf_riccati, validate_hinf_solution
+    """The Python half of HinfRiccatiSolver.solve after :func:`riccati_warm`: validation or
+    the reference solver, and the solver's ``stats``. Returns (P, K); raises RiccatiError."""
+    from scara_drake.errors import RiccatiError
+    from scara_drake.riccati import solve_hinf_riccati, validate_hinf_solution
 
     solver.stats["newton_iterations"] += int(iters)
     if status == RICCATI_VALIDATE:
         try:
-            validate_hinf_solution(A, B, solver.Q, solver.R, solver.rho, solver.L, P)
+            validate_hinf_solution(A, B, solver.Q, solver.R, solver.rho, solver.L, P,
+                                   input_factor=solver.input_factor)
             status = RICCATI_ACCEPTED
         except RiccatiError:
             status = RICCATI_FALLBACK
     if status == RICCATI_ACCEPTED:
         solver.stats["newton"] += 1
         return P, K
-    P = solve_hinf_riccati(A, B, solver.Q, solver.R, solver.rho, solver.L, method=solver.fallback)
+    P = solve_hinf_riccati(A, B, solver.Q, solver.R, solver.rho, solver.L, method=solver.fallback,
+                           input_factor=solver.input_factor)
     solver.stats["fallback"] += 1
-    return P, hinf_gain(B, solver.Rinv, P)
+    return P, solver.gain(B, P)
 
 
 def riccati_solve(solver, A, B, P_guess=None, method=LYAP_AUTO):
-    """HinfRiccatiSolver.solve(A, B, P_guess) with the warm-started path compiled.
-
-    ``solver`` is a :class:`scara_drake.riccati.HinfRiccatiSolver` (its validated weights,
-    tolerances and ``stats`` are used and updated the same way). The decisions that need
-    eigenvalues (validate_hinf_solution when P moved more than 10 %) and the reference
-    solver stay in Python. Returns (P, K) with K = R^-1 B^T P; raises RiccatiError as
-    ``solver.solve``."""
+    """HinfRiccatiSolver.solve(A, B, P_guess) with the warm-started path compiled: the same P
+    (to ~1e-14), the same ``stats``; the eigenvalue validation and the reference solver stay
+    in Python. Returns (P, K) with K = R^-1 B^T P; raises RiccatiError as ``solver.solve``."""
     if solver.warm_start and P_guess is not None and np.all(np.isfinite(P_guess)):
-        P, K, status, iters = riccati_warm(A, B, solver.Rinv, solver.LLt_rho2, solver.Q, solver._Q_norm,
-                                           P_guess, solver.newton_tol, solver.max_newton, method)
+        P, K, status, iters = riccati_warm(A, B, solver.Rinv, solver.LLt_rho2, solver.Q, solver._Q_norm, P_guess,
+                                           solver.newton_tol, solver.max_newton, method, solver.input_factor)
         return _riccati_decide(solver, A, B, P, K, status, iters)
     return _riccati_decide(solver, A, B, None, None, RICCATI_FALLBACK, 0)
 
@@ -1780,235 +1888,260 @@ def feedforward(x_ref, a_ref, a_prev, theta, g, Ts, midpoint):
     return inverse_dynamics(q, v, a, theta, g)
 
 
-@njit(**_JIT)
-def controller_linearize_solve(x_hat, u_prev, P_prev, theta, g, Rinv, LLt_rho2, Q, Q_norm, tol,
-                               max_newton, method):
-    """Linearize at (x_hat, u_prev) and run :func:`riccati_warm` from P_prev.
-
-    Returns (A, B, P, K, status, iterations); status as riccati_warm, or RICCATI_FALLBACK
-    when P_prev is all zero or not finite (no warm start) or x_hat is not finite."""
-    n = 8
-    A = np.zeros((n, n))
-    B = np.zeros((n, 4))
-    _jacobians_into(x_hat, u_prev, _ZERO4, theta, g, A, B)
-    if not (np.all(np.isfinite(x_hat)) and np.all(np.isfinite(P_prev)) and np.any(P_prev != 0.0)):
-        return A, B, P_prev.copy(), np.zeros((4, n)), RICCATI_FALLBACK, 0
-    P, K, status, iters = riccati_warm(A, B, Rinv, LLt_rho2, Q, Q_norm, P_prev, tol, max_newton, method)
-    return A, B, P, K, status, iters
-
-
-@njit(**_JIT)
-def _controller_output_core(x_hat, x_ref, a_ref, a_prev, u_prev, K, P, theta, g, Ts, u_limit, use_ff, midpoint,
-                            u):
-    """controller_output into u (4); returns (V, nonfinite, saturated)."""
-    n = 8
-    e = np.empty(n)
-    for i in range(n):
-        e[i] = x_hat[i] - x_ref[i]
-    for r in range(4):
-        s = 0.0
-        for j in range(n):
-            s += -K[r, j] * e[j]
-        u[r] = s
-    if use_ff:
-        ff = feedforward(x_ref, a_ref, a_prev, theta, g, Ts, midpoint)
-        for r in range(4):
-            u[r] += ff[r]
-    nonfinite = not np.all(np.isfinite(u))
-    if nonfinite:
-        if np.all(np.isfinite(u_prev)):
-            u[:] = u_prev
-        else:
-            u[:] = 0.0
-    saturated = False
-    for r in range(4):
-        c = min(max(u[r], -u_limit[r]), u_limit[r])
-        if c != u[r]:
-            saturated = True
-        u[r] = c
-    V = 0.0
-    for i in range(n):
-        s = 0.0
-        for j in range(n):
-            s += (0.5 * e[j]) * P[j, i]
-        V += s * e[i]
-    if not np.isfinite(V):
-        V = 0.0
-    return V, nonfinite, saturated
-
-
-@njit(**_JIT)
-def controller_output(x_hat, x_ref, a_ref, a_prev, u_prev, K, P, theta, g, Ts, u_limit, use_ff,
-                      midpoint):
-    """The torque of NonlinearHinfController._update (all states tracked, all inputs
-    actuated) from the gain K (4, 8) and P (8, 8): u = u_ff - K e, a non-finite u replaced
-    by u_prev, clipped to u_limit. a_prev: the previous a_ref (a_ref itself on the first
-    update). Returns (u (4), V, nonfinite, saturated)."""
-    u = np.empty(4)
-    V, nonfinite, saturated = _controller_output_core(x_hat, x_ref, a_ref, a_prev, u_prev, K, P, theta, g, Ts,
-                                                      u_limit, use_ff, midpoint, u)
-    return u, V, nonfinite, saturated
-
-
-#: controller_step_into status: x_hat is not finite; the last K, P are kept and u computed
-#: with them (NonlinearHinfController counts a riccati failure)
+#: controller_config head: scheduled, operating point at u_ref, feedforward law, feedforward
+#: at the midpoint, input factor, Newton tolerance, |Q|_F, max Newton steps, Lyapunov method,
+#: warm start, g, Ts, counters; then theta_nominal (9), u_limit (4), R^-1 (16),
+#: L L^T / rho^2 (64), Q (64)
+_CTRL_HEAD = 13
+#: the controller's memory (HeldTorqueController): a_prev (4), counters, K (4 x 8), P (8 x 8)
+#: with the counters of NonlinearHinfController.COUNTERS
+CTRL_COUNTERS = ("updates", "nonfinite_outputs", "saturated_updates", "riccati_failures", "rho_backoffs")
+#: scratch: A (64), B (32), the Newton P (64), Newton iterations
+CTRL_SCRATCH = 161
 CONTROLLER_NONFINITE_STATE = 3
-#: controller_config layout: n, m, method, tol, Q_norm, max_newton, g, Ts, feedforward,
-#: midpoint, theta (9), u_limit (4), then R^-1 (m*m), L L^T / rho^2 (n*n), Q (n*n)
-_CTRL_HEAD = 23
-#: controller_out layout: u (4), V, nonfinite, saturated, Newton iterations, K (4*8),
-#: P (8*8), A (8*8), B (8*4)
-_CTRL_OUT = 8 + 32 + 64 + 64 + 32
 
 
-def controller_config(solver, theta_model, g, Ts, u_limit, feedforward=True, midpoint=True,
-                      method=LYAP_AUTO) -> np.ndarray:
-    """The controller's constants packed in one float64 vector for
-    :func:`controller_step_into`; ``solver`` is the HinfRiccatiSolver (8 states, 4 inputs)
-    whose validated weights and tolerances are used."""
-    if solver.Q.shape != (8, 8) or solver.R.shape != (4, 4):
+def controller_config(ctrl, method=None) -> np.ndarray:
+    """The constants of a :class:`~scara_drake.systems.hinf_controller.NonlinearHinfController`
+    (all states tracked, all inputs actuated) packed for :func:`controller_solve_inplace`."""
+    s = ctrl.solver
+    if s.Q.shape != (8, 8) or s.R.shape != (4, 4) or tuple(ctrl.COUNTERS) != CTRL_COUNTERS:
         raise ValueError("controller_config: all 8 states tracked and all 4 inputs actuated only")
-    head = [8, 4, method, solver.newton_tol, solver._Q_norm, solver.max_newton, g, Ts, float(bool(feedforward)),
-            float(bool(midpoint))]
-    parts = [np.array(head, float), np.asarray(theta_model, float).reshape(9),
-             np.broadcast_to(np.asarray(u_limit, float), (4,))]
-    parts += [np.asarray(M, float).reshape(-1) for M in (solver.Rinv, solver.LLt_rho2, solver.Q)]
-    return np.concatenate(parts)
-
-
-def controller_out():
-    """(out, views): an output buffer for :func:`controller_step_into` and a dict of views
-    u (4), K (4, 8), P (8, 8), A (8, 8), B (8, 4) into it (V, the flags and the Newton
-    iterations are out[4], out[5:7], out[7])."""
-    out = np.zeros(_CTRL_OUT)
-    views = {"u": out[0:4], "K": out[8:40].reshape(4, 8), "P": out[40:104].reshape(8, 8),
-             "A": out[104:168].reshape(8, 8), "B": out[168:200].reshape(8, 4)}
-    return out, views
+    head = [float(ctrl.scheduled), float(ctrl.operating_point == "reference"), float(ctrl.law_name == "feedforward"),
+            float(ctrl.feedforward_midpoint), s.input_factor, s.newton_tol, s._Q_norm, s.max_newton,
+            LYAP_AUTO if method is None else method, float(s.warm_start), ctrl.model.params.g, ctrl.Ts,
+            len(CTRL_COUNTERS)]
+    parts = [np.array(head, float), ctrl.model.theta_params, ctrl.u_limit, s.Rinv, s.LLt_rho2, s.Q]
+    return np.concatenate([np.asarray(p, float).ravel() for p in parts])
 
 
 @njit(**_JIT)
-def _controller_views(cfg, out):
-    Rinv = cfg[_CTRL_HEAD:_CTRL_HEAD + 16].reshape((4, 4))
-    LLt = cfg[_CTRL_HEAD + 16:_CTRL_HEAD + 80].reshape((8, 8))
-    Q = cfg[_CTRL_HEAD + 80:_CTRL_HEAD + 144].reshape((8, 8))
-    K = out[8:40].reshape((4, 8))
-    P = out[40:104].reshape((8, 8))
-    A = out[104:168].reshape((8, 8))
-    B = out[168:200].reshape((8, 4))
-    return Rinv, LLt, Q, K, P, A, B
+def _ctrl_views(cfg, mem, scratch):
+    o = _CTRL_HEAD + 13
+    Rinv = cfg[o:o + 16].reshape((4, 4))
+    LLt = cfg[o + 16:o + 80].reshape((8, 8))
+    Q = cfg[o + 80:o + 144].reshape((8, 8))
+    K = mem[9:41].reshape((4, 8))
+    P = mem[41:105].reshape((8, 8))
+    A = scratch[0:64].reshape((8, 8))
+    B = scratch[64:96].reshape((8, 4))
+    Pn = scratch[96:160].reshape((8, 8))
+    return Rinv, LLt, Q, K, P, A, B, Pn
 
 
 @njit(**_JIT)
-def controller_output_into(cfg, x_hat, x_ref, a_ref, a_prev, u_prev, out):
-    """The torque, V and flags into out from the K and P already in out (after the Python
-    fallback wrote them there, see :func:`controller_step_into`)."""
-    _, _, _, K, P, _, _ = _controller_views(cfg, out)
-    V, nonfinite, saturated = _controller_output_core(x_hat, x_ref, a_ref, a_prev, u_prev, K, P, cfg[10:19],
-                                                      cfg[6], cfg[7], cfg[19:23], cfg[8] != 0.0, cfg[9] != 0.0,
-                                                      out[0:4])
-    out[4] = V
-    out[5] = 1.0 if nonfinite else 0.0
-    out[6] = 1.0 if saturated else 0.0
+def controller_solve_inplace(cfg, x_hat, x_ref, a_ref, theta, d_hat, u, mem, scratch):
+    """The first half of NonlinearHinfController._update (eq. 16-17, 82, 90): count the
+    update, linearize at (x_hat, u_op) on the model at ``theta`` (u_op = u_ref, the reference's
+    inverse dynamics, ERRATA E27, or u(t - Ts) + d_hat; B = E for the scheduled design) and
+    solve the Riccati equation warm-started from the stored P (HinfRiccatiSolver.solve).
 
-
-@njit(**_JIT)
-def controller_step_into(cfg, x_hat, x_ref, a_ref, a_prev, u_prev, P_prev, K_prev, out):
-    """One NonlinearHinfController._update (all states tracked, all inputs actuated) with
-    the constants of :func:`controller_config`, into out (:func:`controller_out`): the hot
-    path. a_prev: the previous a_ref (a_ref itself on the first update); P_prev, K_prev: the
-    last valid solution (P_prev all zero: none yet).
-
-    Returns the status: RICCATI_ACCEPTED (0): K, P, u, V and the flags are in out;
-    RICCATI_VALIDATE (1) or RICCATI_FALLBACK (2): the warm start needs the Python decisions
-    (A, B and the Newton P are in out; then write K, P, or K_prev, P_prev on a RiccatiError,
-    into out and call :func:`controller_output_into`); CONTROLLER_NONFINITE_STATE (3):
-    x_hat is not finite, out holds K_prev, P_prev and the torque computed with them."""
-    Rinv, LLt, Q, K, P, A, B = _controller_views(cfg, out)
+    ``u`` is the torque held until now, ``mem`` the controller's memory (updated in place:
+    the updates counter, and K, P when the warm start is accepted). Returns RICCATI_ACCEPTED
+    (0; then call :func:`controller_output_inplace`), RICCATI_VALIDATE (1) or
+    RICCATI_FALLBACK (2): the Python decisions must give P (A, B and Newton's P are in
+    ``scratch``); CONTROLLER_NONFINITE_STATE (3): x_hat is not finite, the last gain is kept
+    and a Riccati failure counted."""
+    Rinv, LLt, Q, K, P, A, B, Pn = _ctrl_views(cfg, mem, scratch)
+    th = theta
+    mem[4] += 1.0
+    scratch[160] = 0.0
+    if not np.all(np.isfinite(x_hat)):
+        mem[7] += 1.0
+        return CONTROLLER_NONFINITE_STATE
+    u_op = np.empty(4)
+    if cfg[1] != 0.0:
+        q = np.empty(4)
+        v = np.empty(4)
+        for i in range(4):
+            q[i] = x_ref[2 * i]
+            v[i] = x_ref[2 * i + 1]
+        t1, t2, t3, t4 = _inverse_dynamics4(q[1], v, a_ref, th, cfg[10])
+        u_op[0], u_op[1], u_op[2], u_op[3] = t1, t2, t3, t4
+    else:
+        for i in range(4):
+            u_op[i] = u[i] + d_hat[i]
     A[:, :] = 0.0
     B[:, :] = 0.0
-    out[7] = 0.0
-    if not np.all(np.isfinite(x_hat)):
-        K[:, :] = K_prev
-        P[:, :] = P_prev
-        controller_output_into(cfg, x_hat, x_ref, a_ref, a_prev, u_prev, out)
-        return CONTROLLER_NONFINITE_STATE
-    _jacobians_into(x_hat, u_prev, _ZERO4, cfg[10:19], cfg[6], A, B)
-    if not (np.all(np.isfinite(P_prev)) and np.any(P_prev != 0.0)):
-        P[:, :] = P_prev
+    _jacobians_into(x_hat, u_op, _ZERO4, th, cfg[10], A, B)
+    if cfg[0] != 0.0:  # scheduled R = M^-T M^-1: B R^-1 B^T = E E^T, the torque gain M K
+        B[:, :] = 0.0
+        B[1, 0] = B[3, 1] = B[5, 2] = B[7, 3] = 1.0
+    if not (cfg[9] != 0.0 and np.any(P != 0.0) and np.all(np.isfinite(P))):
         return RICCATI_FALLBACK
-    Pn, Kn, status, iters = riccati_warm(A, B, Rinv, LLt, Q, cfg[4], P_prev, cfg[3], int(cfg[5]), int(cfg[2]))
-    P[:, :] = Pn
-    K[:, :] = Kn
-    out[7] = iters
+    Pw, Kw, status, iters = riccati_warm(A, B, Rinv, LLt, Q, cfg[6], P, cfg[5], int(cfg[7]), int(cfg[8]), cfg[4])
+    scratch[160] = iters
+    Pn[:, :] = Pw
     if status == RICCATI_ACCEPTED:
-        controller_output_into(cfg, x_hat, x_ref, a_ref, a_prev, u_prev, out)
+        K[:, :] = Kw
+        P[:, :] = Pw
     return status
 
 
-class ControllerStep:
-    """NonlinearHinfController._update's arithmetic as one call (all states tracked, all
-    inputs actuated): :func:`controller_step_into`, and in the rare case the Python
-    decisions of HinfRiccatiSolver.solve (``solver.stats`` updated as by ``solve``).
+@njit(**_JIT)
+def controller_output_inplace(cfg, x_hat, x_ref, a_ref, theta, d_hat, u, V, mem):
+    """The second half of NonlinearHinfController._update with HeldTorqueController's guard:
+    u = u_ref(midpoint) - M(q_hat) K e (scheduled; -K e otherwise; u_ref omitted for the
+    printed law u = -K e, eq. 81), V = 1/2 e^T P e (eq. 85), then u - d_hat, a non-finite u
+    replaced by the held one (or 0), clipped to u_limit, a non-finite V by the last one.
+    ``u`` (in: the held torque; out: the new one), ``V`` (1) and ``mem`` (a_prev, counters,
+    K, P) are updated in place."""
+    th = theta
+    K = mem[9:41].reshape((4, 8))
+    P = mem[41:105].reshape((8, 8))
+    u_lim = cfg[_CTRL_HEAD + 9:_CTRL_HEAD + 13]
+    e = np.empty(8)
+    for i in range(8):
+        e[i] = x_hat[i] - x_ref[i]
+    un = np.empty(4)
+    if cfg[0] != 0.0:
+        q = np.empty(4)
+        for i in range(4):
+            q[i] = x_hat[2 * i]
+        M = mass_matrix(q, th)
+        MK = np.empty((4, 8))
+        _matmul_into(M, K, MK)
+    else:
+        MK = K.copy()
+    for r in range(4):
+        s = 0.0
+        for j in range(8):
+            s += MK[r, j] * e[j]
+        un[r] = -s
+    if cfg[2] != 0.0:
+        first = mem[4] == 1.0  # no previous sample: a constant acceleration
+        a_prev = a_ref if first else mem[0:4]
+        ff = feedforward(x_ref, a_ref, a_prev, th, cfg[10], cfg[11], cfg[3] != 0.0)
+        for r in range(4):
+            un[r] += ff[r]
+    Vn = 0.0
+    for i in range(8):
+        s = 0.0
+        for j in range(8):
+            s += (0.5 * e[j]) * P[j, i]
+        Vn += s * e[i]
+    for r in range(4):
+        un[r] = un[r] - d_hat[r]
+    if not np.all(np.isfinite(un)):
+        mem[5] += 1.0
+        if np.all(np.isfinite(u)):
+            un[:] = u
+        else:
+            un[:] = 0.0
+    saturated = False
+    for r in range(4):
+        c = un[r]
+        if c < -u_lim[r]:
+            c = -u_lim[r]
+        if c > u_lim[r]:
+            c = u_lim[r]
+        if c != un[r]:
+            saturated = True
+        u[r] = c
+    if saturated:
+        mem[6] += 1.0
+    if not np.isfinite(Vn):
+        Vn = V[0] if np.isfinite(V[0]) else 0.0
+    V[0] = Vn
+    for i in range(4):
+        mem[i] = a_ref[i]
 
-    ``step(x_hat, x_ref, a_ref, a_prev, u_prev, P_prev, K_prev)`` returns
-    (u, V, K, P, riccati_failed, nonfinite, saturated); u, K, P are views of one buffer,
-    overwritten by the next call."""
 
-    def __init__(self, solver, theta_model, g, Ts, u_limit, feedforward=True, midpoint=True, method=LYAP_AUTO):
-        self.solver = solver
-        self.cfg = controller_config(solver, theta_model, g, Ts, u_limit, feedforward, midpoint, method)
-        self.out, self.views = controller_out()
+@njit(**_JIT)
+def controller_step_inplace(cfg, x_hat, x_ref, a_ref, theta, d_hat, u, V, mem, scratch):
+    """:func:`controller_solve_inplace`, then :func:`controller_output_inplace` unless the
+    Python decisions are needed (status 1 or 2: u, V and a_prev untouched)."""
+    status = controller_solve_inplace(cfg, x_hat, x_ref, a_ref, theta, d_hat, u, mem, scratch)
+    if status == RICCATI_ACCEPTED or status == CONTROLLER_NONFINITE_STATE:
+        controller_output_inplace(cfg, x_hat, x_ref, a_ref, theta, d_hat, u, V, mem)
+    return status
 
-    def step(self, x_hat, x_ref, a_ref, a_prev, u_prev, P_prev, K_prev):
-        from scara_drake.riccati import RiccatiError
 
-        out, v = self.out, self.views
-        status = controller_step_into(self.cfg, x_hat, x_ref, a_ref, a_prev, u_prev, P_prev, K_prev, out)
-        failed = status == CONTROLLER_NONFINITE_STATE
+class ControllerKernel:
+    """NonlinearHinfController's update (every state tracked, every input actuated) on the
+    controller's own state arrays, in place: :func:`controller_step_inplace`, and for the
+    periods the warm start does not settle the Python decisions of
+    NonlinearHinfController._solve (validation, the scipy solver, the rho back-off), with
+    ``solver.stats`` and the counters updated as the numpy path does."""
+
+    def __init__(self, ctrl, method=None):
+        self.ctrl = ctrl
+        self.method = method
+        self.scratch = np.zeros(CTRL_SCRATCH)
+        self.refresh()
+
+    def refresh(self) -> None:
+        """Pack the constants again (after the solver's weights were changed in place)."""
+        s = self.ctrl.solver
+        self.cfg = controller_config(self.ctrl, self.method)
+        self.stats, self._llt, self._warm = s.stats, s.LLt_rho2, s.warm_start
+
+    def step(self, x_hat, x_ref, a_ref, theta, d_hat, u, V, mem) -> int:
+        """Update u (4), V (1) and mem (the controller's memory) in place; returns the status
+        of :func:`controller_solve_inplace`."""
+        s = self.ctrl.solver
+        if s.LLt_rho2 is not self._llt or s.warm_start != self._warm or s.stats is not self.stats:
+            self.refresh()
+        status = controller_step_inplace(self.cfg, x_hat, x_ref, a_ref, theta, d_hat, u, V, mem, self.scratch)
         if status == RICCATI_ACCEPTED:
-            self.solver.stats["newton"] += 1
-            self.solver.stats["newton_iterations"] += int(out[7])
-        elif not failed:
+            self.stats["newton"] += 1
+            self.stats["newton_iterations"] += int(self.scratch[160])
+        elif status != CONTROLLER_NONFINITE_STATE:
+            self._decide(status, x_hat, x_ref, a_ref, theta, d_hat, u, V, mem)
+        return status
+
+    def _decide(self, status, x_hat, x_ref, a_ref, theta, d_hat, u, V, mem):
+        from scara_drake.riccati import RiccatiError, solve_hinf_riccati, validate_hinf_solution
+
+        ctrl, s, sc = self.ctrl, self.ctrl.solver, self.scratch
+        A, B = sc[0:64].reshape(8, 8).copy(), sc[64:96].reshape(8, 4).copy()
+        self.stats["newton_iterations"] += int(sc[160])
+        P = None
+        if status == RICCATI_VALIDATE:
+            P = sc[96:160].reshape(8, 8).copy()
             try:
-                P, K = _riccati_decide(self.solver, v["A"], v["B"], v["P"].copy(), v["K"].copy(), status, out[7])
+                validate_hinf_solution(A, B, s.Q, s.R, s.rho, s.L, P, input_factor=s.input_factor)
+                self.stats["newton"] += 1
             except RiccatiError:
-                P, K, failed = P_prev, K_prev, True
-            v["P"][:] = P
-            v["K"][:] = K
-            controller_output_into(self.cfg, x_hat, x_ref, a_ref, a_prev, u_prev, out)
-        return v["u"], out[4], v["K"], v["P"], failed, out[5] != 0.0, out[6] != 0.0
+                P = None
+        if P is None:
+            try:
+                P = solve_hinf_riccati(A, B, s.Q, s.R, s.rho, s.L, method=s.fallback, input_factor=s.input_factor)
+                self.stats["fallback"] += 1
+            except RiccatiError:
+                for solver in ctrl.backoff:
+                    try:
+                        P = solver.solve(A, B)
+                        mem[8] += 1.0  # rho_backoffs
+                        break
+                    except RiccatiError:
+                        continue
+        if P is None:
+            mem[7] += 1.0  # riccati_failures: the last gain is kept
+        else:
+            mem[9:41] = s.gain(B, P).ravel()
+            mem[41:105] = P.ravel()
+        controller_output_inplace(self.cfg, x_hat, x_ref, a_ref, theta, d_hat, u, V, mem)
 
 
-def warm_up(readonly: bool = True) -> float:
-    """Compile, or load from the on-disk cache, the hot-path kernels (kf_step_into,
-    controller_step_into, controller_output_into) for the argument types the systems use:
-    writeable arrays and, with ``readonly``, the read-only views that Drake's
-    ``get_value()`` returns (numba compiles a separate specialization for those). Call it
-    once before starting worker processes, so that they load the cache instead of all
-    compiling it at once. Returns the seconds it took."""
+def warm_up() -> float:
+    """Compile, or load from the on-disk cache, the hot-path kernels for the argument types the
+    systems pass (the read-only state views of Drake's ``value()`` included): the filter with
+    and without augmentation and the controller. Returns the seconds it took."""
     import time
 
     t0 = time.perf_counter()
-    th = np.array([1.4, 0.9, 0.3, 2.5, 1.25e-3, 1.0, 0.5, 2.0, 0.01])
-    eye8 = np.eye(8)
-    for ro in ((False, True) if readonly else (False,)):
-        def arr(a, ro=ro):
-            a = np.array(a, dtype=float)
-            a.flags.writeable = not ro
-            return a
+    from scara_drake.model import ScaraModel
+    from scara_drake.systems.hinf_controller import NonlinearHinfController
+    from scara_drake.systems.hinf_kalman_filter import HinfKalmanFilter
 
-        x, P = arr(np.full(8, 0.1)), arr(1e-3 * eye8)
-        cfg = kf_config(1e-3, 0.01, 10.0, 5, 1e-6 * eye8, 1e-8 * np.eye(4), eye8, 1e-3 * eye8, th, 9.81)
-        out = kf_out(8)[0]
-        kf_step_into(cfg, x, P, np.zeros(4), np.full(4, 0.1), arr(np.zeros(4)), False, out)
-
-        class _Solver:  # the fields controller_config reads
-            Q, R, Rinv, LLt_rho2 = eye8, np.eye(4), np.eye(4), eye8 / 400.0
-            newton_tol, _Q_norm, max_newton = 1e-6, 8.0 ** 0.5, 6
-
-        ccfg = controller_config(_Solver, th, 9.81, 1e-3, np.full(4, 100.0))
-        cout = controller_out()[0]
-        z4 = np.zeros(4)
-        controller_step_into(ccfg, np.full(8, 0.1), np.zeros(8), z4, z4, arr(z4), P, arr(np.zeros((4, 8))), cout)
-        controller_output_into(ccfg, np.full(8, 0.1), np.zeros(8), z4, z4, arr(z4), cout)
+    model = ScaraModel()
+    kf = HinfKalmanFilter(model, parameters=True, kernels=False)
+    ro = np.zeros(kf_memory_size(kf.n))
+    ro.flags.writeable = False
+    kf_step_into(kf_config(kf), ro, np.zeros(4), np.zeros(4), np.zeros(kf_out_size(kf.n)))
+    ctrl = NonlinearHinfController(model, kernels=False)
+    k = ControllerKernel(ctrl)
+    z4, z8 = np.zeros(4), np.zeros(8)
+    k.step(z8, z8, z4, model.theta_params.copy(), z4, np.zeros(4), np.zeros(1), np.zeros(105))
     return time.perf_counter() - t0

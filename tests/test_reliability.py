@@ -108,8 +108,12 @@ def test_quill_on_its_lower_stop():
 
 def test_riccati_failure_mid_run_keeps_the_last_gain(monkeypatch):
     """300 periods in which neither rho nor any back-off rho has a solution (the injected
-    failure is per period, after the back-offs): the last gain is kept and counted."""
+    failure is per period, after the back-offs): the last gain is kept and counted. The
+    failure is injected into the numpy path's ``_solve`` (the kernel path's failures:
+    tests/test_kernels.py)."""
     from scara_drake.systems.hinf_controller import NonlinearHinfController
+
+    monkeypatch.setenv("SCARA_DRAKE_KERNELS", "0")
 
     real_solve = NonlinearHinfController._solve
     calls = {"n": 0}

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from scara_drake.errors import ConfigError
+from scara_drake.fastpath import use_kernels
 from scara_drake.riccati import (
     PRINTED_INPUT_FACTOR,
     HinfRiccatiSolver,
@@ -96,6 +97,12 @@ class NonlinearHinfController(HeldTorqueController):
     without its motor) must be left out (ERRATA E23).
 
     The law's state (:meth:`gain_and_solution`) holds K and P; V = 1/2 e^T P e (eq. 85).
+
+    ``kernels`` (default: when numba imports, :func:`scara_drake.fastpath.use_kernels`): with
+    every state tracked and every input actuated, the update is computed by
+    :class:`scara_drake.kernels.ControllerKernel` in place on the discrete state (equal to the
+    numpy path to ~1e-14, tests/test_kernels.py; the scipy solver, the validation and the rho
+    back-off stay in Python); ``False`` selects the numpy path, the reference.
     """
 
     COUNTERS = HeldTorqueController.COUNTERS + ("riccati_failures", "rho_backoffs")
@@ -106,7 +113,8 @@ class NonlinearHinfController(HeldTorqueController):
                  law: str = "feedforward", rho_backoff=None, riccati_method: str = "scipy",
                  warm_start: bool = True, u_limit=None, u0=None, actuated=(True, True, True, True),
                  tracked=(True,) * 8, feedforward_midpoint: bool = True, feedforward: bool | None = None,
-                 operating_point: str | None = None, urdf=None, name: str = "hinf_controller"):
+                 operating_point: str | None = None, urdf=None, kernels: bool | None = None,
+                 name: str = "hinf_controller"):
         if feedforward is not None:  # the boolean spelling: feedforward=False is the printed law
             law = "feedforward" if feedforward else "paper"
         if law not in ("paper", "feedforward"):
@@ -158,6 +166,13 @@ class NonlinearHinfController(HeldTorqueController):
         self.law_name = law
         self.riccati_method = riccati_method
         self.feedforward_midpoint = bool(feedforward_midpoint)
+        self.kernels = use_kernels(kernels) and self._full
+        if self.kernels:
+            from scara_drake.kernels import ControllerKernel
+
+            self._kernel = ControllerKernel(self)
+            self._theta_nominal = self.model.theta_params.copy()
+            self._zero4 = np.zeros(4)  # writeable, as the ports' values (one numba specialization)
 
     # ---------------------------------------------------------------- the linearization
     def linearized(self, x, u, model=None):
@@ -244,6 +259,16 @@ class NonlinearHinfController(HeldTorqueController):
         return u, 0.5 * e @ P @ e
 
     # ---------------------------------------------------------------- the update
+    def _update(self, context, discrete_state):
+        """The kernel path (one call, in place on the discrete state), else the numpy path."""
+        if not self.kernels:
+            return super()._update(context, discrete_state)
+        theta = self._theta_hat.Eval(context) if self._theta_hat.HasValue(context) else self._theta_nominal
+        d_hat = self._d_hat.Eval(context) if self._d_hat.HasValue(context) else self._zero4
+        self._kernel.step(self._x_hat.Eval(context), self._x_ref.Eval(context), self._a_ref.Eval(context), theta,
+                          d_hat, discrete_state.get_mutable_value(0), discrete_state.get_mutable_value(1),
+                          discrete_state.get_mutable_value(2))
+
     def _solve(self, A, B, P, counters):
         """P at (A, B): the warm-started solver at rho, then the back-off rhos; None if all fail."""
         try:

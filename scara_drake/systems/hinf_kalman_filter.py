@@ -9,6 +9,7 @@ from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import BasicVector, LeafSystem, ValueProducer
 
 from scara_drake.errors import ConfigError, ThetaTooLargeError
+from scara_drake.fastpath import use_kernels
 from scara_drake.riccati import as_weight_matrix
 from scara_drake.state import POSITION_INDICES, VELOCITY_INDICES
 
@@ -101,6 +102,10 @@ class HinfKalmanFilter(LeafSystem):
     period); outputs ``x_hat`` (8, x(k) at t_k: direct feedthrough from y and u),
     ``theta_hat`` (9, theta_c; the nominal parameters without ``parameters``) and ``d_hat``
     (4; zeros without ``forces``). The estimate is one cache entry, computed once per sample.
+
+    ``kernels`` (default: when numba imports, :func:`scara_drake.fastpath.use_kernels`): the
+    sample is computed by :func:`scara_drake.kernels.kf_step_into` (equal to :meth:`step` to
+    ~1e-14, tests/test_kernels.py); ``False`` selects :meth:`step` (numpy), the reference.
     """
 
     def __init__(self, model, *, Ts: float = 1e-3, theta: float = 0.01, W=None, Q=None, R=None, x0=None,
@@ -108,7 +113,8 @@ class HinfKalmanFilter(LeafSystem):
                  forces: bool = False, parameter_prior: float = 0.2, parameter_walk: float = 3e-4,
                  parameter_spread=PARAMETER_SPREAD, hold_nis: float = 30.0, partial: float = 0.7,
                  p_bounds=(0.2, 5.0), b_bounds=(0.2, 3.0), significance: float = 3.0, force_bandwidth: float = 300.0,
-                 force_prior=(1.0, 1.0, 25.0, 0.01), freeze_after: int = 0, name: str = "hinf_kalman_filter"):
+                 force_prior=(1.0, 1.0, 25.0, 0.01), freeze_after: int = 0, kernels: bool | None = None,
+                 name: str = "hinf_kalman_filter"):
         super().__init__()
         self.set_name(name)
         if not (np.isfinite(Ts) and Ts > 0):
@@ -182,14 +188,25 @@ class HinfKalmanFilter(LeafSystem):
         self._u = self.DeclareVectorInputPort("u", 4)
         self._memory = self.DeclareDiscreteState(memory)
         tickets = {self.xd_ticket(), self._y.ticket(), self._u.ticket()}
+        self.kernels = use_kernels(kernels)
+        if self.kernels:  # one kernel call per sample into one buffer; the ports and the update copy slices
+            from scara_drake import kernels as K
+
+            self._kcfg, self._kstep, self._msize = K.kf_config(self), K.kf_step_into, offset
+            size = K.kf_out_size(n)
+            allocate = lambda: AbstractValue.Make(_KernelEstimate(size))  # noqa: E731
+            calcs = (self._calc_estimate_kernel, self._x_hat_kernel, self._theta_hat_kernel, self._d_hat_kernel,
+                     self._update_kernel)
+        else:
+            allocate = lambda: AbstractValue.Make(_Estimate(n))  # noqa: E731
+            calcs = (self._calc_estimate, self._calc_x_hat, self._calc_theta_hat, self._calc_d_hat, self._update)
         self._cache = self.DeclareCacheEntry(
             description="estimate", prerequisites_of_calc=tickets,
-            value_producer=ValueProducer(allocate=lambda: AbstractValue.Make(_Estimate(n)), calc=self._calc_estimate))
-        self.DeclareVectorOutputPort("x_hat", BasicVector(8), self._calc_x_hat, prerequisites_of_calc=tickets)
-        self.DeclareVectorOutputPort("theta_hat", BasicVector(9), self._calc_theta_hat,
-                                     prerequisites_of_calc=tickets)
-        self.DeclareVectorOutputPort("d_hat", BasicVector(4), self._calc_d_hat, prerequisites_of_calc=tickets)
-        self.DeclarePeriodicDiscreteUpdateEvent(period_sec=self.Ts, offset_sec=0.0, update=self._update)
+            value_producer=ValueProducer(allocate=allocate, calc=calcs[0]))
+        self.DeclareVectorOutputPort("x_hat", BasicVector(8), calcs[1], prerequisites_of_calc=tickets)
+        self.DeclareVectorOutputPort("theta_hat", BasicVector(9), calcs[2], prerequisites_of_calc=tickets)
+        self.DeclareVectorOutputPort("d_hat", BasicVector(4), calcs[3], prerequisites_of_calc=tickets)
+        self.DeclarePeriodicDiscreteUpdateEvent(period_sec=self.Ts, offset_sec=0.0, update=calcs[4])
 
     # ---------------------------------------------------------------- the model at z
     def split(self, z):
@@ -389,6 +406,25 @@ class HinfKalmanFilter(LeafSystem):
         view["y_last"][:] = e.y
         discrete_state.get_mutable_vector(self._memory).SetFromVector(memory)
 
+    # ---------------------------------------------------------------- the kernel path
+    def _calc_estimate_kernel(self, context, value):
+        self._kstep(self._kcfg, context.get_discrete_state_vector().value(), self._y.Eval(context),
+                    self._u.Eval(context), value.get_mutable_value().out)
+
+    def _x_hat_kernel(self, context, output):
+        output.SetFromVector(self._cache.Eval(context).out[:8])
+
+    def _theta_hat_kernel(self, context, output):
+        m = self._msize
+        output.SetFromVector(self._cache.Eval(context).out[m:m + 9])
+
+    def _d_hat_kernel(self, context, output):
+        m = self._msize + 9
+        output.SetFromVector(self._cache.Eval(context).out[m:m + 4])
+
+    def _update_kernel(self, context, discrete_state):
+        discrete_state.set_value(0, self._cache.Eval(context).out[:self._msize])
+
     # ---------------------------------------------------------------- inspection
     def posterior(self, context):
         """(z, P) stored in this system's (sub)context: the estimate of the last update."""
@@ -429,6 +465,13 @@ class _Estimate:
     def set(self, z, P, increments, gated_run, blind, frozen_run, y):
         self.z, self.P, self.increments, self.gated_run = z, P, increments, gated_run
         self.blind, self.frozen_run, self.y = blind, frozen_run, np.array(y, dtype=float)
+
+
+class _KernelEstimate:
+    """The cache entry of the kernel path: kf_step_into's output buffer."""
+
+    def __init__(self, size: int):
+        self.out = np.zeros(size)
 
 
 def _block_diag(blocks) -> np.ndarray:
