@@ -1,9 +1,9 @@
 """scara_drake.kernels (numba) against the numpy/scipy paths they replace.
 
 Every comparison is relative to the size of the reference, max |ours - theirs| / max |theirs|,
-and bounded at 1e-12 (the issue's requirement); the measured values are printed by
-``benchmarks/kernels.py`` and given in the docstrings below. Central differences (for the
-derivatives that have no numpy counterpart) are bounded at 1e-6.
+and bounded at 1e-12 (the issue's requirement); the measured values are in the docstrings.
+Central differences (for the derivatives that have no numpy counterpart) are bounded at 1e-6.
+The closed loop with kernels is compared with the numpy loop at the end.
 """
 
 import os
@@ -16,10 +16,12 @@ import pytest
 from scara_drake import ScaraModel, ScaraParameters
 from scara_drake import kernels as K
 from scara_drake.crosscheck import random_states
-from scara_drake.riccati import HinfRiccatiSolver, lyapunov, solve_hinf_riccati
+from scara_drake.fastpath import numba_available
+from scara_drake.riccati import PRINTED_INPUT_FACTOR, HinfRiccatiSolver, lyapunov, solve_hinf_riccati
 from scara_drake.state import split
-from scara_drake.systems.hinf_controller import NonlinearHinfController, default_hinf_weights
-from scara_drake.systems.hinf_kalman_filter import KF_COUNTERS, HinfKalmanFilter, discretize, rk4_step
+from scara_drake.systems.hinf_controller import E_VELOCITY, NonlinearHinfController, default_hinf_weights
+from scara_drake.systems.hinf_kalman_filter import KF_COUNTERS, HinfKalmanFilter, rk4_step
+from scara_drake.tuning import CONSISTENT, hinf_tuning
 
 TOL = 1e-12
 N_STATES = 200
@@ -184,239 +186,155 @@ def test_inverse_and_cholesky_equal_numpy():
 
 
 # ------------------------------------------------------------------------------ Kalman filter
-def _trajectory(model, n, seed=0, noise=1e-5):
-    """A true trajectory (RK4 under PD + gravity torques) and its position measurements."""
-    rng = np.random.default_rng(seed)
-    params = model.params
-    x = np.zeros(8)
-    x[0::2] = params.q_mid
-    target = params.q_mid + np.array([0.6, -0.8, 0.05, 1.0])
-    xs, us, ys = [], [], []
-    for _ in range(n):
-        q, v = split(x)
-        u = 40 * (target - q) * np.array([1, 0.5, 20, 0.02]) - 5 * v * np.array([1, 0.5, 20, 0.02])
-        u[2] += params.p[3] * params.g
-        u = np.clip(u, -np.array(params.effort_limit), params.effort_limit) + rng.normal(0, 0.05, 4)
-        x = rk4_step(model, x, u, 1e-3)
-        xs.append(x)
-        us.append(u)
-        ys.append(x[0::2] + rng.normal(0, noise, 4))
-    return np.array(xs), np.array(us), np.array(ys)
-
-
-@pytest.fixture(scope="module")
-def kf_run():
-    """The numpy filter along a trajectory: per step (x, P, u, y) in and what came out."""
+def test_plausible_equals_the_model():
+    """The Cholesky check of the mass matrix equals ScaraModel.plausible (eigvalsh)."""
     model = ScaraModel()
-    kf = HinfKalmanFilter(model, theta=0.01)
-    _, us, ys = _trajectory(model, 400)
-    x, P = np.zeros(8), kf.P0.copy()
-    x[0::2] = ys[0]
-    steps = []
-    for u, y in zip(us, ys):
-        x_prior, P_prior = kf.time_update(x, P, u)
-        use, *_ = kf.screen(x_prior, P_prior, y, np.zeros(4))
-        x_new, P_new, ok = kf.measurement_update(x_prior, P_prior, y, channels=use)
-        steps.append((x, P, u, y, x_prior, P_prior))
-        x, P = x_new, P_new
-    return model, kf, steps
-
-
-def test_time_update_equals_the_filter(kf_run):
-    model, kf, steps = kf_run
-    theta, g = K.theta_from_params(model.params), model.params.g
-    worst_x = worst_P = 0.0
-    for x, P, u, _, x_prior, P_prior in steps:
-        xk, Pk = K.kf_time_update(x, P, u, theta, g, kf.Ts, kf.Qn)
-        worst_x, worst_P = max(worst_x, _rel(xk, x_prior)), max(worst_P, _rel(Pk, P_prior))
-        A, _ = model.jacobians(x, u)
-        assert _rel(K.discretize(A, kf.Ts), discretize(A, kf.Ts)) <= TOL
-    assert worst_x <= TOL and worst_P <= TOL, (worst_x, worst_P)
-
-
-@pytest.mark.parametrize("theta", [0.0, 0.01, 1e9])  # 1e9: M indefinite, the theta = 0 fallback
-@pytest.mark.parametrize("channels", [(1, 1, 1, 1), (1, 0, 1, 1), (0, 1, 0, 0)])
-def test_measurement_update_equals_the_filter(kf_run, theta, channels):
-    model, kf, steps = kf_run
-    use = np.array(channels, dtype=bool)
-    worst_x = worst_P = 0.0
-    for _, _, _, y, x_prior, P_prior in steps[::4]:
-        x_ref, P_ref, ok_ref = kf.measurement_update(x_prior, P_prior, y, theta=theta, channels=use)
-        x, P, ok, fine = K.kf_measurement_update(x_prior, P_prior, y, use, kf.Rn, kf.W, theta)
-        assert fine and ok == ok_ref
-        assert ok == (theta < 1.0)
-        worst_x = max(worst_x, _rel(x, x_ref))
-        worst_P = max(worst_P, _rel(P, P_ref))
-    assert worst_x <= TOL and worst_P <= TOL, (worst_x, worst_P)
-
-
-def test_measurement_update_with_a_full_R_and_singular_prior(kf_run):
-    model, kf, steps = kf_run
-    rng = np.random.default_rng(6)
-    G = rng.normal(size=(4, 4)) * 1e-4
-    Rn = G @ G.T + 1e-8 * np.eye(4)
-    kf2 = HinfKalmanFilter(model, R=Rn)
-    use = np.array([1, 1, 0, 1], bool)
-    for _, _, _, y, x_prior, P_prior in steps[::20]:
-        x_ref, P_ref, _ = kf2.measurement_update(x_prior, P_prior, y, channels=use)
-        x, P, _, fine = K.kf_measurement_update(x_prior, P_prior, y, use, kf2.Rn, kf2.W, kf2.theta)
-        assert fine and _rel(x, x_ref) <= TOL and _rel(P, P_ref) <= TOL
-    with pytest.raises(np.linalg.LinAlgError):
-        kf.measurement_update(x_prior, np.zeros((8, 8)), y)
-    assert not K.kf_measurement_update(x_prior, np.zeros((8, 8)), y, np.ones(4, bool), kf.Rn, kf.W, 0.01)[3]
-
-
-def test_screen_equals_the_filter(kf_run):
-    model, kf, steps = kf_run
-    _, _, _, y, x_prior, P_prior = steps[100]
-    S = np.diag(P_prior)[0::2] + np.diag(kf.Rn)
-    for offset, run in [(0.0, 0), (50.0, 0), (50.0, 5), (np.nan, 2), (np.inf, 9)]:
-        y2 = y.copy()
-        y2[[1, 3]] += offset * np.sqrt(S[[1, 3]]) if np.isfinite(offset) else offset
-        gated_run = np.array([0.0, run, 0.0, run])
-        ref = kf.screen(x_prior, P_prior, y2, gated_run)
-        ours = K.kf_screen(x_prior, P_prior, y2, kf.Rn, kf.gate, gated_run, kf.resync_after)
-        for a, b in zip(ours[:4], ref):
-            assert np.array_equal(a, b)
-        assert _rel(ours[4], S) <= TOL
-
-
-def _kf_context(kf, x, P, y, u, steps, gated_run):
-    context = kf.CreateDefaultContext()
-    kf.GetInputPort("y").FixValue(context, y)
-    kf.GetInputPort("u").FixValue(context, u)
-    context.SetDiscreteState(0, x)
-    context.SetDiscreteState(1, P.ravel())
-    context.SetDiscreteState(2, [steps] + [0] * (len(KF_COUNTERS) - 1))
-    context.SetDiscreteState(3, gated_run)
-    return context
-
-
-def test_kf_step_equals_the_filter_estimate(kf_run):
-    """kf_step is HinfKalmanFilter._estimate: gating, resync, dropouts, resets included."""
-    model, kf, steps = kf_run
-    theta, g = K.theta_from_params(model.params), model.params.g
-    cases = []
-    for i, (x, P, u, y, _, _) in enumerate(steps[1::10]):
-        y = y.copy()
-        gated_run = np.zeros(4)
-        if i % 5 == 1:
-            y[2] += 1.0  # a spike: gated
-        if i % 5 == 2:
-            y[2] += 1.0
-            gated_run[2] = kf.resync_after  # accepted again
-        if i % 5 == 3:
-            y[:] = np.nan  # dropout
-        if i % 5 == 4:
-            P = np.full((8, 8), np.inf)  # diverged: reset from y
-        cases.append((x, P, u, y, 0 if i == 0 else 7, gated_run))
+    rng = np.random.default_rng(15)
     seen = set()
-    for x, P, u, y, nsteps, gated_run in cases:
-        x_ref, P_ref, ev = kf._estimate(_kf_context(kf, x, P, y, u, nsteps, gated_run))
-        xk, Pk, inc, run = K.kf_step(x, P, u, y, gated_run, nsteps == 0, theta, g, kf.Ts, kf.Qn, kf.Rn, kf.W,
-                                     kf.theta, kf.gate, kf.resync_after, kf.P0, 0, 0)
-        assert _rel(xk, x_ref) <= TOL and _rel(Pk, P_ref) <= TOL
-        expected = [1, ev["rejected"], not ev["theta_ok"], ev["gated"], ev["dropout"], ev["resync"], ev["reset"]]
-        assert np.array_equal(inc, np.array(expected, float))
-        assert np.array_equal(run, ev["gated_run"])
-        seen.update(name for name, v in zip(KF_COUNTERS, inc) if v)
-    assert seen == {"updates", "rejected_measurements", "gated_measurements", "dropouts", "gate_resyncs", "resets"}
+    for _ in range(2000):
+        th = model.theta_params * rng.uniform(0.05, 5.0, 9) * rng.choice([1.0, 1.0, 1.0, -1.0], 9)
+        ok = model.with_theta(th).plausible()
+        assert K.plausible(th) == ok
+        seen.add(ok)
+    assert seen == {True, False}
 
 
-def test_kf_step_into_equals_kf_step(kf_run):
-    """The packed hot path writes what kf_step returns."""
-    model, kf, steps = kf_run
-    theta, g = K.theta_from_params(model.params), model.params.g
-    cfg = K.kf_config(kf.Ts, kf.theta, kf.gate, kf.resync_after, kf.Qn, kf.Rn, kf.W, kf.P0, theta, g)
-    out, x_o, P_o, inc_o, run_o = K.kf_out(8)
-    for i, (x, P, u, y, _, _) in enumerate(steps[::25]):
-        y = y.copy()
-        if i % 3 == 1:
-            y[1] = np.nan
-        gated_run = np.array([0.0, 0.0, 3.0, 0.0])
-        ref = K.kf_step(x, P, u, y, gated_run, i == 0, theta, g, kf.Ts, kf.Qn, kf.Rn, kf.W, kf.theta, kf.gate,
-                        kf.resync_after, kf.P0, 0, 0)
-        K.kf_step_into(cfg, x, P, u, y, gated_run, i == 0, out)
-        for a, b in zip((x_o, P_o, inc_o, run_o), ref):
-            assert np.array_equal(a, b)
+def _numpy_sample(kf, memory, y, u):
+    """What HinfKalmanFilter stores after one sample (step + _update) and its theta_c."""
+    z, P, inc, gated_run, blind, frozen_run = kf.step(memory, y, u)
+    out = memory.copy()
+    view = kf._view(out)
+    view["z"][:] = z
+    view["P"][:] = P.ravel()
+    view["counters"][:] += inc
+    view["gated_run"][:] = gated_run
+    view["blind"][:] = blind
+    view["frozen_run"][:] = frozen_run
+    view["y_last"][:] = y
+    return out, kf.for_controller(z, P)
 
 
-def test_recursions_stay_equal_over_many_samples():
-    """Filter and warm-started Riccati solver run on their own outputs for 400 samples: the
-    kernel chains stay within 1e-12 of the numpy chains (measured ~7e-14 over 1000), with
-    the same Newton iteration counts."""
+FILTERS = {"plain": {}, "parameters": {"parameters": True}, "forces": {"forces": True},
+           "parameters+forces": {"parameters": True, "forces": True}}
+
+
+def _events(k, y, kf):
+    """The bad samples of the filter's test run: spikes (gated, then resynced), a NaN
+    channel, dropouts (blind: the parameters' prediction at theta_c), a frozen channel, a
+    violent stretch (NIS hold) and a diverged covariance (reset)."""
+    y = y.copy()
+    if 100 <= k < 108:
+        y[2] += 0.5                      # a spike: gated 5 times, then resynced
+    if k % 53 == 7:
+        y[1] = np.nan                    # one channel rejected
+    if 200 <= k < 204:
+        y[:] = np.nan                    # dropouts
+    if 300 <= k < 330:
+        y[3] = 0.25                      # frozen (freeze_after = 20)
+    if 400 <= k < 403:
+        y[0] += 5e-4                     # ~50 sigma: inside the gate, NIS far above hold_nis
+    return y
+
+
+@pytest.mark.parametrize("name", list(FILTERS))
+def test_kf_step_equals_the_filter_along_a_run(name):
+    """kf_step_into = HinfKalmanFilter.step + for_controller for 500 samples on its own
+    outputs (a true robot 30 % heavier, noise 1e-5, the bad samples of _events), sample by
+    sample from the numpy memory: z, P, theta_c within 1e-12 relative (measured <= 5e-16 for
+    the plain, parameter and force filters) and every counter equal; every counter is
+    exercised somewhere over the four filters.
+
+    With parameters and forces together, p4 g and the quill's force d3 act alike (both a
+    constant force on the quill) and cond(P) reaches 4e15 after the frozen and violent
+    stretches: there K = P C^T S^-1 (S ~ 1e-10) turns rounding at eps max|P| (~25, d3's
+    variance) into 1e-10 of z, for any two implementations of the same arithmetic (measured
+    2.8e-10 relative at worst, 1e-16 before those stretches); that filter's bound is 1e-9."""
     model = ScaraModel()
-    theta, g = K.theta_from_params(model.params), model.params.g
-    kf = HinfKalmanFilter(model)
-    cfg = K.kf_config(kf.Ts, kf.theta, kf.gate, kf.resync_after, kf.Qn, kf.Rn, kf.W, kf.P0, theta, g)
-    out, x_o, P_o, _, _ = K.kf_out(8)
-    xs, us, ys = _trajectory(model, 400, seed=5)
-    Q, R, rho = default_hinf_weights(model)
-    s_np, s_k = HinfRiccatiSolver(Q, R, rho), HinfRiccatiSolver(Q, R, rho)
-    x_np, P_np = np.r_[xs[0]], kf.P0.copy()
-    x_k, P_k = x_np.copy(), P_np.copy()
-    Pc_np = Pc_k = None
-    worst_kf = worst_ric = 0.0
-    zero = np.zeros(4)
-    for u, y in zip(us, ys):
-        xp, Pp = kf.time_update(x_np, P_np, u)
-        use, *_ = kf.screen(xp, Pp, y, zero)
-        x_np, P_np, _ = kf.measurement_update(xp, Pp, y, channels=use)
-        K.kf_step_into(cfg, x_k, P_k, u, y, zero, False, out)
-        x_k, P_k = x_o.copy(), P_o.copy()
-        worst_kf = max(worst_kf, _rel(x_k, x_np), _rel(P_k, P_np))
-        A, B = model.jacobians(x_np, u)
-        Pc_np = s_np.solve(A, B, Pc_np)
-        Pc_k, _ = K.riccati_solve(s_k, A, B, Pc_k)
-        worst_ric = max(worst_ric, _rel(Pc_k, Pc_np))
-    assert worst_kf <= TOL and worst_ric <= TOL, (worst_kf, worst_ric)
-    assert s_k.stats == s_np.stats and s_k.stats["newton"] >= 390
-
-
-def _numpy_info_update(x_prior, P_prior, y, use, Rn, W, theta):
-    """The information-form update of HinfKalmanFilter.measurement_update for any n."""
-    n = len(x_prior)
-    C = np.eye(n)[[0, 2, 4, 6]][use]
-    Rinv = np.linalg.inv(Rn[np.ix_(use, use)])
-    info = np.linalg.inv(P_prior) + C.T @ Rinv @ C
-    M, ok = info, True
-    try:
-        np.linalg.cholesky(info - theta * W)
-        M = info - theta * W
-    except np.linalg.LinAlgError:
-        ok = False
-    P = np.linalg.inv(M)
-    P = 0.5 * (P + P.T)
-    return x_prior + (P @ C.T @ Rinv) @ (y[use] - C @ x_prior), P, ok
-
-
-@pytest.mark.parametrize("nd,npar", [(1, 0), (0, 1), (1, 1)])
-def test_augmented_filter_step(kf_run, nd, npar):
-    """Augmented states: time update with the augmented Jacobian, then the information form."""
-    model, kf, steps = kf_run
-    theta, g = K.theta_from_params(model.params), model.params.g
-    n = K.augmented_size(nd, npar)
-    extra = n - 8
-    Qn = np.zeros((n, n))
-    Qn[:8, :8] = kf.Qn
-    Qn[8:, 8:] = 1e-6 * np.eye(extra)
-    W = np.eye(n)
+    truth = model.with_theta(model.theta_params * np.r_[1.3, 1.3, 1.3, 1.3, 1.0, 1.3, 1.3, 1.3, 1.3])
+    kf = HinfKalmanFilter(model, R=1e-10, freeze_after=20, kernels=False, **FILTERS[name])
+    cfg = K.kf_config(kf)
+    memory = kf.CreateDefaultContext().get_discrete_state_vector().value().copy()
+    x = np.zeros(8)
+    x[0::2] = model.params.q_mid
+    memory[kf._slices["z"]][:8] = x
+    out = np.zeros(K.kf_out_size(kf.n))
+    msize = memory.size
+    rng = np.random.default_rng(16)
     worst = 0.0
-    for x, P8, u, y, _, _ in steps[::40]:
-        z = np.concatenate([x] + ([np.full(4, 0.1)] if nd else []) + ([theta] if npar else []))
-        P = np.eye(n) * 1e-4
-        P[:8, :8] = P8
-        zk, Pk = K.kf_time_update_augmented(z, P, u, theta, g, kf.Ts, Qn, nd, npar)
-        A, _ = K.augmented_jacobians(z, u, theta, g, nd, npar)
-        Phi = discretize(A, kf.Ts)
-        worst = max(worst, _rel(Pk, Phi @ P @ Phi.T + Qn))
-        assert np.array_equal(zk, K.augmented_rk4_step(z, u, theta, g, kf.Ts, nd, npar))
-        for use in (np.ones(4, bool), np.array([1, 0, 1, 1], bool)):
-            ref = _numpy_info_update(zk, Pk, y, use, kf.Rn, W, 0.01)
-            xk, Pu, ok, fine = K.kf_measurement_update(zk, Pk, y, use, kf.Rn, W, 0.01)
-            assert fine and ok == ref[2]
-            worst = max(worst, _rel(xk, ref[0]), _rel(Pu, ref[1]))
-    assert worst <= TOL
+    for k in range(500):
+        t = 1e-3 * k
+        u = np.array([4 * np.sin(3 * t), 2 * np.cos(5 * t), 27 + 5 * np.sin(7 * t), 0.02 * np.sin(11 * t)])
+        x = rk4_step(truth, x, u, 1e-3)
+        y = _events(k, x[0::2] + rng.normal(0, 1e-5, 4), kf)
+        if k == 450:
+            memory[kf._slices["P"]] = np.inf  # a diverged covariance: reset
+        ref, theta_c = _numpy_sample(kf, memory, y, u)
+        K.kf_step_into(cfg, memory, y, u, out)
+        c = kf._slices["counters"]
+        assert np.array_equal(out[c], ref[c]), (k, dict(zip(KF_COUNTERS, out[c])), dict(zip(KF_COUNTERS, ref[c])))
+        for part in ("z", "P", "gated_run", "blind", "frozen_run"):
+            s = kf._slices[part]
+            worst = max(worst, _rel(out[s], ref[s]) if np.abs(ref[s]).max() > 0 else np.abs(out[s]).max())
+        assert np.array_equal(out[kf._slices["y_last"]], ref[kf._slices["y_last"]], equal_nan=True)
+        worst = max(worst, _rel(out[msize:msize + 9], theta_c))
+        d_hat = out[kf._slices["z"]][8:12] if kf.forces else np.zeros(4)  # the output d_hat: z's d
+        assert np.array_equal(out[msize + 9:], d_hat)
+        memory = ref
+    assert worst <= (1e-9 if name == "parameters+forces" else TOL), worst
+    counts = dict(zip(KF_COUNTERS, memory[kf._slices["counters"]]))
+    assert counts["updates"] == 500 and counts["resets"] == 1 and counts["gate_resyncs"] >= 1
+    assert counts["dropouts"] == 4 and counts["frozen_measurements"] >= 10 and counts["rejected_measurements"] > 10
+    if kf.parameters:
+        assert counts["parameter_holds"] >= 1
+
+
+@pytest.mark.parametrize("theta", [0.0, 0.01, 1e9])  # 1e9: P0^-1 - theta W indefinite, theta = 0 used
+def test_kf_step_theta_and_projection(theta):
+    """The H-infinity correction (eq. 103, by the block-triangular G and the Schur-complement
+    positivity check) and the theta = 0 fallback, and the projection of an implausible
+    estimate, equal the numpy path."""
+    model = ScaraModel()
+    kf = HinfKalmanFilter(model, theta=theta, parameters=True, kernels=False)
+    cfg = K.kf_config(kf)
+    memory = kf.CreateDefaultContext().get_discrete_state_vector().value().copy()
+    memory[kf._slices["z"]][:8] = np.r_[0.3, 0.5, 0.8, -0.3, 0.15, 0.05, 0.5, 2.0]
+    memory[kf._slices["counters"]][0] = 3
+    out = np.zeros(K.kf_out_size(kf.n))
+    for y_off, p2 in ((0.0, 1.0), (1e-4, 1.0), (1e-4, 4.9)):  # p2 x 4.9: M indefinite at cos = -1
+        mem = memory.copy()
+        mem[kf._slices["z"]][8 + 1] *= p2
+        y = mem[kf._slices["z"]][0:8:2] + y_off
+        ref, theta_c = _numpy_sample(kf, mem, y, np.r_[1.0, 0.5, 25.0, 0.01])
+        K.kf_step_into(cfg, mem, y, np.r_[1.0, 0.5, 25.0, 0.01], out)
+        assert np.array_equal(out[kf._slices["counters"]], ref[kf._slices["counters"]])
+        assert _rel(out[:ref.size], ref) <= TOL and _rel(out[ref.size:ref.size + 9], theta_c) <= TOL
+    counts = dict(zip(KF_COUNTERS, ref[kf._slices["counters"]]))
+    assert counts["theta_violations"] == (1 if theta == 1e9 else 0)
+
+
+@pytest.mark.parametrize("name", list(FILTERS))
+def test_filter_system_kernel_path_equals_the_numpy_path(name):
+    """The LeafSystem with kernels (cache entry, ports, update) against kernels=False: the
+    outputs x_hat, theta_hat, d_hat and the stored memory over 50 updates."""
+    model = ScaraModel()
+    x = np.r_[0.3, 0.0, 0.8, 0.0, 0.15, 0.0, 0.5, 0.0]
+    systems = [HinfKalmanFilter(model, x0=x, kernels=k, **FILTERS[name]) for k in (True, False)]
+    assert systems[0].kernels and not systems[1].kernels
+    contexts = [s.CreateDefaultContext() for s in systems]
+    rng = np.random.default_rng(17)
+    for _ in range(50):
+        y, u = x[0::2] + rng.normal(0, 1e-4, 4), np.r_[1.0, 0.5, 25.0, 0.01]
+        outs = []
+        for s, c in zip(systems, contexts):
+            s.GetInputPort("y").FixValue(c, y)
+            s.GetInputPort("u").FixValue(c, u)
+            outs.append([s.GetOutputPort(p).Eval(c).copy() for p in ("x_hat", "theta_hat", "d_hat")])
+            c.SetDiscreteState(s.EvalUniquePeriodicDiscreteUpdate(c))
+        for a, b in zip(*outs):
+            assert _rel(a, b) <= TOL if np.abs(b).max() > 0 else not a.any()
+        m0, m1 = (c.get_discrete_state_vector().value() for c in contexts)
+        assert _rel(m0, m1) <= TOL
+        assert systems[0].counters(contexts[0]) == systems[1].counters(contexts[1])
 
 
 # ------------------------------------------------------------------------------ Riccati
@@ -432,12 +350,18 @@ def _integral_problem(A, B, Q, q_int=10.0):
     return A12, B12, Q12
 
 
-def _riccati_path(n, count=30, seed=11, coupled=False):
+def _riccati_path(n, count=30, seed=11, coupled=False, consistent=False):
     """(solver, [(A, B, P_guess)]): linearizations along a path, each warm-started from the
     scipy solution at the previous point, as in the controller. ``coupled``: a Q that
-    couples the quill to the arm, so that the equation does not split (one component)."""
+    couples the quill to the arm, so that the equation does not split (one component).
+    ``consistent``: the default controller's problem (B = E, R = I, input factor 1, the tuned
+    Q and rho); else the printed design's (B = g(x), fixed R, factor 2)."""
     model = ScaraModel()
     Q, R, rho = default_hinf_weights(model)
+    factor = PRINTED_INPUT_FACTOR
+    if consistent:
+        tuning = hinf_tuning(model)
+        Q, R, rho, factor = np.asarray(tuning.Q, float), np.eye(4), tuning.rho, CONSISTENT
     rng = np.random.default_rng(seed)
     x = np.r_[0.3, 0.5, 0.8, -0.3, 0.15, 0.05, 0.5, 2.0]
     u = np.array([3.0, 1.0, 25.0, 0.05])
@@ -447,22 +371,25 @@ def _riccati_path(n, count=30, seed=11, coupled=False):
     for _ in range(count):
         x = x + rng.normal(0, 0.02, 8)  # ~20 samples of motion apart: a harder warm start
         A, B = model.jacobians(x, u)
+        if consistent:
+            B = E_VELOCITY
         Qk = np.diag(Qd)
         if coupled:
             Qk = Qk + 0.5 * np.sqrt(np.outer(Qd, Qd)) * (np.arange(8)[:, None] % 2 == np.arange(8) % 2)
         if n == 12:
             A, B, Qk = _integral_problem(A, B, Qk)
-        P = solve_hinf_riccati(A, B, Qk, R, rho)
+        P = solve_hinf_riccati(A, B, Qk, R, rho, input_factor=factor)
         if prev is not None:
             problems.append((A, B, prev))
         prev = P
-    solver = HinfRiccatiSolver(Qk, R, rho, n=n)
+    solver = HinfRiccatiSolver(Qk, R, rho, n=n, input_factor=factor)
     return solver, problems
 
 
-@pytest.fixture(scope="module", params=["8", "12", "8 coupled"])
+@pytest.fixture(scope="module", params=["8", "12", "8 coupled", "8 consistent"])
 def riccati_path(request):
-    return _riccati_path(int(request.param.split()[0]), coupled="coupled" in request.param)
+    return _riccati_path(int(request.param.split()[0]), coupled="coupled" in request.param,
+                         consistent="consistent" in request.param)
 
 
 def test_riccati_blocks(riccati_path):
@@ -482,13 +409,15 @@ def test_riccati_blocks(riccati_path):
 def test_quadratic_term_and_gain(riccati_path):
     solver, problems = riccati_path
     for _, B, P in problems:
-        assert _rel(K.hinf_quadratic_term(B, solver.Rinv, solver.LLt_rho2), solver.quadratic_term(B)) <= TOL
+        S = K.hinf_quadratic_term(B, solver.Rinv, solver.LLt_rho2, solver.input_factor)
+        assert _rel(S, solver.quadratic_term(B)) <= TOL
         assert _rel(K.hinf_gain(B, solver.Rinv, P), solver.gain(B, P)) <= TOL
 
 
 def test_lyapunov_solvers_equal_lapack(riccati_path):
+    """Both kernel Lyapunov solvers equal riccati.lyapunov (LAPACK dgees + dtrsyl)."""
     solver, problems = riccati_path
-    worst = {"schur": 0.0, "kron": 0.0, "lapack": 0.0}
+    worst = {"schur": 0.0, "kron": 0.0}
     for A, B, P in problems:
         S = solver.quadratic_term(B)
         F, C = A - S @ P, -solver.Q - P @ S @ P
@@ -498,9 +427,6 @@ def test_lyapunov_solvers_equal_lapack(riccati_path):
             Xk, ok = fn(F, C)
             assert ok and np.array_equal(Xk, Xk.T)
             worst[name] = max(worst[name], _rel(Xk, X_sym))
-        Xl, ok = K.lyapunov_lapack(F, C)
-        assert ok
-        worst["lapack"] = max(worst["lapack"], _rel(Xl, X))
     assert max(worst.values()) <= TOL, worst
 
 
@@ -594,18 +520,21 @@ def test_warm_solve_equals_the_solver(riccati_path):
     for A, B, P_guess in problems:
         P_ref = solver.solve(A, B, P_guess)
         P, Kk, status, iters = K.riccati_warm(A, B, solver.Rinv, solver.LLt_rho2, solver.Q, solver._Q_norm,
-                                              P_guess, solver.newton_tol, solver.max_newton, K.LYAP_AUTO)
+                                              P_guess, solver.newton_tol, solver.max_newton, K.LYAP_AUTO,
+                                              solver.input_factor)
         statuses.add(int(status))
         assert status == K.RICCATI_ACCEPTED  # this path's warm starts are all good
         worst = max(worst, _rel(P, P_ref), _rel(Kk, solver.gain(B, P_ref)))
     assert worst <= TOL
-    assert K.riccati_warm(A, B, solver.Rinv, solver.LLt_rho2, solver.Q, solver._Q_norm, -P_guess,
-                          solver.newton_tol, solver.max_newton, K.LYAP_AUTO)[2] == K.RICCATI_FALLBACK
+    status = K.riccati_warm(A, B, solver.Rinv, solver.LLt_rho2, solver.Q, solver._Q_norm, -P_guess,
+                            solver.newton_tol, solver.max_newton, K.LYAP_AUTO, solver.input_factor)[2]
+    assert status == K.RICCATI_FALLBACK
 
 
 def test_riccati_solve_is_a_drop_in_for_the_solver(riccati_path):
     solver, problems = riccati_path
-    twin = HinfRiccatiSolver(solver.Q, solver.R, solver.rho, solver.L, n=len(solver.Q))
+    twin = HinfRiccatiSolver(solver.Q, solver.R, solver.rho, solver.L, n=len(solver.Q),
+                             input_factor=solver.input_factor)
     solver.stats = dict.fromkeys(solver.stats, 0)
     for A, B, P_guess in problems[:10] + [(problems[0][0], problems[0][1], -problems[0][2])]:
         P_ref = solver.solve(A, B, P_guess)
@@ -617,16 +546,11 @@ def test_riccati_solve_is_a_drop_in_for_the_solver(riccati_path):
 
 
 # ------------------------------------------------------------------------------ controller
-@pytest.fixture(scope="module")
-def controller():
+def test_feedforward_equals_the_controller():
     model = ScaraModel()
-    return model, NonlinearHinfController(model)
-
-
-def test_feedforward_equals_the_controller(controller):
-    model, ctrl = controller
-    theta, g = K.theta_from_params(model.params), model.params.g
-    xs, us = random_states(model.params, 50, seed=8)
+    ctrl = NonlinearHinfController(model, kernels=False)
+    theta, g = model.theta_params, model.params.g
+    xs, _ = random_states(model.params, 50, seed=8)
     rng = np.random.default_rng(9)
     for x in xs:
         a, a_prev = rng.normal(0, 5, 4), rng.normal(0, 5, 4)
@@ -634,130 +558,142 @@ def test_feedforward_equals_the_controller(controller):
         assert _rel(K.feedforward(x, a, a_prev, theta, g, ctrl.Ts, False), ctrl.feedforward(x, a)) <= TOL
 
 
-def _set_memory(ctrl, context, a_prev, P_prev, K_prev=None, updates=5):
-    """The controller's memory (HeldTorqueController): [a_prev, counters, K, P]."""
-    counters = np.zeros(len(ctrl.COUNTERS))
-    counters[ctrl.COUNTERS.index("updates")] = updates
-    K_prev = np.zeros((4, 8)) if K_prev is None else K_prev
-    context.SetDiscreteState(2, np.concatenate([a_prev, counters, K_prev.ravel(), P_prev.ravel()]))
+#: the registry's H-infinity variants: (options, with theta_hat, with d_hat)
+CONTROLLERS = {
+    "hinf (consistent, u_ref)": ({"law": "feedforward", "design": "consistent"}, True, False),
+    "hinf with forces": ({"law": "feedforward", "design": "consistent"}, True, True),
+    "hinf-nominal": ({"law": "feedforward", "design": "consistent"}, False, False),
+    "hinf-printed (printed, u(t - Ts))": ({"law": "paper", "design": "printed"}, False, False),
+    "printed with feedforward and d_hat": ({"law": "feedforward", "design": "printed"}, True, True),
+}
 
 
-def _memory(ctrl, out):
-    """(K, P, counters dict) from a controller's updated discrete state."""
-    memory = out.get_vector(2).get_value()
-    nc = len(ctrl.COUNTERS)
-    counters = dict(zip(ctrl.COUNTERS, memory[4:4 + nc]))
-    law = memory[4 + nc:]
-    return law[:32].reshape(4, 8), law[32:].reshape(8, 8), counters
+def _controller_pair(options):
+    model = ScaraModel()
+    ctrls = [NonlinearHinfController(model, kernels=k, **options) for k in (True, False)]
+    assert ctrls[0].kernels and not ctrls[1].kernels
+    return model, ctrls
 
 
-def test_controller_update_equals_the_leaf_system(controller):
-    """controller_linearize_solve + controller_output = NonlinearHinfController._update."""
-    model, ctrl = controller
-    theta, g = K.theta_from_params(model.params), model.params.g
-    s = ctrl.solver
-    rng = np.random.default_rng(10)
-    x_hat = np.r_[0.3, 0.5, 0.8, -0.3, 0.15, 0.05, 0.5, 2.0]
-    u_prev = np.array([3.0, 1.0, 25.0, 0.05])
-    A, B = model.jacobians(x_hat, u_prev)
-    P_prev = solve_hinf_riccati(A, B, s.Q, s.R, s.rho)
-    statuses = set()
-    for _ in range(20):
-        x_hat = x_hat + rng.normal(0, 0.003, 8)
-        x_ref = x_hat + rng.normal(0, 0.01, 8)
-        a_ref, a_prev = rng.normal(0, 3, 4), rng.normal(0, 3, 4)
-        context = ctrl.CreateDefaultContext()
-        ctrl.GetInputPort("x_hat").FixValue(context, x_hat)
-        ctrl.GetInputPort("x_ref").FixValue(context, x_ref)
-        ctrl.GetInputPort("a_ref").FixValue(context, a_ref)
-        context.SetDiscreteState(0, u_prev)
-        _set_memory(ctrl, context, a_prev, P_prev)
-        out = context.get_discrete_state().Clone()
-        ctrl._update(context, out)
-        u_ref, V_ref = out.get_vector(0).get_value(), out.get_vector(1).get_value()[0]
-        K_ref, P_ref, counters = _memory(ctrl, out)
-
-        A, B, P, Kk, status, _ = K.controller_linearize_solve(x_hat, u_prev, P_prev, theta, g, s.Rinv,
-                                                             s.LLt_rho2, s.Q, s._Q_norm, s.newton_tol,
-                                                             s.max_newton, K.LYAP_AUTO)
-        statuses.add(int(status))
-        if status != K.RICCATI_ACCEPTED:  # the Python decisions of HinfRiccatiSolver.solve
-            P, Kk = K.riccati_solve(s, A, B, P_prev)
-        u, V, nonfinite, saturated = K.controller_output(x_hat, x_ref, a_ref, a_prev, u_prev, Kk, P, theta, g,
-                                                         ctrl.Ts, ctrl.u_limit, True, True)
-        assert _rel(P, P_ref) <= TOL and _rel(Kk, K_ref) <= TOL
-        assert _rel(u, u_ref) <= TOL and abs(V - V_ref) <= TOL * abs(V_ref)
-        assert (counters["nonfinite_outputs"], counters["saturated_updates"]) == (float(nonfinite), float(saturated))
-        u_prev, P_prev = u_ref, P_ref
-    assert K.RICCATI_ACCEPTED in statuses
-
-
-def _controller_update(ctrl, x_hat, x_ref, a_ref, a_prev, u_prev, P_prev, K_prev, updates=5):
-    context = ctrl.CreateDefaultContext()
+def _fix(ctrl, context, x_hat, x_ref, a_ref, theta=None, d_hat=None):
     ctrl.GetInputPort("x_hat").FixValue(context, x_hat)
     ctrl.GetInputPort("x_ref").FixValue(context, x_ref)
     ctrl.GetInputPort("a_ref").FixValue(context, a_ref)
-    context.SetDiscreteState(0, u_prev)
-    _set_memory(ctrl, context, a_prev, P_prev, K_prev, updates)
-    out = context.get_discrete_state().Clone()
-    ctrl._update(context, out)
-    K_new, P_new, counters = _memory(ctrl, out)
-    stats = [counters[n] for n in ("updates", "riccati_failures", "nonfinite_outputs", "saturated_updates")]
-    return out.get_vector(0).get_value().copy(), out.get_vector(1).get_value().copy(), K_new, P_new, stats
+    if theta is not None:
+        ctrl.GetInputPort("theta_hat").FixValue(context, theta)
+    if d_hat is not None:
+        ctrl.GetInputPort("d_hat").FixValue(context, d_hat)
 
 
-def test_controller_step_equals_the_leaf_system():
-    """ControllerStep (controller_step_into + the Python fallback) = NonlinearHinfController
-    along a path: the first update (no P yet: the reference solver), warm starts, a jump
-    (validation), a non-finite estimate (a riccati failure, K and P kept)."""
-    model = ScaraModel()
-    ctrl = NonlinearHinfController(model)
-    twin = NonlinearHinfController(model)  # its solver's stats follow the kernel path
-    theta, g = K.theta_from_params(model.params), model.params.g
-    step = K.ControllerStep(twin.solver, theta, g, ctrl.Ts, ctrl.u_limit)
+@pytest.mark.parametrize("name", list(CONTROLLERS))
+def test_controller_kernel_equals_the_leaf_system(name):
+    """The controller with kernels (ControllerKernel in place on the discrete state) against
+    kernels=False over 60 updates on its own torques: the first update (no P yet: scipy), warm
+    starts, a jump of the estimate (validation or scipy), a non-finite estimate (a Riccati
+    failure, the last gain kept, the held torque), a changing theta_hat and d_hat. u, V, K, P
+    within 1e-12 relative (measured <= 1e-14), the counters and the solver's stats equal."""
+    options, with_theta, with_d = CONTROLLERS[name]
+    model, ctrls = _controller_pair(options)
+    contexts = [c.CreateDefaultContext() for c in ctrls]
     rng = np.random.default_rng(12)
     x_hat = np.r_[0.3, 0.5, 0.8, -0.3, 0.15, 0.05, 0.5, 2.0]
-    u_prev = np.array([3.0, 1.0, 25.0, 0.05])
-    P_prev, K_prev = np.zeros((8, 8)), np.zeros((4, 8))
-    failures = 0
-    for k in range(25):
-        x_hat = x_hat + rng.normal(0, 0.3 if k == 10 else 0.002, 8)
-        x_in = np.full(8, np.nan) if k == 15 else x_hat
+    worst = 0.0
+    for k in range(60):
+        x_hat = x_hat + rng.normal(0, 0.3 if k == 20 else 0.002, 8)
+        x_in = np.full(8, np.nan) if k == 30 else x_hat
         x_ref = x_hat + rng.normal(0, 0.01, 8)
-        a_ref, a_prev = rng.normal(0, 3, 4), rng.normal(0, 3, 4)
-        u_ref, V_ref, K_ref, P_ref, stats = _controller_update(ctrl, x_in, x_ref, a_ref, a_prev, u_prev, P_prev,
-                                                                  K_prev)
-        u, V, Kk, Pk, failed, nonfinite, saturated = step.step(x_in, x_ref, a_ref, a_prev, u_prev, P_prev, K_prev)
-        assert _rel(u, u_ref) <= TOL and abs(V - V_ref[0]) <= TOL * max(abs(V_ref[0]), 1e-300)
-        assert _rel(Kk, K_ref.reshape(4, 8)) <= TOL and _rel(Pk, P_ref.reshape(8, 8)) <= TOL
-        assert (failed, nonfinite, saturated) == (bool(stats[1]), bool(stats[2]), bool(stats[3]))
-        failures += failed
-        u_prev, P_prev, K_prev = u.copy(), Pk.copy(), Kk.copy()
-    assert failures == 1
-    assert twin.solver.stats == ctrl.solver.stats
-    assert twin.solver.stats["fallback"] >= 2 and twin.solver.stats["newton"] >= 15
+        a_ref = rng.normal(0, 3, 4)
+        theta = model.theta_params * (1 + 0.05 * np.sin(k)) if with_theta else None
+        d_hat = rng.normal(0, 0.5, 4) if with_d else None
+        states = []
+        for c, context in zip(ctrls, contexts):
+            _fix(c, context, x_in, x_ref, a_ref, theta, d_hat)
+            context.SetDiscreteState(c.EvalUniquePeriodicDiscreteUpdate(context))
+            states.append([context.get_discrete_state(i).value().copy() for i in range(3)])
+        for a, b in zip(*states):
+            worst = max(worst, _rel(a, b))
+        assert ctrls[0].counters(contexts[0]) == ctrls[1].counters(contexts[1])
+    assert worst <= TOL, worst
+    assert ctrls[0].solver.stats == ctrls[1].solver.stats
+    counts = ctrls[0].counters(contexts[0])
+    assert counts["updates"] == 60 and counts["riccati_failures"] == 1 and counts["nonfinite_outputs"] == 1
+    assert ctrls[0].solver.stats["fallback"] >= 1 and ctrls[0].solver.stats["newton"] >= 40
 
 
-def test_controller_output_replaces_nonfinite_and_clips():
-    theta = K.theta_from_params(PARAMS["nominal"])
-    Kk, P = np.ones((4, 8)), np.eye(8)
-    x = np.zeros(8)
-    u_prev = np.array([1.0, 2.0, 3.0, 4.0])
-    u, V, nonfinite, saturated = K.controller_output(np.full(8, np.nan), x, np.zeros(4), np.zeros(4), u_prev, Kk, P,
-                                                     theta, 9.81, 1e-3, np.full(4, 2.5), False, False)
-    assert nonfinite and saturated and np.array_equal(u, [1.0, 2.0, 2.5, 2.5]) and V == 0.0
+def test_controller_kernel_rho_backoff_and_failure():
+    """Where the primary rho is infeasible (the weights changed in place: the kernel's
+    constants follow), the back-off rhos solve (rho_backoffs); where none does, the last gain
+    is kept (riccati_failures): both as the numpy path."""
+    for backoff, counter in (((1.5, 3.0), "rho_backoffs"), ((), "riccati_failures")):
+        model, ctrls = _controller_pair({"law": "paper", "design": "printed", "rho_backoff": backoff})
+        results = []
+        for c in ctrls:
+            context = c.CreateDefaultContext()
+            _fix(c, context, np.r_[0.3, 0.5, 0.8, -0.3, 0.15, 0.05, 0.5, 2.0], np.zeros(8), np.zeros(4))
+            context.SetDiscreteState(c.EvalUniquePeriodicDiscreteUpdate(context))
+            c.solver.rho = c.solver.rho / 100
+            c.solver.LLt_rho2 = c.solver.L @ c.solver.L.T / c.solver.rho**2
+            c.solver.warm_start = False
+            context.SetDiscreteState(c.EvalUniquePeriodicDiscreteUpdate(context))
+            results.append((c.counters(context), [context.get_discrete_state(i).value().copy() for i in range(3)]))
+        assert results[0][0] == results[1][0] and results[0][0][counter] == 1
+        for a, b in zip(results[0][1], results[1][1]):
+            assert _rel(a, b) <= TOL
+
+
+def test_controller_kernel_never_outputs_nonfinite():
+    """A non-finite estimate, reference and disturbance estimate: the held torque (finite) is
+    kept and counted; with a non-finite held torque, zero."""
+    model, (ctrl, _) = _controller_pair({})
+    context = ctrl.CreateDefaultContext()
+    _fix(ctrl, context, np.full(8, np.nan), np.full(8, np.inf), np.full(4, np.nan), d_hat=np.full(4, np.inf))
+    ctrl.set_held_torque(context, [1.0, 2.0, 3.0, 4.0])
+    state = ctrl.EvalUniquePeriodicDiscreteUpdate(context)
+    assert np.array_equal(state.value(0), [1.0, 2.0, 3.0, 4.0]) and np.isfinite(state.value(1)[0])
+    ctrl.set_held_torque(context, [np.nan] * 4)
+    state = ctrl.EvalUniquePeriodicDiscreteUpdate(context)
+    assert np.array_equal(state.value(0), np.zeros(4))
+
+
+def test_partial_tracking_uses_the_numpy_path():
+    """The kernels cover every state tracked and every input actuated; otherwise numpy."""
+    model = ScaraModel()
+    assert not NonlinearHinfController(model, tracked=(True,) * 6 + (False, False),
+                                       actuated=(True, True, True, False)).kernels
+    assert NonlinearHinfController(model).kernels == numba_available()
+
+
+# ------------------------------------------------------------------------------ closed loop
+def test_closed_loop_with_kernels_equals_the_numpy_loop(monkeypatch):
+    """setpoint3, 3 s, noise 1e-5, the default hinf (consistent design, parameter-estimating
+    filter): the kernel run against SCARA_DRAKE_KERNELS=0. Measured: states within 1.4e-14
+    rad, estimates within 4.1e-14, torques within 2.8e-12 N m (of 45), V within 1.7e-11 (of
+    1.2e3); bounds 100x those. Every counter equal."""
+    from scara_drake.simulate import simulate
+
+    runs = {}
+    for mode in ("1", "0"):
+        monkeypatch.setenv("SCARA_DRAKE_KERNELS", mode)
+        runs[mode] = simulate("setpoint3", duration_s=3.0, noise_std=1e-5, figures=False)
+    fast, slow = runs["1"], runs["0"]
+    assert fast.counters == slow.counters and fast.counters["controller_updates"] == 3000
+    assert np.abs(fast.x - slow.x).max() < 1.4e-12
+    assert np.abs(fast.x_hat - slow.x_hat).max() < 4.1e-12
+    assert np.abs(fast.u - slow.u).max() < 2.8e-10
+    assert np.abs(fast.V - slow.V).max() < 1.7e-9
+    assert np.all(np.isfinite(fast.u))
 
 
 # ------------------------------------------------------------------------------ import and cache
 def test_import_compiles_nothing_and_the_cache_is_used():
     """Importing the module defines the kernels and does no other work (no compilation, no
-    scipy.linalg, no LAPACK registration); a fresh process loads a kernel from the on-disk
+    scipy.linalg, no pydrake); a fresh process loads a kernel from the on-disk
     cache instead of compiling it."""
     code = (
         "import sys\n"
         "import scara_drake.kernels as k\n"
         "assert all(not f.signatures for f in vars(k).values() if hasattr(f, 'signatures'))\n"
-        "assert 'scipy.linalg' not in sys.modules and not k._lapack_registered\n"
+        "assert 'scipy.linalg' not in sys.modules and 'pydrake' not in sys.modules\n"
         "import numpy as np\n"
         "k.xdot(np.zeros(8), np.zeros(4), np.ones(9), 9.81)\n"
         "s = k.xdot.stats\n"
