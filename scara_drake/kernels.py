@@ -1562,7 +1562,10 @@ def kf_step_into(cfg, mem, y, u, out):
             for i in range(4):
                 for k in range(N_THETA):
                     F[2 * i + 1, t0 + k] = J[i, k]
-        _covariance_update_into(P_last, F, Qn, Ts, Pp, work, work2)
+        if np.all(np.isfinite(F)) and np.all(np.isfinite(P_last)):
+            _propagate_into(P_last, F, Qn, Ts, Pp, work, work2)
+        else:  # dense, so that NaN and Inf propagate as in numpy
+            _covariance_update_into(P_last, F, Qn, Ts, Pp, work, work2)
         zp[:] = z_last
         rk = np.empty((5, 8))
         _rk4_into(z_last, force, _ZERO4, th, g, Ts, zp, rk[0], rk[1], rk[2], rk[3], rk[4])
@@ -1632,30 +1635,31 @@ def kf_step_into(cfg, mem, y, u, out):
                 for i in range(t0, t0 + N_THETA):
                     for a in range(m):
                         K0[i, a] *= scale
-            # P0 = (I - K0 C) P^- (I - K0 C)^T + K0 R K0^T
+            # P0 = (I - K0 C) P^- (I - K0 C)^T + K0 R K0^T, row by row (K0 C has m non-zero columns)
             T = work
             for i in range(n):
                 for j in range(n):
-                    s = Pp[i, j]
-                    for a in range(m):
-                        s -= K0[i, a] * Pp[2 * ch[a], j]
-                    T[i, j] = s
+                    T[i, j] = Pp[i, j]
+                for a in range(m):
+                    c = K0[i, a]
+                    r = 2 * ch[a]
+                    for j in range(n):
+                        T[i, j] -= c * Pp[r, j]
+            K0T = np.empty((4, n))
+            for a in range(m):
+                for j in range(n):
+                    K0T[a, j] = K0[j, a]
             P0m = work2
-            KR = np.empty((n, 4))
-            for i in range(n):
-                for b in range(m):
-                    s = 0.0
-                    for a in range(m):
-                        s += K0[i, a] * Rn[ch[a], ch[b]]
-                    KR[i, b] = s
             for i in range(n):
                 for j in range(n):
-                    s = T[i, j]
-                    for a in range(m):
-                        s -= T[i, 2 * ch[a]] * K0[j, a]
-                    for a in range(m):
-                        s += KR[i, a] * K0[j, a]
-                    P0m[i, j] = s
+                    P0m[i, j] = T[i, j]
+                for a in range(m):  # - T[i, r_a] K0[j, a] + (K0 R)[i, a] K0[j, a]
+                    kr = 0.0
+                    for b in range(m):
+                        kr += K0[i, b] * Rn[ch[b], ch[a]]
+                    c = T[i, 2 * ch[a]] - kr
+                    for j in range(n):
+                        P0m[i, j] -= c * K0T[a, j]
             Kg = K0
             Pn = P0m
             if theta > 0:
@@ -1741,10 +1745,12 @@ def _hinf_correction(P0, K0, m, W, theta, P_out, K_out, piv, row):
     for W zero outside the 8 x 8 state block (as the filter's): then I - theta P0 W is block
     lower triangular and G = [[G8, 0], [theta P0_r8 W8 G8, I]], G8 = (I - theta P0_88 W8)^-1.
     The positivity of P0^-1 - theta W (section 5.2) is checked on its Schur complement:
-    for P0 > 0 it holds iff P0_88^-1 - theta W8 > 0 (Cholesky of the symmetrized matrix, as
-    the numpy path does on the full inverse). Returns (theta_ok, fine): fine False where P0_88
-    is exactly singular (the numpy path's inv raises), theta_ok False where the check fails
-    or G8 is singular (the numpy path then keeps K0, P0)."""
+    for P0 > 0 it holds iff P0_88^-1 - theta W8 > 0, i.e. (P0_88 = L L^T) iff
+    I - theta L^T W8 L > 0, by Cholesky, without an inverse; the numpy path checks the
+    Cholesky of the symmetrized inverse of the full P0 (the same decision but within rounding
+    of the boundary). Returns (theta_ok, fine): fine False where P0_88 is exactly singular
+    (the numpy path's inv raises), theta_ok False where the check fails or G8 is singular
+    (the numpy path then keeps K0, P0)."""
     n = P0.shape[0]
     info = np.empty((8, 8))
     LU = np.empty((8, 8))
@@ -1752,18 +1758,38 @@ def _hinf_correction(P0, K0, m, W, theta, P_out, K_out, piv, row):
     for i in range(8):
         for j in range(8):
             P88[i, j] = P0[i, j]
-    if not _inv_into(P88, info, LU, piv[:8]):
-        return True, False
-    for i in range(8):
-        for j in range(8):
-            info[i, j] -= theta * W[i, j]
-    for i in range(8):
-        for j in range(i + 1):
-            v = 0.5 * (info[i, j] + info[j, i])
-            info[i, j] = v
-            info[j, i] = v
-    if not _cholesky_ok(info, LU):
-        return False, True
+    if _cholesky_ok(P88, LU):
+        # P88 = L L^T > 0: P88^-1 - theta W8 > 0 iff I - theta L^T W8 L > 0 (congruence by L)
+        WL = np.empty((8, 8))
+        for i in range(8):
+            for j in range(8):
+                s = 0.0
+                for k in range(j, 8):
+                    s += W[i, k] * LU[k, j]
+                WL[i, j] = s
+        for i in range(8):
+            for j in range(i + 1):
+                s = 0.0
+                for k in range(i, 8):
+                    s += LU[k, i] * WL[k, j]
+                v = (1.0 if i == j else 0.0) - theta * s
+                info[i, j] = v
+                info[j, i] = v
+        if not _cholesky_ok(info, WL):
+            return False, True
+    else:  # not positive definite: as the numpy path, by the inverse (singular: it raises)
+        if not _inv_into(P88, info, LU, piv[:8]):
+            return True, False
+        for i in range(8):
+            for j in range(8):
+                info[i, j] -= theta * W[i, j]
+        for i in range(8):
+            for j in range(i + 1):
+                v = 0.5 * (info[i, j] + info[j, i])
+                info[i, j] = v
+                info[j, i] = v
+        if not _cholesky_ok(info, LU):
+            return False, True
     TW = np.empty((n, 8))  # theta P0[:, :8] W8
     for i in range(n):
         for j in range(8):
@@ -1776,31 +1802,122 @@ def _hinf_correction(P0, K0, m, W, theta, P_out, K_out, piv, row):
         for j in range(8):
             Gm[i, j] = (1.0 if i == j else 0.0) - TW[i, j]
     G8 = info
-    if not _inv_into(Gm, G8, LU, piv[:8]):
+    if not _inv_gauss_jordan(Gm, G8, LU):
         return False, True
     for i in range(8):  # rows of the states: G8 [P0_8*, K0_8*]
         for j in range(n):
-            s = 0.0
-            for k in range(8):
-                s += G8[i, k] * P0[k, j]
-            P_out[i, j] = s
+            P_out[i, j] = 0.0
         for a in range(m):
-            s = 0.0
-            for k in range(8):
-                s += G8[i, k] * K0[k, a]
-            K_out[i, a] = s
+            K_out[i, a] = 0.0
+        for k in range(8):
+            c = G8[i, k]
+            for j in range(n):
+                P_out[i, j] += c * P0[k, j]
+            for a in range(m):
+                K_out[i, a] += c * K0[k, a]
     for i in range(8, n):  # the other rows: theta P0_r8 W8 (G8 X_8*) + X_r*
         for j in range(n):
-            s = P0[i, j]
-            for k in range(8):
-                s += TW[i, k] * P_out[k, j]
-            P_out[i, j] = s
+            P_out[i, j] = P0[i, j]
         for a in range(m):
-            s = K0[i, a]
-            for k in range(8):
-                s += TW[i, k] * K_out[k, a]
-            K_out[i, a] = s
+            K_out[i, a] = K0[i, a]
+        for k in range(8):
+            c = TW[i, k]
+            for j in range(n):
+                P_out[i, j] += c * P_out[k, j]
+            for a in range(m):
+                K_out[i, a] += c * K_out[k, a]
     return True, True
+
+
+@njit(**_JIT)
+def _propagate_into(P, F, Qn, Ts, out, D, E):
+    """out = Phi P Phi^T + Qn (eq. 104) with Phi = I + F Ts + (F Ts)^2 / 2 = I + D, for F zero
+    below row 8 (the filter's: the appended states are random walks) and finite: then D is
+    zero below row 8 and Phi P Phi^T = P + D P + P D^T + D P D^T needs 8-row products only.
+    D, E: work (n, n)."""
+    n = P.shape[0]
+    At = E
+    for i in range(8):
+        for j in range(n):
+            At[i, j] = F[i, j] * Ts
+    for i in range(8):  # D = At + (At At) / 2: rows 0..7 of At only meet rows 0..7
+        for j in range(n):
+            D[i, j] = 0.0
+        for k in range(8):
+            a = At[i, k]
+            if a != 0.0:
+                for j in range(n):
+                    D[i, j] += a * At[k, j]
+        for j in range(n):
+            D[i, j] = At[i, j] + 0.5 * D[i, j]
+    DP = E
+    for i in range(8):  # D P (8 x n)
+        for j in range(n):
+            DP[i, j] = 0.0
+        for k in range(n):
+            a = D[i, k]
+            if a != 0.0:
+                for j in range(n):
+                    DP[i, j] += a * P[k, j]
+    for i in range(n):
+        for j in range(n):
+            out[i, j] = P[i, j] + Qn[i, j]
+    for i in range(8):
+        for j in range(n):
+            out[i, j] += DP[i, j]
+    for i in range(n):  # P D^T (n x 8)
+        for j in range(8):
+            s = 0.0
+            for k in range(n):
+                s += P[i, k] * D[j, k]
+            out[i, j] += s
+    for i in range(8):  # D P D^T (8 x 8)
+        for j in range(8):
+            s = 0.0
+            for k in range(n):
+                s += DP[i, k] * D[j, k]
+            out[i, j] += s
+
+
+@njit(**_JIT)
+def _inv_gauss_jordan(M, out, A):
+    """out = M^-1 by Gauss-Jordan elimination with partial pivoting (n <= 8 here; ~3x
+    :func:`_inv_into`); A: work (n, n). False on an exactly zero pivot."""
+    n = M.shape[0]
+    for i in range(n):
+        for j in range(n):
+            A[i, j] = M[i, j]
+            out[i, j] = 1.0 if i == j else 0.0
+    for k in range(n):
+        p = k
+        big = abs(A[k, k])
+        for i in range(k + 1, n):
+            if abs(A[i, k]) > big:
+                big = abs(A[i, k])
+                p = i
+        if p != k:
+            for j in range(n):
+                t = A[k, j]
+                A[k, j] = A[p, j]
+                A[p, j] = t
+                t = out[k, j]
+                out[k, j] = out[p, j]
+                out[p, j] = t
+        akk = A[k, k]
+        if akk == 0.0:
+            return False
+        r = 1.0 / akk
+        for j in range(n):
+            A[k, j] *= r
+            out[k, j] *= r
+        for i in range(n):
+            if i != k:
+                f = A[i, k]
+                if f != 0.0:
+                    for j in range(n):
+                        A[i, j] -= f * A[k, j]
+                        out[i, j] -= f * out[k, j]
+    return True
 
 
 @njit(**_JIT)

@@ -1,5 +1,7 @@
 """Joint position sensor with seeded Gaussian noise."""
 
+import math
+
 import numpy as np
 from pydrake.systems.framework import BasicVector, LeafSystem
 
@@ -32,6 +34,7 @@ class PositionSensor(LeafSystem):
         self.seed = int(seed)
         self.Ts = float(Ts)
         self.faults = [f for f in faults if f.kind != "torque-limit"]
+        self._noisy = bool(self.noise_std.any())
         self._blocks = {}
         self._state = self.DeclareVectorInputPort("plant_state", 8)
         self.DeclareVectorOutputPort("y", BasicVector(4), self._calc_y,
@@ -40,7 +43,7 @@ class PositionSensor(LeafSystem):
 
     def noise(self, k: int) -> np.ndarray:
         """The noise sample n(k) added on sampling interval k."""
-        if not self.noise_std.any():
+        if not self._noisy:
             return np.zeros(4)
         block, offset = divmod(int(k), _BLOCK)
         table = self._blocks.get(block)
@@ -51,12 +54,12 @@ class PositionSensor(LeafSystem):
         return table[offset]
 
     def sample_index(self, t: float) -> int:
-        return int(np.floor(t / self.Ts + 1e-6))
+        return math.floor(t / self.Ts + 1e-6)
 
-    def _calc_y(self, context, output):
+    def _calc_y(self, context, output):  # once per sample, in the filter's update: kept lean
         q = self._state.Eval(context)[:4]
-        k = self.sample_index(context.get_time())
-        y = q + self.noise(k)
+        k = math.floor(context.get_time() / self.Ts + 1e-6)
+        y = q + self.noise(k) if self._noisy else q
         if self.faults:
             y = corrupt_measurement(y, k * self.Ts, self.faults)  # faults act per sample, too
         output.SetFromVector(y)
