@@ -3,7 +3,8 @@
 ``scara-drake simulate --meshcat`` writes replay.html (Meshcat's StaticHtml: the scene and
 the recorded animation, three.js inlined). Headless Chromium (Debian packages ``chromium``
 and ``chromium-driver``; WebGL through its software SwiftShader renderer) loads it from a
-``file://`` URL with networking disabled and takes screenshots at two virtual times.
+``file://`` URL with networking disabled and takes two screenshots: the first frame, and the
+last one (the page's player seeked to the end of the recording, :func:`prepared`).
 
 Where Chromium is missing the tests skip, saying which package to install, unless the
 environment variable CI is set: then they fail, so CI cannot pass without running them
@@ -11,9 +12,10 @@ environment variable CI is set: then they fail, so CI cannot pass without runnin
 
 Measured on the 1024x768 screenshots of a 2 s setpoint3 run (the camera ``simulate`` sets,
 the robot ~250 x 190 px in the middle; identical in repeated runs): the arm's materials cover
-3300-4300 (arm_orange), 5000-6000 (arm_blue) and 350-570 (tool_green) pixels, in touching
+3300-4300 (arm_orange), 5000-6000 (arm_blue) and 347-570 (tool_green) pixels, in touching
 blobs (arm 2 to the tool: 67-91 px, the quill between); the tool's blob moves 46 px from the
-first frame (virtual time 1 ms) to the last (the robot converging onto the reference). With
+first frame (virtual time 1 ms) to the last (the robot converging onto the reference; the
+same with the player seeked to the end). With
 Meshcat's default camera (before ``simulate`` set one) the counts were ~870, ~700 and 100-120
 and the move 15.8 px. The thresholds below are well under these numbers.
 """
@@ -123,9 +125,42 @@ def shots(tmp_path_factory):
     html = out / "replay.html"
     text = html.read_text()
     assert "<script" in text and 'src="http' not in text  # self-contained: no script fetched
-    first = screenshot(chromium, html, out / "first.png", out / "profile1", 1)
-    last = screenshot(chromium, html, out / "last.png", out / "profile2", 3000)  # the 2 s animation has ended
+    first = screenshot(chromium, prepared(html, "first", seek_to_the_end=False), out / "first.png", out / "profile1", 1)
+    last = screenshot(chromium, prepared(html, "last", seek_to_the_end=True), out / "last.png", out / "profile2", 1)
     return first, last
+
+
+#: injected after the viewer is created. Headless Chromium takes a screenshot on a new
+#: compositor frame; a Meshcat page whose animation has ended (or is paused) stops drawing,
+#: and the screenshot then waits forever: seen on CI (the 2 s animation played under
+#: --virtual-time-budget=3000 hung twice, 60 s each) and here with a paused page. So the
+#: page is redrawn on every animation frame.
+REDRAW = """
+    const redraw = () => { viewer.set_dirty(); requestAnimationFrame(redraw); };
+    redraw();
+"""
+#: ...and for the last frame: once the recording is loaded by the page's own commands,
+#: pause Meshcat's player and seek it to the recording's end
+SEEK_TO_THE_END = """
+    const play_commands = viewer.handle_command_bytearray.bind(viewer);
+    viewer.handle_command_bytearray = (bytes) => {
+      play_commands(bytes);
+      const animator = viewer.animator;
+      if (animator.actions && animator.actions.length) { animator.pause(); animator.seek(animator.duration); }
+    };
+"""
+
+
+def prepared(html, name, seek_to_the_end):
+    """A copy of replay.html that keeps drawing and, with ``seek_to_the_end``, shows the
+    recording's last frame at once (through the page's own player, ``viewer.animator``: what
+    is tested is still the recorded animation)."""
+    text = html.read_text()
+    anchor = 'var viewer = new MeshCat.Viewer(document.getElementById("meshcat-pane"));'
+    assert text.count(anchor) == 1, "Meshcat's StaticHtml changed: the viewer is created differently"
+    out = html.with_name(f"replay_{name}.html")
+    out.write_text(text.replace(anchor, anchor + REDRAW + (SEEK_TO_THE_END if seek_to_the_end else "")))
+    return out
 
 
 def test_replay_screenshot_shows_the_robot(shots):
