@@ -188,7 +188,7 @@ def make_estimator(scenario: Scenario, model: ScaraModel, x0) -> HinfKalmanFilte
     R = e.R if e.R is not None else max(scenario.noise_std**2, 1e-10)
     return HinfKalmanFilter(model, Ts=scenario.Ts, x0=x0, R=R, theta=e.theta, gate=e.gate,
                             resync_after=e.resync_after, parameters="parameters" in disturbance,
-                            forces="forces" in disturbance,
+                            forces="forces" in disturbance, payload_prior_kg=e.payload_prior_kg,
                             freeze_after=FREEZE_AFTER if scenario.noise_std > 0 else 0)
 
 

@@ -133,6 +133,10 @@ class EstimatorConfig(_Frozen):
         R: measurement noise variance [rad^2, m^2] (None: noise_std^2, at least 1e-10).
         gate: innovation gate in standard deviations of the innovation.
         resync_after: a channel gated this many samples in a row is accepted again.
+        payload_prior_kg: the prior standard deviation of an unknown payload on the tool [kg]:
+            the parameter estimate's prior covariance gains payload_prior_kg^2 v v^T along
+            v = d theta / d m_payload, so that the gravity the quill feels moves the masses
+            the arms carry with it (``parameters`` only; 0: independent priors).
     """
 
     disturbance: str | None = None
@@ -140,6 +144,7 @@ class EstimatorConfig(_Frozen):
     R: float | None = None
     gate: float = 10.0
     resync_after: int = 5
+    payload_prior_kg: float = 0.0
 
 
 @dataclass(eq=True)
@@ -282,6 +287,8 @@ class Scenario(_Frozen):
             bad("estimator.gate", e.gate, "the innovation gate (standard deviations) must be finite and > 0")
         if isinstance(e.resync_after, bool) or not isinstance(e.resync_after, int) or e.resync_after < 1:
             bad("estimator.resync_after", e.resync_after, "must be an integer >= 1")
+        if not (_finite(e.payload_prior_kg) and 0 <= e.payload_prior_kg <= MAX_PAYLOAD_KG):
+            bad("estimator.payload_prior_kg", e.payload_prior_kg, f"must be within [0, {MAX_PAYLOAD_KG:g}] kg")
         r = self.robot
         if not (_finite(r.payload_kg) and 0 <= r.payload_kg <= MAX_PAYLOAD_KG):
             bad("robot.payload_kg", r.payload_kg, f"must be within [0, {MAX_PAYLOAD_KG:g}] kg")

@@ -1,7 +1,7 @@
 """The closed loop: plant + sensor + H-inf KF + H-inf controller on the 8 setpoint tests,
 simulate() outputs, reproducibility and the CLI (issue #3, items 6-9).
 
-Bounds come from measured runs (noise 1e-5, seed 0, 10 s, feedforward law); the worst
+Bounds come from measured runs (noise 1e-5, seed 0, 10 s, the default hinf controller and its parameter-estimating filter); the worst
 measured value over the 8 tests is quoted beside each bound.
 """
 
@@ -32,16 +32,18 @@ def test_tracking_converges_on_every_setpoint(runs, name):
     e = np.abs(r.x - r.x_ref)
     assert e[0].max() > 0.05  # each test starts off its reference
     half = len(r.t) // 2
-    # 2nd-half RMSE: measured max 4.9e-6 (positions), 1.5e-4 (velocities), in setpoint6
+    # 2nd-half RMSE: measured max 4.3e-6 (positions), 1.4e-4 (velocities), in setpoint6
     assert np.sqrt(np.mean(e[half:, POS] ** 2, axis=0)).max() < 2e-5
     assert np.sqrt(np.mean(e[half:, VEL] ** 2, axis=0)).max() < 5e-4
-    # the largest error of the last second: measured < 3e-5 rad
+    # the largest error of the last second: measured <= 3.5e-6 rad
     assert e[-1000:, POS].max() < 1e-4
-    # convergence time (metrics.py definition): measured 0.36 - 1.37 s
+    # convergence time (metrics.py definition): measured 0.56 - 0.65 s
     assert max(m["convergence_time_s"].values()) < 3.0
     counters = m["counters"]
     assert counters["controller_riccati_failures"] == 0
-    assert counters["controller_saturated_updates"] == 0
+    # saturation: measured 0, except 8 of 10,000 updates on setpoint5 (its large initial
+    # offset); the health check's limit is 1 %, this is 0.1 %
+    assert counters["controller_saturated_updates"] <= 1e-3 * len(r.t)
     assert counters["controller_updates"] == len(r.t)
 
 
@@ -59,7 +61,9 @@ def test_filter_estimates_are_accurate(runs, name):
 @pytest.mark.slow
 def test_lyapunov_function_decays(runs):
     V = runs["setpoint1"].V
-    assert V[0] > 1e3 * V[-1] and V[-1] < 1e-6  # measured V(0) ~ 1e1, V(10 s) ~ 1e-9
+    # measured V(0) = 235, V(10 s) = 5.8e-6 (1/2 e^T P e at the sensor-noise floor: 5.3e-6 -
+    # 6.2e-6 over the 8 tests)
+    assert V[0] > 1e6 * V[-1] and V[-1] < 2e-5
 
 
 @pytest.mark.slow
@@ -81,17 +85,17 @@ def test_same_seed_same_result_and_seed_matters():
 
 @pytest.mark.slow
 def test_m2_change_robustness():
-    """The real m2 is 60 % heavier than the model: the loop stays stable and tracks, but a
-    proportional H-inf loop with a nominal feedforward and filter model is not immune to it
-    (measured 2nd-half position RMSE on setpoint3: 1.2e-2 rad against 1.05e-6 nominal; the
-    paper's Table II reports almost no change)."""
+    """The real m2 is 60 % heavier than the model (Table II's largest change). The default
+    controller estimates the parameters (the filter's regressor) and keeps tracking: measured
+    2nd-half position RMSE on setpoint3 4.7e-5 rad (1.2e-6 nominal); the same H-inf law on the
+    paper's 8-state filter (``hinf-nominal``) degrades to 4.5e-3, 96x more."""
     r = simulate("setpoint3_m2_plus60", duration_s=10.0, noise_std=1e-5)
-    nominal = simulate("setpoint3", duration_s=10.0, noise_std=1e-5)
+    plain = simulate("setpoint3_m2_plus60", duration_s=10.0, noise_std=1e-5, controller="hinf-nominal")
     half = len(r.t) // 2
     rmse = np.sqrt(np.mean((r.x - r.x_ref)[half:, POS] ** 2, axis=0)).max()
-    rmse_nominal = np.sqrt(np.mean((nominal.x - nominal.x_ref)[half:, POS] ** 2, axis=0)).max()
-    assert rmse < 3e-2
-    assert rmse > 100 * rmse_nominal  # the model error is visible
+    rmse_plain = np.sqrt(np.mean((plain.x - plain.x_ref)[half:, POS] ** 2, axis=0)).max()
+    assert rmse < 2e-4
+    assert rmse_plain > 30 * rmse  # what the estimation buys
     assert r.metrics()["counters"]["controller_riccati_failures"] == 0
 
 

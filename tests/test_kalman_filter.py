@@ -3,6 +3,8 @@
 import numpy as np
 import pytest
 
+from scara_drake.errors import ConfigError
+
 from scara_drake.systems.hinf_kalman_filter import (
     C_POSITIONS,
     HinfKalmanFilter,
@@ -175,3 +177,44 @@ def test_estimates_velocities_from_positions(model):
     # 5.5e-4 (1.2e-3 after 10 ms), position errors 3.3e-6; bounds ~5x
     assert np.abs(x - x_true)[1::2].max() < 3e-3
     assert np.abs(x - x_true)[0::2].max() < 2e-5
+
+
+def test_payload_prior_correlates_the_parameters_along_the_payload_direction(model):
+    """payload_prior_kg = s adds s^2 v v^T to the parameters' prior covariance, v = d theta / d m
+    of a payload on the tool (p1..p4; not p5, not the friction)."""
+    plain = HinfKalmanFilter(model, parameters=True, kernels=False)
+    prior = HinfKalmanFilter(model, parameters=True, payload_prior_kg=2.0, kernels=False)
+    v = HinfKalmanFilter.payload_direction(model)
+    assert np.all(v[:4] > 0) and np.all(v[4:] == 0)
+    from scara_drake.model import ScaraModel
+
+    np.testing.assert_allclose(ScaraModel(model.params.with_payload(2.0)).theta_params,
+                               model.theta_params + 2.0 * v, rtol=1e-12)  # linear in the mass
+    t = prior.theta_slice
+    np.testing.assert_allclose(prior.P0[t, t] - plain.P0[t, t], 4.0 * np.outer(v, v), rtol=1e-12, atol=0)
+    np.testing.assert_array_equal(prior.P0[:8, :8], plain.P0[:8, :8])
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(ConfigError, match=f"payload_prior_kg = {bad!r}"):
+            HinfKalmanFilter(model, parameters=True, payload_prior_kg=bad)
+
+
+def test_payload_prior_moves_the_arm_masses_with_the_gravity_it_sees():
+    """The standard cycle with an unknown 2 kg payload, 20 ms in: without the prior only p4
+    (the quill's gravity) has moved; with a 2 kg prior p1..p3 follow it (measured: p1 at
+    0.001 and 0.876 of its true change, p4 at 0.87 and 0.93)."""
+    from scara_drake.closed_loop import build_closed_loop
+    from scara_drake.model import ScaraModel
+    from scara_drake.scenario import resolve_scenario
+
+    base = resolve_scenario("cycle_payload_2kg")
+    nominal = ScaraModel(base.replace(robot={"payload_kg": 0.0}).true_params()).theta_params
+    true = ScaraModel(base.true_params()).theta_params
+    share = {}
+    for sigma in (0.0, 2.0):
+        loop = build_closed_loop(base.replace(estimator={"payload_prior_kg": sigma}))
+        sim = loop.create_simulator()
+        sim.AdvanceTo(0.02)
+        z = loop.estimator.posterior(loop.estimator.GetMyContextFromRoot(sim.get_context()))[0]
+        share[sigma] = (z[loop.estimator.theta_slice] - nominal)[:4] / (true - nominal)[:4]
+    assert abs(share[0.0][0]) < 0.1 and share[0.0][3] > 0.5
+    assert np.all(share[2.0] > 0.5)

@@ -113,7 +113,8 @@ class HinfKalmanFilter(LeafSystem):
                  forces: bool = False, parameter_prior: float = 0.2, parameter_walk: float = 3e-4,
                  parameter_spread=PARAMETER_SPREAD, hold_nis: float = 30.0, partial: float = 0.7,
                  p_bounds=(0.2, 5.0), b_bounds=(0.2, 3.0), significance: float = 3.0, force_bandwidth: float = 300.0,
-                 force_prior=(1.0, 1.0, 25.0, 0.01), freeze_after: int = 0, kernels: bool | None = None,
+                 force_prior=(1.0, 1.0, 25.0, 0.01), payload_prior_kg: float = 0.0, freeze_after: int = 0,
+                 kernels: bool | None = None,
                  name: str = "hinf_kalman_filter"):
         super().__init__()
         self.set_name(name)
@@ -123,6 +124,9 @@ class HinfKalmanFilter(LeafSystem):
             raise ConfigError(f"theta = {theta!r}: must be finite and >= 0")
         if not gate > 0:
             raise ConfigError(f"gate = {gate!r}: the innovation gate (in standard deviations) must be > 0")
+        if not (np.isfinite(payload_prior_kg) and payload_prior_kg >= 0):
+            raise ConfigError(f"payload_prior_kg = {payload_prior_kg!r}: the payload's prior standard deviation "
+                              "must be finite and >= 0 [kg]")
         if not 0 < partial <= 1:
             raise ConfigError(f"partial = {partial!r}: the parameters' share of their update must be in (0, 1]")
         self.model = model
@@ -149,7 +153,11 @@ class HinfKalmanFilter(LeafSystem):
         if self.parameters:
             spread = np.abs(self.theta_nominal) * np.asarray(parameter_spread, float)
             blocks_q.append(np.diag((parameter_walk * spread) ** 2))
-            blocks_p.append(np.diag((parameter_prior * self.theta_nominal) ** 2))
+            prior = np.diag((parameter_prior * self.theta_nominal) ** 2)
+            if payload_prior_kg > 0:  # correlated: a payload moves p1..p4 together, along theta'(m)
+                v = self.payload_direction(model)
+                prior = prior + payload_prior_kg**2 * np.outer(v, v)
+            blocks_p.append(prior)
         self.Qn = _block_diag(blocks_q)
         self.P0 = _block_diag(blocks_p)
         self.W = np.zeros((n, n))
@@ -207,6 +215,12 @@ class HinfKalmanFilter(LeafSystem):
         self.DeclareVectorOutputPort("theta_hat", BasicVector(9), calcs[2], prerequisites_of_calc=tickets)
         self.DeclareVectorOutputPort("d_hat", BasicVector(4), calcs[3], prerequisites_of_calc=tickets)
         self.DeclarePeriodicDiscreteUpdateEvent(period_sec=self.Ts, offset_sec=0.0, update=calcs[4])
+
+    @staticmethod
+    def payload_direction(model) -> np.ndarray:
+        """d theta / d m_payload [per kg]: the change of (p1..p5, b1..b4) that 1 kg on the tool
+        makes (linear in the mass for a point payload; p5, the friction: 0)."""
+        return type(model)(model.params.with_payload(1.0)).theta_params - np.asarray(model.theta_params, float)
 
     # ---------------------------------------------------------------- the model at z
     def split(self, z):
@@ -293,8 +307,10 @@ class HinfKalmanFilter(LeafSystem):
         _, _, theta = self.split(z)
         if not self.parameters:
             return theta
-        sd = np.sqrt(np.maximum(np.diag(P)[self.theta_slice], 0.0))
-        return self.theta_nominal + garrote(theta - self.theta_nominal, sd, self.significance)
+        delta = theta - self.theta_nominal
+        S = P[self.theta_slice, self.theta_slice]
+        sd = np.sqrt(np.maximum(np.diag(S), 0.0))
+        return self.theta_nominal + garrote(delta, sd, self.significance)
 
     def _project(self, z_new, z_prior):
         """Keep theta within its bounds and M positive definite (else the prior theta)."""
