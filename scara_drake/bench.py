@@ -1,15 +1,19 @@
 """Benchmarks (issue #6): every figure and every ratio is measured in the same run.
 
-``scara-drake bench [--json FILE] [--quick]`` prints three tables:
+``scara-drake bench [--json FILE] [--quick]`` prints four tables (issue #13's targets beside):
 
 1. the controller update (Jacobian + Riccati + gain) along a recorded closed-loop
-   trajectory: the project's fast path against the reference path (same analytic Jacobian,
-   scipy's Riccati solver, full validation), the naive Drake path
+   trajectory, numpy paths: the project's fast path against the reference path (same
+   analytic Jacobian, scipy's Riccati solver, full validation), the naive Drake path
    (``FirstOrderTaylorApproximation`` + ``scipy.linalg.solve_continuous_are``), Drake autodiff
    for the Jacobian alone, and python-control/slycot ``care`` when installed;
-2. closed-loop speed: simulated seconds per wall second of 10 s runs at 1 kHz;
-3. sweep scaling: wall time of ``reproduce --quick`` with 1 and 2 workers, when that
-   command exists.
+2. per sample, the numba kernels the LeafSystems call: the filter, the controller, both;
+3. closed-loop speed: simulated seconds per wall second of 10 s runs at 1 kHz, beside the
+   plant alone (the station driven by recorded torques) measured in the same run;
+4. sweep scaling: wall time of ``reproduce --quick`` with 1 and 2 workers.
+
+The CLI pins BLAS to one thread before numpy loads (:mod:`scara_drake.threads`); the JSON
+records the variables as the run saw them.
 """
 
 from __future__ import annotations
@@ -20,7 +24,10 @@ import time
 
 import numpy as np
 
-TARGETS = {"update_median_us": 60.0, "update_p99_us": 200.0, "loop_realtime_factor": 10.0,
+from scara_drake.threads import blas_threads
+
+TARGETS = {"update_median_us": 30.0, "update_p99_us": 100.0, "kf_plus_controller_median_us": 40.0,
+           "loop_realtime_factor": 10.0, "other_loops_realtime_factor": 15.0, "loop_over_plant": 0.4,
            "speedup_vs_naive": 15.0}
 
 
@@ -131,10 +138,84 @@ def bench_controller_update(n_updates: int = 2000, naive_updates: int = 300):
     return rows, worst
 
 
+def bench_per_sample(duration: float = 2.5, reference: str = "setpoint5") -> dict:
+    """What the closed loop computes per 1 ms sample, timed outside Drake along a recorded run
+    of the default controller: the filter's kernel (:func:`scara_drake.kernels.kf_step_into`),
+    the controller's kernel (:class:`scara_drake.kernels.ControllerKernel`: Jacobian, warm
+    Riccati, gain, feedforward) and both."""
+    from scara_drake.closed_loop import build_closed_loop
+    from scara_drake.kernels import kf_out_size
+    from scara_drake.reference import resolve
+    from scara_drake.simulate import simulate
+
+    r = simulate(reference, duration_s=duration, noise_std=1e-5, figures=False)
+    y = r.x[:, [0, 2, 4, 6]] + np.random.default_rng(0).normal(0.0, 1e-5, (len(r.t), 4))
+    u_prev = np.vstack([np.zeros((1, 4)), r.u[:-1]])  # the torque applied over the last period
+    _, _, a_ref = resolve(reference).evaluate(r.t)
+    loop = build_closed_loop(reference, noise_std=1e-5)
+    kf, ctrl = loop.estimator, loop.controller
+    if not (kf.kernels and ctrl.kernels):
+        return {"skipped": {"skipped": "numba kernels not in use"}}
+    msize = kf._msize
+    mem = kf.CreateDefaultContext().get_discrete_state_vector().CopyToVector()
+    out = np.zeros(kf_out_size(kf.n))  # the new memory, theta_c (9), d_hat (4)
+    estimates = []
+
+    def kf_step(k):
+        kf._kstep(kf._kcfg, mem, y[k], u_prev[k], out)
+        mem[:] = out[:msize]
+        estimates.append(out[:msize + 13].copy())
+
+    kf_row, _ = _timed(kf_step, [(k,) for k in range(len(r.t))])
+    cctx = ctrl.CreateDefaultContext()
+    u, V, cmem = (cctx.get_discrete_state(i).get_value().copy() for i in range(3))
+    kernel = ctrl._kernel
+
+    def ctrl_step(k):
+        est = estimates[k]
+        kernel.step(est[:8], r.x_ref[k], a_ref[k], est[msize:msize + 9], est[msize + 9:msize + 13], u, V, cmem)
+
+    ctrl_row, _ = _timed(ctrl_step, [(k,) for k in range(len(r.t))])
+    rows = {"filter: kf_step_into (kernel)": kf_row, "controller: ControllerKernel.step (kernel)": ctrl_row,
+            "filter + controller (kernels; sum)": {k: kf_row[k] + ctrl_row[k] for k in ("median_us", "p99_us", "mean_us")}
+            | {"n": kf_row["n"]}}
+    return rows
+
+
+def bench_plant_alone(duration: float = 10.0, reference: str = "setpoint3") -> dict:
+    """The limit of any closed loop here: the station (plant, joint stops, sensor) with the
+    scenario's integrator, driven by a recorded torque sequence (a C++ TrajectorySource,
+    zero-order hold) instead of the filter and the controller."""
+    from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
+    from pydrake.systems.framework import DiagramBuilder
+    from pydrake.systems.primitives import TrajectorySource
+    from pydrake.trajectories import PiecewisePolynomial
+
+    from scara_drake.scenario import resolve_scenario
+    from scara_drake.simulate import simulate
+    from scara_drake.station import add_scara_station
+
+    recorded = simulate(reference, duration_s=duration, noise_std=1e-5, figures=False)
+    scenario = resolve_scenario(reference).replace(noise_std=1e-5, duration_s=duration)
+    builder = DiagramBuilder()
+    station = add_scara_station(builder, scenario)
+    torque = builder.AddSystem(TrajectorySource(PiecewisePolynomial.ZeroOrderHold(
+        np.r_[recorded.t, recorded.t[-1] + scenario.Ts], np.vstack([recorded.u, recorded.u[-1]]).T)))
+    builder.Connect(torque.get_output_port(), station.GetInputPort("u"))
+    diagram = builder.Build()
+    simulator = Simulator(diagram)
+    ApplySimulatorConfig(scenario.simulator_config, simulator)
+    simulator.Initialize()
+    t0 = time.perf_counter()
+    simulator.AdvanceTo(duration)
+    wall = time.perf_counter() - t0
+    return {"simulated_s": duration, "wall_s": wall, "realtime_factor": duration / wall}
+
+
 def bench_closed_loop(duration: float = 10.0):
     from scara_drake.simulate import simulate
 
-    rows = {}
+    rows = {"plant alone (recorded torques)": bench_plant_alone(duration)}
     for name, controller in (("H-inf + KF", "hinf"), ("flatness + KF", "flatness"),
                              ("computed torque + KF", "computed-torque")):
         r = simulate("setpoint3", controller=controller, duration_s=duration, noise_std=1e-5, figures=False)
@@ -166,9 +247,11 @@ def run(quick: bool = False, progress=None) -> dict:
     elapsed time and the ETA); on a terminal a tqdm bar shows the stages too."""
     from scara_drake.progress import Progress
 
-    stages = ["controller update", "closed loop"] + ([] if quick else ["sweep scaling (reproduce --quick)"])
+    stages = ["controller update", "per-sample kernels", "closed loop"] + (
+        [] if quick else ["sweep scaling (reproduce --quick)"])
     # rough shares of the wall time, measured on the 2-core machine: the ETA's weights
-    weights = {"controller update": 1.0, "closed loop": 2.0, "sweep scaling (reproduce --quick)": 6.0}
+    weights = {"controller update": 1.0, "per-sample kernels": 0.5, "closed loop": 2.0,
+               "sweep scaling (reproduce --quick)": 6.0}
     meter = Progress(sum(weights[s] for s in stages), desc="bench", unit="stage", lines=progress)
 
     def stage(name):
@@ -181,6 +264,9 @@ def run(quick: bool = False, progress=None) -> dict:
         meter.advance(weights["controller update"])
         fast = update["fast: analytic Jacobian + warm Newton-Kleinman + certificate"]
         naive = update["naive Drake: FirstOrderTaylorApproximation + scipy CARE"]
+        stage("per-sample kernels")
+        per_sample = bench_per_sample(duration=1.0 if quick else 2.5)
+        meter.advance(weights["per-sample kernels"])
         stage("closed loop")
         loop = bench_closed_loop(duration=2.0 if quick else 10.0)
         meter.advance(weights["closed loop"])
@@ -193,9 +279,15 @@ def run(quick: bool = False, progress=None) -> dict:
     finally:
         meter.close()
     hinf = loop.get("H-inf + KF", {})
+    plant = loop["plant alone (recorded torques)"]
+    ctrl = per_sample.get("controller: ControllerKernel.step (kernel)", {})
+    both = per_sample.get("filter + controller (kernels; sum)", {})
+    others = [loop[k]["realtime_factor"] for k in ("flatness + KF", "computed torque + KF")]
     results = {
-        "machine": {"python": platform.python_version(), "processor": platform.processor() or platform.machine()},
+        "machine": {"python": platform.python_version(), "processor": platform.processor() or platform.machine(),
+                    "blas_threads": blas_threads()},
         "controller_update": update,
+        "per_sample": per_sample,
         "fast_path_max_relative_gain_error": worst,
         "closed_loop": loop,
         "sweep": sweep,
@@ -205,13 +297,17 @@ def run(quick: bool = False, progress=None) -> dict:
             / fast["median_us"],
             "jacobian_autodiff_over_analytic": update["Jacobian only: Drake autodiff"]["median_us"]
             / update["Jacobian only: analytic"]["median_us"],
+            "loop_over_plant": hinf.get("realtime_factor", 0.0) / plant["realtime_factor"],
         },
         "targets": TARGETS,
     }
     results["targets_met"] = {
-        "update_median_us": fast["median_us"] <= TARGETS["update_median_us"],
-        "update_p99_us": fast["p99_us"] <= TARGETS["update_p99_us"],
+        "update_median_us": ctrl.get("median_us", np.inf) <= TARGETS["update_median_us"],
+        "update_p99_us": ctrl.get("p99_us", np.inf) <= TARGETS["update_p99_us"],
+        "kf_plus_controller_median_us": both.get("median_us", np.inf) <= TARGETS["kf_plus_controller_median_us"],
         "loop_realtime_factor": hinf.get("realtime_factor", 0.0) >= TARGETS["loop_realtime_factor"],
+        "other_loops_realtime_factor": min(others) >= TARGETS["other_loops_realtime_factor"],
+        "loop_over_plant": results["ratios"]["loop_over_plant"] >= TARGETS["loop_over_plant"],
         "speedup_vs_naive": results["ratios"]["speedup_vs_naive"] >= TARGETS["speedup_vs_naive"],
     }
     return results
@@ -229,6 +325,14 @@ def format_table(results: dict) -> str:
         lines.append(f"{name:<64}{row['median_us']:>11.1f}{row['p99_us']:>10.1f}{row['n']:>7}{ratio:>8.1f}x")
     worst = results["fast_path_max_relative_gain_error"]
     lines.append(f"fast path: max relative gain error vs the reference path {worst:.1e}")
+    lines.append("")
+    lines.append("per 1 ms sample, timed outside Drake along a recorded setpoint5 run (numba kernels)")
+    lines.append(f"{'step':<64}{'median us':>11}{'p99 us':>10}{'n':>7}")
+    for name, row in results["per_sample"].items():
+        if "skipped" in row:
+            lines.append(f"{name:<64}  ({row['skipped']})")
+        else:
+            lines.append(f"{name:<64}{row['median_us']:>11.1f}{row['p99_us']:>10.1f}{row['n']:>7}")
     lines.append("")
     lines.append("closed loop, setpoint3 at 1 kHz, noise 1e-5")
     lines.append(f"{'loop':<30}{'simulated s':>12}{'wall s':>10}{'x real time':>13}")
@@ -251,9 +355,18 @@ def format_table(results: dict) -> str:
     def verdict(key):
         return "met" if met[key] else "NOT met"
 
+    ctrl = results["per_sample"].get("controller: ControllerKernel.step (kernel)", {})
+    both = results["per_sample"].get("filter + controller (kernels; sum)", {})
+    loops = results["closed_loop"]
     lines.append("targets: " + "; ".join([
-        f"update median {fast['median_us']:.1f} us (<= {t['update_median_us']:.0f}: {verdict('update_median_us')})",
-        f"p99 {fast['p99_us']:.1f} us (<= {t['update_p99_us']:.0f}: {verdict('update_p99_us')})",
+        f"controller update median {ctrl.get('median_us', float('nan')):.1f} us (<= {t['update_median_us']:.0f}: "
+        f"{verdict('update_median_us')})",
+        f"p99 {ctrl.get('p99_us', float('nan')):.1f} us (<= {t['update_p99_us']:.0f}: {verdict('update_p99_us')})",
+        f"filter + controller {both.get('median_us', float('nan')):.1f} us (<= "
+        f"{t['kf_plus_controller_median_us']:.0f}: {verdict('kf_plus_controller_median_us')})",
+        f"H-inf loop / plant alone {r['loop_over_plant']:.2f} (>= {t['loop_over_plant']}: {verdict('loop_over_plant')})",
+        f"flatness and computed-torque loops {min(loops['flatness + KF']['realtime_factor'], loops['computed torque + KF']['realtime_factor']):.1f}x "
+        f"(>= {t['other_loops_realtime_factor']:.0f}: {verdict('other_loops_realtime_factor')})",
         f"{r['speedup_vs_naive']:.1f}x the naive path (>= {t['speedup_vs_naive']:.0f}: "
         f"{'met' if met['speedup_vs_naive'] else 'NOT met'})",
         f"H-inf loop {results['closed_loop'].get('H-inf + KF', {}).get('realtime_factor', 0):.1f}x real time "

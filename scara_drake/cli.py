@@ -8,7 +8,7 @@ code 1. Ctrl-C and SIGTERM stop the command (and its worker processes) and exit 
 A command that fails removes the output folders it created and left empty. A closed standard
 output (``scara-drake scenarios | head -1``) ends the command quietly.
 
-This module imports only the standard library, :mod:`scara_drake.errors` and
+This module imports only the standard library, :mod:`scara_drake.errors`, :mod:`scara_drake.threads` and
 :mod:`scara_drake.io` at start-up, so ``--help`` answers at once; each command imports what it
 needs when it runs.
 """
@@ -24,6 +24,7 @@ import sys
 from scara_drake import __version__
 from scara_drake.errors import ScaraError
 from scara_drake.io import describe_os_error, forget_created_dirs, remove_created_dirs
+from scara_drake.threads import pin_blas_threads
 
 #: subcommand modules under scara_drake.commands, in the order ``--help`` lists them
 COMMANDS = ("check_model", "scenarios", "simulate", "cycle", "bench", "reproduce", "montecarlo", "tune", "diagrams",
@@ -63,6 +64,7 @@ def _silence_stdout() -> None:
 
 
 def main(argv=None) -> int:
+    pin_blas_threads()  # before any command imports numpy (scara_drake/threads.py says why)
     parser = build_parser()
     args = parser.parse_args(argv)  # argparse itself exits with code 2 on bad syntax
     # SIGTERM stops a command as Ctrl-C does (workers ended, finished runs kept); only the

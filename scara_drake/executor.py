@@ -31,6 +31,7 @@ from collections import deque
 
 from scara_drake.errors import ConfigError, ScaraError, SchedulerError, SweepError
 from scara_drake.experiments import run_one
+from scara_drake.threads import pin_blas_threads
 from scara_drake.progress import Progress
 
 #: seconds the scheduler check waits for a connection and for the scheduler's first message
@@ -79,6 +80,7 @@ class _LocalPool:
 
     def __init__(self, jobs: int):
         self.capacity = jobs
+        pin_blas_threads()  # the spawned workers inherit the environment (threads.py)
         self.pool = cf.ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
                                            initializer=_worker_init)
 

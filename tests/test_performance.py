@@ -68,6 +68,27 @@ def test_bench_quick_reports_figures_and_ratios_of_the_same_run(tmp_path, cli_pr
     assert fast["n"] >= 400 and fast["median_us"] > 0
     assert results["ratios"]["speedup_vs_naive"] == pytest.approx(naive["median_us"] / fast["median_us"])
     assert results["closed_loop"]["H-inf + KF"]["realtime_factor"] > 0
+    plant = results["closed_loop"]["plant alone (recorded torques)"]["realtime_factor"]
+    assert results["ratios"]["loop_over_plant"] == pytest.approx(
+        results["closed_loop"]["H-inf + KF"]["realtime_factor"] / plant)
+    per_sample = results["per_sample"]
+    kf, ctrl = per_sample["filter: kf_step_into (kernel)"], per_sample["controller: ControllerKernel.step (kernel)"]
+    assert per_sample["filter + controller (kernels; sum)"]["median_us"] == pytest.approx(
+        kf["median_us"] + ctrl["median_us"])
+    assert kf["n"] == ctrl["n"] == 1000  # --quick: a 1 s recorded run
+    assert results["machine"]["blas_threads"]["OPENBLAS_NUM_THREADS"] is not None  # the CLI pinned it
     assert set(results["targets_met"]) == set(results["targets"])
     assert "targets:" in proc.out and "x fast" in proc.out
     assert format_table(results).splitlines()[0] == proc.out.splitlines()[0]
+
+
+def test_blas_is_pinned_to_one_thread_unless_the_user_chose(monkeypatch):
+    from scara_drake import threads
+
+    for name in threads.THREAD_VARIABLES:
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")  # the user's choice is kept
+    threads.pin_blas_threads()
+    seen = threads.blas_threads()
+    assert seen["OPENBLAS_NUM_THREADS"] == seen["MKL_NUM_THREADS"] == "1"
+    assert seen["OMP_NUM_THREADS"] == "3"
