@@ -202,6 +202,9 @@ class Scenario(_Frozen):
         noise_std: standard deviation of the position measurement noise [rad or m].
         seed: noise seed; sample k of the noise is a pure function of (seed, k).
         Ts: sampling period of sensor, filter and controller [s].
+        log_every: keep every n-th sample in the results (1: all; 10 makes a 1 h run fit in
+            ~90 MB); the metrics are computed on the kept samples, the counters on every period,
+            and the attenuation of eq. (100), which needs every sample, only at 1.
         faults: injected faults (:mod:`scara_drake.faults`), e.g. ``sensor-nan:joint=2:t=3``.
         robot: the simulated robot (payload, perturbed parameters, URDF).
         initial_q: initial joint positions, at rest (None: the reference's own start).
@@ -219,6 +222,7 @@ class Scenario(_Frozen):
     noise_std: float = 1e-5
     seed: int = 0
     Ts: float = 1e-3
+    log_every: int = 1
     faults: list[str] = field(default_factory=list)
     robot: RobotConfig = field(default_factory=RobotConfig)
     initial_q: list[float] | None = None
@@ -272,6 +276,8 @@ class Scenario(_Frozen):
             bad("Ts", self.Ts, f"the sampling period must be within [{TS_RANGE[0]:g}, {TS_RANGE[1]:g}] s")
         if self.duration_s is not None and self.Ts > self.duration_s:
             bad("Ts", self.Ts, f"must not exceed duration_s = {self.duration_s:g} s")
+        if isinstance(self.log_every, bool) or not isinstance(self.log_every, int) or not 1 <= self.log_every <= 10**6:
+            bad("log_every", self.log_every, "must be an integer in [1, 1000000] (keep every n-th sample)")
         if not (_finite(self.noise_std) and 0 <= self.noise_std <= 1.0):
             bad("noise_std", self.noise_std, "must be finite, >= 0 and <= 1 (rad or m)")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed <= MAX_SEED:

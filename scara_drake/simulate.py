@@ -21,16 +21,17 @@ from scara_drake.io import atomic_savez, atomic_write_json, atomic_write_text, e
 from scara_drake.metrics import compute_metrics
 from scara_drake.model import ScaraModel
 from scara_drake.plots import plot_result
-from scara_drake.systems.joint_limits import limit_counts
 
 
 @dataclass
 class SimulationResult:
-    """Samples at t_k = k Ts, k = 0..N-1, all in the paper's state order.
+    """Samples at t_k = k m Ts, k = 0..N/m - 1 (m: the scenario's ``log_every``, default 1),
+    all in the paper's state order.
 
     ``x``, ``x_hat`` and ``x_ref`` are the values at t_k (the estimate the controller
-    used at t_k); ``u[k]`` is the torque held on [t_k, t_k+1) and ``V[k]`` the Lyapunov
-    function computed with it.
+    used at t_k); ``u[k]`` is the torque held on [t_k, t_k + Ts) and ``V[k]`` the Lyapunov
+    function computed with it. The metrics are computed on these samples; the counters count
+    every period (``periods`` of them).
     """
 
     t: np.ndarray
@@ -45,6 +46,7 @@ class SimulationResult:
     scenario_yaml: str = ""
     events: tuple = ()  # the reference's step times (Trajectory.events)
     attenuation: dict | None = None  # eq. (100) on this run (H-infinity controllers): attenuation.py
+    periods: int = 0  # sampling periods simulated (0: len(t); more with the scenario's log_every)
 
     def metrics(self) -> dict:
         m = compute_metrics(self.t, self.x, self.x_hat, self.x_ref, self.u, self.events)
@@ -57,7 +59,7 @@ class SimulationResult:
         duration = float(self.t[-1] - self.t[0] + (self.t[1] - self.t[0])) if len(self.t) > 1 else 0.0
         m["realtime_factor"] = duration / self.wall_time_s if self.wall_time_s > 0 else None
         m["finite"] = bool(all(np.all(np.isfinite(a)) for a in (self.x, self.x_hat, self.u, self.V)))
-        health = assess(self.counters, len(self.t))
+        health = assess(self.counters, self.periods or len(self.t))
         m["measurements"] = health.pop("measurements")
         m["degraded"], m["degraded_reasons"] = health["degraded"], health["reasons"]
         m["attenuation"] = self.attenuation
@@ -118,39 +120,29 @@ def simulate(scenario=None, *, controller=None, reference=None, meshcat=None, ou
         meshcat.SetCameraPose(camera_in_world=[0.9, -1.0, 0.85], target_in_world=[0.2, 0.0, 0.3])
         loop.visualizer.StartRecording()
     start = time.perf_counter()
+    logs = _Drain(loop, context, n, sc.log_every)
     chunk = 0.5
     t = 0.0
     while t < n * sc.Ts - 1e-12:
         t = min(t + chunk, n * sc.Ts)
         simulator.AdvanceTo(t)
+        logs.drain()  # Drake's logs are emptied as we go: memory is what is kept, not the run
         if progress is not None:
             progress(t, n * sc.Ts)
     wall = time.perf_counter() - start
     if meshcat is not None:
         loop.visualizer.StopRecording()
         loop.visualizer.PublishRecording()
-
-    def log(name):
-        data = loop.loggers[name].FindLog(context)
-        return data.sample_times(), data.data().T
-
-    times, x = log("x")
-    if len(times) < n + 1:
-        raise RuntimeError(f"expected {n + 1} logged samples, got {len(times)}")
-    _, x_hat = log("x_hat")
-    _, x_ref = log("x_ref")
-    _, u = log("u")
-    _, V = log("V")
+    kept = logs.result()
     counters = loop.counters(context)
     if loop.station.joint_limits is not None:
-        params = loop.station.nominal_params
-        counters.update(limit_counts(x[:n, 0::2], params.q_lower, params.q_upper))
-    bound = _attenuation(loop, times[:n], x[:n], x_ref[:n], u[1:n + 1], V[1:n + 1, 0])
+        counters.update({f"joint{j + 1}_at_limit_updates": int(c) for j, c in enumerate(logs.at_limit)})
+    bound = (_attenuation(loop, kept["t"], kept["x"], kept["x_ref"], kept["u"], kept["V"])
+             if sc.log_every == 1 else None)  # eq. (100) needs every sample
     label = sc.controller if controller is None or isinstance(controller, str) else controller.get_name()
     config = {**sc.to_dict(), "controller": label, "reference": loop.trajectory.name, "duration_s": n * sc.Ts}
     result = SimulationResult(
-        t=times[:n], x=x[:n], x_hat=x_hat[:n], x_ref=x_ref[:n], u=u[1:n + 1], V=V[1:n + 1, 0],
-        counters=counters, wall_time_s=wall, config=config,
+        **kept, counters=counters, wall_time_s=wall, config=config, periods=n,
         scenario_yaml=sc.replace(duration_s=n * sc.Ts).to_yaml(), events=loop.trajectory.events(),
         attenuation=bound)
     if out is not None:
@@ -160,6 +152,54 @@ def simulate(scenario=None, *, controller=None, reference=None, meshcat=None, ou
     return result
 
 
+
+
+class _Drain:
+    """Moves the loggers' samples into preallocated arrays, keeping every ``every``-th, and
+    empties Drake's logs: a run's memory is what it keeps (a 1 h run at ``log_every`` 10:
+    ~90 MB), not the whole run twice over.
+
+    Log sample i is taken at t_i = i Ts, after the plant has moved over the period: x, x_hat
+    and x_ref there are the values at t_i, and u and V are those computed at t_(i-1) (held
+    on [t_(i-1), t_i)): u and V go to index i - 1. The samples on a joint stop are counted on
+    every sample before any is dropped."""
+
+    SERIES = ("x", "x_hat", "x_ref", "u", "V")
+
+    def __init__(self, loop, context, n: int, every: int):
+        self.loop, self.context, self.n, self.every = loop, context, n, every
+        keep = (n + every - 1) // every
+        self.out = {"t": np.empty(keep), "x": np.empty((keep, 8)), "x_hat": np.empty((keep, 8)),
+                    "x_ref": np.empty((keep, 8)), "u": np.empty((keep, 4)), "V": np.empty(keep)}
+        self.seen = 0  # log samples drained so far
+        self.at_limit = np.zeros(4, dtype=np.int64)
+        params = loop.station.nominal_params
+        self.lower, self.upper = np.asarray(params.q_lower), np.asarray(params.q_upper)
+
+    def drain(self) -> None:
+        logs = {name: self.loop.loggers[name].FindMutableLog(self.context) for name in self.SERIES}
+        times = logs["x"].sample_times()
+        i = np.arange(self.seen, self.seen + len(times))
+        data = {name: log.data().T for name, log in logs.items()}
+        states = (i < self.n) & (i % self.every == 0)
+        j = i[states] // self.every
+        self.out["t"][j] = times[states]
+        for name in ("x", "x_hat", "x_ref"):
+            self.out[name][j] = data[name][states]
+        inputs = (i >= 1) & (i - 1 < self.n) & ((i - 1) % self.every == 0)
+        j = (i[inputs] - 1) // self.every
+        self.out["u"][j] = data["u"][inputs]
+        self.out["V"][j] = data["V"][inputs, 0]
+        q = data["x"][i < self.n][:, 0::2]
+        self.at_limit += ((q < self.lower) | (q > self.upper)).sum(axis=0)
+        self.seen += len(times)
+        for log in logs.values():
+            log.Clear()
+
+    def result(self) -> dict:
+        if self.seen < self.n + 1:
+            raise RuntimeError(f"expected {self.n + 1} logged samples, got {self.seen}")
+        return self.out
 
 
 def _attenuation(loop, t, x, x_ref, u, V):

@@ -170,3 +170,16 @@ def test_cli_unwritable_output_dir(tmp_path, cli):
     blocker.write_text("not a directory")
     proc = cli("simulate", "--out", blocker / "sub", "--duration", "0.1")
     assert proc.code == 2 and "cannot be created" in proc.err
+
+
+def test_log_every_keeps_every_nth_sample_and_counts_every_period():
+    """log_every = 10: the kept series are every 10th sample of the full run, bit for bit
+    (Drake's logs are drained as the run goes); counters and health count every period."""
+    full = simulate("setpoint3", duration_s=0.5, figures=False)
+    kept = simulate("setpoint3", duration_s=0.5, figures=False, log_every=10)
+    assert len(kept.t) == 50 and kept.periods == full.periods == 500
+    for name in ("t", "x", "x_hat", "x_ref", "u", "V"):
+        np.testing.assert_array_equal(getattr(kept, name), getattr(full, name)[::10])
+    assert kept.counters == full.counters
+    assert kept.attenuation is None and full.attenuation is not None  # eq. (100) needs every sample
+    assert kept.metrics()["measurements"] == full.metrics()["measurements"]

@@ -40,6 +40,7 @@ def number(lo=None, hi=None, *, integer: bool = False, open_lo: bool = False, na
 
 positive_int = number(1, MAX_RUNS * 100, integer=True, name="positive_int")
 seed_int = number(0, MAX_SEED, integer=True, name="seed")
+log_every_int = number(1, 10**6, integer=True, name="log-every")
 runs_int = number(1, MAX_RUNS, integer=True, name="runs")
 jobs_int = number(1, MAX_JOBS, integer=True, name="jobs")
 duration_float = number(0.0, MAX_DURATION_S, open_lo=True, name="duration", unit="s")
@@ -110,7 +111,7 @@ def scenario_overrides(args, scenario) -> dict:
     given = lambda name: getattr(args, name, None) is not None  # noqa: E731
     out = {}
     for flag, name in (("controller", "controller"), ("reference", "reference"), ("duration", "duration_s"),
-                       ("seed", "seed"), ("noise", "noise_std"), ("ts", "Ts")):
+                       ("seed", "seed"), ("noise", "noise_std"), ("ts", "Ts"), ("log_every", "log_every")):
         if given(flag):
             out[name] = getattr(args, flag)
     if given("fault"):

@@ -5,6 +5,7 @@ import sys
 
 from scara_drake.commands.args import (
     duration_float,
+    log_every_int,
     m2_change_float,
     name_text,
     noise_float,
@@ -35,6 +36,8 @@ def add_parser(sub):
     p.add_argument("--duration", type=duration_float, default=None,
                    help="seconds (default: the reference's duration, 10 s for the setpoints)")
     p.add_argument("--seed", type=seed_int, default=None, help="measurement noise seed (default 0)")
+    p.add_argument("--log-every", type=log_every_int, default=None, metavar="N",
+                   help="keep every N-th sample in the results (default 1; 10 for a 1 h run in ~90 MB)")
     p.add_argument("--noise", type=noise_float, default=None,
                    help="position measurement noise std [rad, m] (default 1e-5)")
     p.add_argument("--m2-change", type=m2_change_float, default=None,
