@@ -1395,9 +1395,9 @@ def riccati_warm(A, B, Rinv, LLt_rho2, Q, Q_norm, P_guess, tol, max_newton, meth
 #: the filter's counters (hinf_kalman_filter.KF_COUNTERS), in its memory after z and P
 N_KF_COUNTERS = 10
 #: kf_config head: n, forces, parameters, g, Ts, theta, gate, resync_after, hold_nis, partial,
-#: significance, freeze_after; then theta_nominal, lower, upper bounds (9 each), Qn (n*n),
-#: Rn (16), W (n*n), P0 (n*n)
-_KF_HEAD = 12
+#: significance, freeze_after, rest_speed; then theta_nominal, lower, upper bounds (9 each),
+#: Qn (n*n), Rn (16), W (n*n), P0 (n*n)
+_KF_HEAD = 13
 
 
 def kf_memory_size(n: int) -> int:
@@ -1418,7 +1418,7 @@ def kf_config(kf) -> np.ndarray:
     if np.any(kf.W[8:]) or np.any(kf.W[:, 8:]):
         raise ValueError("kf_config: W must act on the 8 states only")
     head = [kf.n, float(kf.forces), float(kf.parameters), kf.model.params.g, kf.Ts, kf.theta, kf.gate,
-            kf.resync_after, kf.hold_nis, kf.partial, kf.significance, kf.freeze_after]
+            kf.resync_after, kf.hold_nis, kf.partial, kf.significance, kf.freeze_after, kf.rest_speed]
     parts = [np.array(head, float), kf.theta_nominal, lo, hi, kf.Qn, kf.Rn, kf.W, kf.P0]
     return np.concatenate([np.asarray(p, float).ravel() for p in parts])
 
@@ -1490,6 +1490,7 @@ def kf_step_into(cfg, mem, y, u, out):
     npar = cfg[2] != 0.0
     g, Ts, theta = cfg[3], cfg[4], cfg[5]
     gate, resync_after, hold_nis, partial, k_sig, freeze_after = cfg[6], cfg[7], cfg[8], cfg[9], cfg[10], cfg[11]
+    rest_speed = cfg[12]
     o = _KF_HEAD
     th_nom = cfg[o:o + 9]
     lo = cfg[o + 9:o + 18]
@@ -1615,6 +1616,12 @@ def kf_step_into(cfg, mem, y, u, out):
     theta_ok, reset, projected, held = True, False, False, False
     if m > 0:
         held = npar and nis > hold_nis
+        rest = False  # HinfKalmanFilter.at_rest: hold the parameters only motion reveals
+        if npar and rest_speed > 0.0:
+            rest = True
+            for i in range(4):
+                if not abs(zp[2 * i + 1]) < rest_speed:
+                    rest = False
         # K0 = P^- C^T S^-1: solve S X = C P^- (m x n), K0 = X^T
         X = np.empty((4, n))
         if not _lu_inplace_m(Su, LU, m, piv, row):
@@ -1635,6 +1642,11 @@ def kf_step_into(cfg, mem, y, u, out):
                 for i in range(t0, t0 + N_THETA):
                     for a in range(m):
                         K0[i, a] *= scale
+                if rest:  # all but p4 (index 3), the quill's gravity: MOTION_PARAMETERS
+                    for k in range(N_THETA):
+                        if k != 3:
+                            for a in range(m):
+                                K0[t0 + k, a] = 0.0
             # P0 = (I - K0 C) P^- (I - K0 C)^T + K0 R K0^T, row by row (K0 C has m non-zero columns)
             T = work
             for i in range(n):
@@ -1674,8 +1686,9 @@ def kf_step_into(cfg, mem, y, u, out):
             if not reset:
                 for i in range(n):
                     s = 0.0
-                    for a in range(m):
-                        s += Kg[i, a] * (y[ch[a]] - zp[2 * ch[a]])
+                    if not (rest and t0 <= i < t0 + N_THETA and i != t0 + 3):  # held at rest, after eq. 103's K too
+                        for a in range(m):
+                            s += Kg[i, a] * (y[ch[a]] - zp[2 * ch[a]])
                     z[i] = zp[i] + s
                 for i in range(n):
                     for j in range(n):

@@ -87,8 +87,8 @@ def test_same_seed_same_result_and_seed_matters():
 def test_m2_change_robustness():
     """The real m2 is 60 % heavier than the model (Table II's largest change). The default
     controller estimates the parameters (the filter's regressor) and keeps tracking: measured
-    2nd-half position RMSE on setpoint3 4.7e-5 rad (1.2e-6 nominal); the same H-inf law on the
-    paper's 8-state filter (``hinf-nominal``) degrades to 4.5e-3, 96x more."""
+    2nd-half position RMSE on setpoint3 4.8e-5 rad (1.2e-6 nominal); the same H-inf law on the
+    paper's 8-state filter (``hinf-nominal``) degrades to 4.5e-3, 94x more."""
     r = simulate("setpoint3_m2_plus60", duration_s=10.0, noise_std=1e-5)
     plain = simulate("setpoint3_m2_plus60", duration_s=10.0, noise_std=1e-5, controller="hinf-nominal")
     half = len(r.t) // 2

@@ -705,3 +705,37 @@ def test_import_compiles_nothing_and_the_cache_is_used():
     assert out.returncode == 0, out.stderr
     hits, misses = map(int, out.stdout.split())
     assert (hits, misses) == (1, 0)
+
+
+def test_kf_step_equals_the_filter_at_rest_and_after():
+    """The rest hold (HinfKalmanFilter.at_rest): 300 samples at rest (the parameters only
+    motion reveals are held, p4 learns), then 200 moving; kernel = numpy to 1e-12 relative."""
+    model = ScaraModel()
+    kf = HinfKalmanFilter(model, R=1e-10, parameters=True, kernels=False)
+    cfg = K.kf_config(kf)
+    memory = kf.CreateDefaultContext().get_discrete_state_vector().value().copy()
+    x = np.zeros(8)
+    x[0::2] = model.params.q_mid
+    memory[kf._slices["z"]][:8] = x
+    out = np.zeros(K.kf_out_size(kf.n))
+    msize = memory.size
+    rng = np.random.default_rng(3)
+    hold = model.inverse_dynamics(model.params.q_mid, np.zeros(4), np.zeros(4))
+    worst, rests = 0.0, 0
+    theta = kf.theta_slice
+    for k in range(500):
+        t = 1e-3 * (k - 300)
+        u = hold if k < 300 else hold + np.array([4 * np.sin(3 * t), 2 * np.sin(5 * t), 5 * np.sin(7 * t), 0.0])
+        x = rk4_step(model, x, u, 1e-3)
+        y = x[0::2] + rng.normal(0, 1e-5, 4)
+        ref, theta_c = _numpy_sample(kf, memory, y, u)
+        K.kf_step_into(cfg, memory, y, u, out)
+        worst = max(worst, _rel(out[:msize], ref), _rel(out[msize:msize + 9], theta_c))
+        moved = ref[kf._slices["z"]][theta] - memory[kf._slices["z"]][theta]
+        if k > 0 and not np.any(np.delete(moved, 3)):
+            rests += 1
+        memory = ref
+    assert worst <= TOL, worst
+    # measured 313: the 299 samples at rest after the first, and the motion's first 14, still
+    # below rest_speed; worst 8.3e-18
+    assert rests >= 299

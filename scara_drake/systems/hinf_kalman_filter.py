@@ -17,6 +17,10 @@ from scara_drake.state import POSITION_INDICES, VELOCITY_INDICES
 KF_COUNTERS = ("updates", "rejected_measurements", "theta_violations", "gated_measurements", "dropouts",
                "gate_resyncs", "resets", "parameter_holds", "parameter_projections", "frozen_measurements")
 
+#: the parameters only motion reveals (p1, p2, p3, p5, b1..b4: their regressor columns carry
+#: velocities and accelerations); p4, the quill's gravity (column a3 + g), is seen at rest
+MOTION_PARAMETERS = np.array([0, 1, 2, 4, 5, 6, 7, 8])
+
 #: C of eq. (79): the sensor measures theta1..theta4 = x1, x3, x5, x7.
 C_POSITIONS = np.eye(8)[POSITION_INDICES]
 
@@ -82,7 +86,9 @@ class HinfKalmanFilter(LeafSystem):
     ``hold_nis`` (the linearization does not hold there); it moves by ``partial`` of its
     Kalman correction; it is kept within ``p_bounds`` x nominal (p1..p5) and ``b_bounds`` x
     nominal (b1..b4) with M positive definite, else the prior value is kept
-    (``parameter_projections``). The controller is given theta_c (output ``theta_hat``):
+    (``parameter_projections``); at rest (every joint slower than ``rest_speed``) only p4,
+    the quill's gravity, is updated
+    (:meth:`at_rest`: the others would learn the noise). The controller is given theta_c (output ``theta_hat``):
     nominal + the garrote of (theta - nominal) at ``significance`` standard deviations of the
     filter's own covariance, so the nominal model is kept until the data move a parameter
     beyond its noise (nominal tracking needs the model to ~1e-5 relative); while blind (a
@@ -113,6 +119,7 @@ class HinfKalmanFilter(LeafSystem):
                  forces: bool = False, parameter_prior: float = 0.2, parameter_walk: float = 3e-4,
                  parameter_spread=PARAMETER_SPREAD, hold_nis: float = 30.0, partial: float = 0.7,
                  p_bounds=(0.2, 5.0), b_bounds=(0.2, 3.0), significance: float = 3.0, force_bandwidth: float = 300.0,
+                 rest_speed: float = 1e-2,
                  force_prior=(1.0, 1.0, 25.0, 0.01), payload_prior_kg: float = 0.0, freeze_after: int = 0,
                  kernels: bool | None = None,
                  name: str = "hinf_kalman_filter"):
@@ -124,6 +131,8 @@ class HinfKalmanFilter(LeafSystem):
             raise ConfigError(f"theta = {theta!r}: must be finite and >= 0")
         if not gate > 0:
             raise ConfigError(f"gate = {gate!r}: the innovation gate (in standard deviations) must be > 0")
+        if not (np.isfinite(rest_speed) and rest_speed >= 0):
+            raise ConfigError(f"rest_speed = {rest_speed!r}: must be finite and >= 0 (0: no rest hold)")
         if not (np.isfinite(payload_prior_kg) and payload_prior_kg >= 0):
             raise ConfigError(f"payload_prior_kg = {payload_prior_kg!r}: the payload's prior standard deviation "
                               "must be finite and >= 0 [kg]")
@@ -171,6 +180,7 @@ class HinfKalmanFilter(LeafSystem):
         self.partial = float(partial)
         self.significance = float(significance)
         self.freeze_after = int(freeze_after)
+        self.rest_speed = float(rest_speed)
         lo = self.theta_nominal * np.r_[np.full(5, p_bounds[0]), np.full(4, b_bounds[0])]
         hi = self.theta_nominal * np.r_[np.full(5, p_bounds[1]), np.full(4, b_bounds[1])]
         self.theta_bounds = (lo, hi)
@@ -262,10 +272,12 @@ class HinfKalmanFilter(LeafSystem):
         S = P_prior[POSITION_INDICES[:, None], POSITION_INDICES[None, :]] + self.Rn
         return nu, S
 
-    def measurement_update(self, z_prior, P_prior, y, theta=None, channels=None, hold_parameters=False):
+    def measurement_update(self, z_prior, P_prior, y, theta=None, channels=None, hold_parameters=False,
+                           at_rest=False):
         """eq. (103) on the measured ``channels`` (default all) in the Joseph form; the parameters'
-        rows of the gain are scaled by ``partial``, or zeroed with ``hold_parameters``. Returns
-        (z, P, theta_ok); raises LinAlgError when a matrix is singular."""
+        rows of the gain are scaled by ``partial``, or zeroed with ``hold_parameters``; ``at_rest``
+        zeroes the rows of the parameters only motion reveals (all but p4, the quill's gravity).
+        Returns (z, P, theta_ok); raises LinAlgError when a matrix is singular."""
         theta = self.theta if theta is None else theta
         use = np.ones(4, bool) if channels is None else np.asarray(channels, bool)
         C = self.C[use]
@@ -275,6 +287,8 @@ class HinfKalmanFilter(LeafSystem):
         K0 = np.linalg.solve(S, C @ P_prior).T                    # K0 = P^- C^T S^-1
         if self.parameters:
             K0[self.theta_slice] *= 0.0 if hold_parameters else self.partial
+            if at_rest:
+                K0[self.theta_slice.start + MOTION_PARAMETERS] = 0.0
         IKC = np.eye(self.n) - K0 @ C
         P0 = IKC @ P_prior @ IKC.T + K0 @ Rn @ K0.T               # Joseph form
         K, P, ok = K0, P0, True
@@ -286,7 +300,21 @@ class HinfKalmanFilter(LeafSystem):
                 K, P = G @ K0, G @ P0
             except np.linalg.LinAlgError:
                 ok = False                                          # theta too large here: theta = 0
+        if at_rest:  # held: the H-infinity correction G K0 mixes the state's rows into theta's
+            K = K.copy()
+            K[self.theta_slice.start + MOTION_PARAMETERS] = 0.0
         return z_prior + K @ nu, 0.5 * (P + P.T), ok
+
+    def at_rest(self, z_prior) -> bool:
+        """Every joint slower than ``rest_speed`` [rad/s, m/s] in the prior. There only the
+        quill's gravity (p4) is seen (a start from rest loses ~2 ms of the accelerations: at
+        10 rad/s^2 a joint leaves the band in 1 ms; a threshold on the model's acceleration
+        was tried and fired on the filter's own noise: 14 of 50 samples at rest): the
+        other parameters would learn the noise, and they did, steadily (errors in the
+        regressor's variables shrink the inertias): p3 drifted to 0.46 of its value after 190 s
+        at rest and the Riccati equation at rho became infeasible (rho backed off 33,427 times
+        in 200 s). 0 turns the rest hold off."""
+        return bool(self.rest_speed > 0 and np.all(np.abs(z_prior[1:8:2]) < self.rest_speed))
 
     def screen(self, z_prior, P_prior, y, gated_run, frozen):
         """Which channels to use: finite, not frozen, and inside the innovation gate unless the
@@ -366,8 +394,10 @@ class HinfKalmanFilter(LeafSystem):
             theta_ok, reset, projected, held = True, False, False, False
             if use.any():
                 held = self.parameters and nis > self.hold_nis
+                rest = self.parameters and self.at_rest(z)
                 try:
-                    z_new, P, theta_ok = self.measurement_update(z, P, y, channels=use, hold_parameters=held)
+                    z_new, P, theta_ok = self.measurement_update(z, P, y, channels=use, hold_parameters=held,
+                                                                 at_rest=rest)
                     projected = self._project(z_new, z)
                     z = z_new
                 except np.linalg.LinAlgError:
