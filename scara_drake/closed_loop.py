@@ -43,7 +43,7 @@ from scara_drake.state import join
 from scara_drake.station import Station, add_scara_station
 from scara_drake.systems.hinf_kalman_filter import HinfKalmanFilter
 from scara_drake.systems.reference_source import ReferenceSource
-from scara_drake.task_space import adept_cycle_path, load_waypoints, plan
+from scara_drake.task_space import adept_cycle_path, load_waypoints, plan, repeat_path
 
 #: a reference whose initial velocities are below this [rad/s, m/s] starts at rest
 REST_TOLERANCE = 1e-9
@@ -124,6 +124,7 @@ def plan_task(task: TaskReference, scenario: Scenario) -> Trajectory:
         path = load_waypoints(task.waypoints_file)
     else:
         path = adept_cycle_path(distance_m=task.distance_m, height_m=task.height_m, dwell_s=task.dwell_s)
+    path = repeat_path(path, task.cycles)
     return plan(path, payload_kg=payload, payload_radius_m=scenario.robot.payload_radius_m, margin=task.margin,
                 elbow=task.elbow, urdf=scenario.robot.urdf, name=task.name)
 

@@ -38,31 +38,63 @@ def tool_errors_mm(result: SimulationResult, kinematics: ScaraKinematics) -> np.
     return 1e3 * np.linalg.norm(p - p_ref, axis=1)
 
 
-def cycle_metrics(result: SimulationResult, trajectory, kinematics: ScaraKinematics, effort_limit) -> dict:
+def cycle_bounds(trajectory, cycles: int) -> list:
+    """[(start, end)] of each of ``cycles`` repetitions of the path [s]: a repetition starts
+    with its first move (the first at 0, with the first waypoint's dwell)."""
+    if cycles == 1:
+        return [(0.0, float(trajectory.duration))]
+    moves = trajectory.move_intervals
+    per = len(moves) // cycles
+    starts = [0.0] + [moves[c * per][0] for c in range(1, cycles)]
+    return list(zip(starts, starts[1:] + [float(trajectory.duration)]))
+
+
+def _errors(err, t, inside, dwell_ends) -> dict:
+    """The error figures of the samples ``inside`` and at the ends of ``dwell_ends`` (times on
+    the run's clock, the sample at or nearest each)."""
+    dt = t[1] - t[0]
+    k = [min(int(round(te / dt)), len(t) - 1) for te in dwell_ends]
+    e = err[inside]
+    return {"max_tool_error_mm": float(e.max()), "rms_tool_error_mm": float(np.sqrt(np.mean(e**2))),
+            "place_times_s": [float(te) for te in dwell_ends], "place_errors_mm": [float(err[i]) for i in k],
+            "max_place_error_mm": float(max((err[i] for i in k), default=0.0))}
+
+
+def cycle_metrics(result: SimulationResult, trajectory, kinematics: ScaraKinematics, effort_limit,
+                  cycles: int = 1) -> dict:
     """The numbers ``cycle.json`` holds (times in s, errors in mm, torques as fractions of the
     URDF effort limits). ``place_errors_mm``: the tool error at the end of every dwell (the
-    place and pick points, after the dwell the scenario asks for)."""
+    place and pick points, after the dwell the scenario asks for). The errors are over the
+    whole run (every cycle: the worst is the headline); with ``cycles`` > 1, ``per_cycle``
+    has each repetition's, and ``cycle_time_s`` and ``time_optimal_bound_s`` are per cycle
+    (the first's duration; the whole path's bound / cycles)."""
     err = tool_errors_mm(result, kinematics)
     report = trajectory.report
     fraction = np.abs(result.u).max(axis=0) / np.asarray(effort_limit, dtype=float)
     dwell_ends = [t1 for t0, t1 in trajectory.dwell_intervals]
-    k = [min(int(round(t / (result.t[1] - result.t[0]))), len(result.t) - 1) for t in dwell_ends]
     saturated = bool(result.counters.get("controller_saturated_updates", 0) > 0 or np.any(fraction >= 1.0 - 1e-9))
-    bound = report.time_optimal_bound_s
+    bounds = cycle_bounds(trajectory, cycles)
+    cycle_time = bounds[0][1] - bounds[0][0]
+    bound = None if report.time_optimal_bound_s is None else report.time_optimal_bound_s / cycles
+    per_cycle = []
+    for c, (t0, t1) in enumerate(bounds):
+        inside = (result.t >= t0 - 1e-9) & (result.t < t1 - 1e-9) if c < cycles - 1 else result.t >= t0 - 1e-9
+        ends = [te for te in dwell_ends if t0 < te <= t1 + 1e-9]
+        per_cycle.append({"cycle": c + 1, "start_s": float(t0), "end_s": float(t1),
+                          **_errors(err, result.t, inside, ends)})
     return {
-        "cycle_time_s": float(trajectory.duration),
+        "cycle_time_s": float(cycle_time),
+        "cycles": int(cycles),
+        "total_time_s": float(trajectory.duration),
         "time_optimal_bound_s": None if bound is None else float(bound),
-        "cycle_over_bound": None if not bound else float(trajectory.duration / bound),
+        "cycle_over_bound": None if not bound else float(cycle_time / bound),
         "planning_time_s": float(report.planning_time_s),
         "margin": float(report.margin),
         "planned_payload_kg": float(report.payload_kg),
         "plan_worst_velocity_ratio": float(report.worst_velocity_ratio),
         "plan_worst_torque_ratio": float(report.worst_torque_ratio),
-        "max_tool_error_mm": float(err.max()),
-        "rms_tool_error_mm": float(np.sqrt(np.mean(err**2))),
-        "place_times_s": [float(t) for t in dwell_ends],
-        "place_errors_mm": [float(err[i]) for i in k],
-        "max_place_error_mm": float(max((err[i] for i in k), default=0.0)),
+        **_errors(err, result.t, np.ones(len(err), bool), dwell_ends),
+        "per_cycle": per_cycle,
         "peak_torque_fraction": {f"u{j + 1}": float(v) for j, v in enumerate(fraction)},
         "saturated": saturated,
         "controller": result.config.get("controller"),
@@ -130,7 +162,8 @@ def run_cycle(scenario, out, meshcat=None, figures: bool = True) -> dict:
         draw_path(meshcat, trajectory)
     result = simulate(scenario, reference=trajectory, meshcat=meshcat, out=out, figures=figures)
     kinematics = ScaraKinematics.from_urdf(scenario.robot.urdf)
-    metrics = cycle_metrics(result, trajectory, kinematics, scenario.true_params().effort_limit)
+    metrics = cycle_metrics(result, trajectory, kinematics, scenario.true_params().effort_limit,
+                            cycles=scenario.reference.cycles)
     atomic_write_json(out / "cycle.json", metrics)
     if figures:
         plot_cycle(result, kinematics, out / "cycle.png",

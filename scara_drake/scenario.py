@@ -163,6 +163,8 @@ class TaskReference(_Frozen):
             the feedback's headroom).
         payload_kg: the payload declared to the planner (None: the robot's ``payload_kg``).
         elbow: the arm's branch for the whole path: auto, up or down.
+        cycles: drive the (closed) path this many times in a row; cycle.json reports each
+            cycle (the first carries the estimator's learning of an unknown payload).
     """
 
     waypoints_file: str | None = None
@@ -172,6 +174,7 @@ class TaskReference(_Frozen):
     margin: float = 0.8
     payload_kg: float | None = None
     elbow: str = "auto"
+    cycles: int = 1
 
     @property
     def name(self) -> str:
@@ -261,6 +264,8 @@ class Scenario(_Frozen):
                 bad("reference.payload_kg", t.payload_kg, f"must be within [0, {MAX_PAYLOAD_KG:g}] kg")
             if t.elbow not in ("auto", "up", "down"):
                 bad("reference.elbow", t.elbow, "choose one of auto, up, down")
+            if isinstance(t.cycles, bool) or not isinstance(t.cycles, int) or not 1 <= t.cycles <= 1000:
+                bad("reference.cycles", t.cycles, "must be an integer in [1, 1000]")
         elif not isinstance(self.reference, str) or not self.reference.strip():
             bad("reference", self.reference, "a setpoint name (setpoint1..setpoint8), a CSV file or a task mapping")
         if self.duration_s is not None and not (_finite(self.duration_s) and 0 < self.duration_s <= MAX_DURATION_S):

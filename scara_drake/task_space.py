@@ -1131,6 +1131,25 @@ ADEPT_HEIGHT_M = 0.025
 #: 81..89 deg with elbow up, far from the stretched arm and from theta2's 150 deg limit;
 #: theta1 -61..-19 deg, inside +-105 deg)
 ADEPT_START_XY = (0.40, -0.1525)
+MAX_CYCLES = 1000
+
+
+def repeat_path(path: TaskPath, cycles: int) -> TaskPath:
+    """``path`` driven ``cycles`` times in a row: its waypoints after the first appended
+    again (a repetition starts where the last one ended, without the first waypoint's
+    dwell). Only a closed path repeats: it must end where it starts (pose and yaw)."""
+    if isinstance(cycles, bool) or not isinstance(cycles, int) or not 1 <= cycles <= MAX_CYCLES:
+        raise WaypointError(f"cycles = {cycles!r}: must be an integer in [1, {MAX_CYCLES}]")
+    if cycles == 1:
+        return path
+    first, last = path.waypoints[0], path.waypoints[-1]
+    if not (np.allclose(first.p, last.p, rtol=0, atol=1e-9) and abs(first.yaw - last.yaw) <= 1e-9):
+        raise WaypointError(f"task path '{path.name}': cycles = {cycles} needs a closed path (the last waypoint "
+                            f"{tuple(round(float(v), 6) for v in last.p)} must be the first "
+                            f"{tuple(round(float(v), 6) for v in first.p)}, with the same yaw)")
+    return TaskPath(path.waypoints + path.waypoints[1:] * (cycles - 1), name=path.name)
+
+
 
 
 def adept_cycle_path(distance_m: float = ADEPT_DISTANCE_M, height_m: float = ADEPT_HEIGHT_M,

@@ -111,3 +111,57 @@ def test_meshcat_replay_shows_the_path(tmp_path):
               figures=False)
     assert meshcat.HasPath(PATH_LINE)
     assert (tmp_path / "replay.html").stat().st_size > 1_000_000
+
+
+def test_cycle_metrics_per_cycle_by_hand():
+    """Two repetitions: the headline is the worst over both, per_cycle has each one's."""
+    from types import SimpleNamespace
+
+    from scara_drake.kinematics import ScaraKinematics
+
+    kin = ScaraKinematics.from_urdf()
+    t = np.arange(0, 2.0, 1e-3)
+    x_ref = np.zeros((len(t), 8))
+    x_ref[:, 2] = 1.0
+    x = x_ref.copy()
+    x[:, 4] += np.where(t < 1.0, 1e-3, 1e-5)  # 1 mm in the first cycle, 0.01 mm in the second
+    result = SimpleNamespace(t=t, x=x, x_ref=x_ref, u=np.zeros((len(t), 4)), counters={},
+                             config={"controller": "pd", "robot": {"payload_kg": 2.0}})
+    report = SimpleNamespace(time_optimal_bound_s=1.6, planning_time_s=0.1, margin=0.8, payload_kg=2.0,
+                             worst_velocity_ratio=1.0, worst_torque_ratio=1.0)
+    trajectory = SimpleNamespace(duration=2.0, report=report, dwell_intervals=((0.9, 0.95), (1.9, 1.95)),
+                                 move_intervals=((0.0, 0.5), (0.5, 0.9), (1.0, 1.5), (1.5, 1.9)))
+    m = cycle_metrics(result, trajectory, kin, [150.0, 80.0, 300.0, 10.0], cycles=2)
+    assert m["cycles"] == 2 and m["cycle_time_s"] == pytest.approx(1.0) and m["total_time_s"] == 2.0
+    assert m["time_optimal_bound_s"] == pytest.approx(0.8) and m["cycle_over_bound"] == pytest.approx(1.25)
+    assert m["max_tool_error_mm"] == pytest.approx(1.0)
+    first, second = m["per_cycle"]
+    assert (first["start_s"], first["end_s"], second["start_s"], second["end_s"]) == (0.0, 1.0, 1.0, 2.0)
+    assert first["max_tool_error_mm"] == pytest.approx(1.0) and second["max_tool_error_mm"] == pytest.approx(0.01)
+    assert first["place_times_s"] == [0.95] and second["place_times_s"] == [1.95]
+    assert second["place_errors_mm"] == [pytest.approx(0.01)]
+
+
+def test_repeat_path_needs_a_closed_path_and_a_count():
+    from scara_drake.task_space import TaskPath, WaypointError, adept_cycle_path, repeat_path
+
+    cycle = adept_cycle_path()
+    twice = repeat_path(cycle, 2)
+    assert len(twice.waypoints) == 2 * len(cycle.waypoints) - 1 and twice.waypoints[-1] == cycle.waypoints[-1]
+    assert repeat_path(cycle, 1) is cycle
+    open_path = TaskPath(((0.40, -0.10, 0.20), (0.40, 0.10, 0.20)), name="line")
+    with pytest.raises(WaypointError, match="'line': cycles = 2 needs a closed path"):
+        repeat_path(open_path, 2)
+    with pytest.raises(WaypointError, match="cycles = 0: must be an integer in"):
+        repeat_path(cycle, 0)
+
+
+def test_cli_cycle_repeats_and_reports_each_cycle(tmp_path, cli):
+    done = cli("cycle", "--cycles", "2", "--controller", "computed-torque", "--out", tmp_path / "out")
+    assert done.code == 0, done.err
+    m = json.loads((tmp_path / "out" / "cycle.json").read_text())
+    assert m["cycles"] == 2 and [r["cycle"] for r in m["per_cycle"]] == [1, 2]
+    assert m["total_time_s"] == pytest.approx(2 * m["cycle_time_s"], rel=1e-6)  # no dwell at the first waypoint
+    assert "  cycle 2: tool error max" in done.out
+    done = cli("cycle", "--cycles", "0", "--out", tmp_path / "bad")
+    assert done.code == 2 and "--cycles" in done.err and "Traceback" not in done.err

@@ -102,6 +102,7 @@ def test_scenarios_are_frozen():
     ("{robot: {scale: {l1: 1.1}}}", "scenario field robot.scale.l1 = 1.1: unknown parameter"),
     ("{estimator: {gate: 0}}", "scenario field estimator.gate = 0.0: the innovation gate"),
     ("{log_every: 0}", "scenario field log_every = 0: must be an integer in [1, 1000000]"),
+    ("{reference: {cycles: 0}}", "scenario field reference.cycles = 0: must be an integer in [1, 1000]"),
     ("{estimator: {payload_prior_kg: -1}}", "scenario field estimator.payload_prior_kg = -1.0: must be within [0, 50] kg"),
     ("{initial_q: [1, 2]}", "scenario field initial_q = [1.0, 2.0]: four finite joint positions"),
     ("{faults: [sensor-nan]}", "fault 'sensor-nan': 'sensor-nan' needs joint=1..4"),

@@ -41,6 +41,7 @@ def number(lo=None, hi=None, *, integer: bool = False, open_lo: bool = False, na
 positive_int = number(1, MAX_RUNS * 100, integer=True, name="positive_int")
 seed_int = number(0, MAX_SEED, integer=True, name="seed")
 log_every_int = number(1, 10**6, integer=True, name="log-every")
+cycles_int = number(1, 1000, integer=True, name="cycles")
 runs_int = number(1, MAX_RUNS, integer=True, name="runs")
 jobs_int = number(1, MAX_JOBS, integer=True, name="jobs")
 duration_float = number(0.0, MAX_DURATION_S, open_lo=True, name="duration", unit="s")

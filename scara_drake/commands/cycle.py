@@ -1,6 +1,6 @@
 """``scara-drake cycle``: a pick-and-place cycle in task space, planned by Toppra and tracked."""
 
-from scara_drake.commands.args import nonnegative_float, positive_float, scenario_overrides
+from scara_drake.commands.args import cycles_int, nonnegative_float, positive_float, scenario_overrides
 
 
 def add_parser(sub):
@@ -23,6 +23,8 @@ def add_parser(sub):
     p.add_argument("--scenario", default=None, metavar="NAME|FILE.yaml[:NAME]",
                    help="a scenario to start from (default: the packaged 'cycle')")
     p.add_argument("--noise", type=nonnegative_float, default=None, help="position noise std [rad, m]")
+    p.add_argument("--cycles", type=cycles_int, default=None, metavar="N",
+                   help="drive the cycle N times in a row (default 1); cycle.json reports each")
     p.add_argument("--meshcat", action="store_true", help="watch in Meshcat (the path as a line) and write replay.html")
     p.set_defaults(func=run)
 
@@ -41,6 +43,8 @@ def run(args) -> int:
         task = task.replace(waypoints_file=args.waypoints)
     if args.margin is not None:
         task = task.replace(margin=args.margin)
+    if args.cycles is not None:
+        task = task.replace(cycles=args.cycles)
     scenario = scenario.replace(reference=task, **scenario_overrides(args, scenario)).validate()
     meshcat = None
     if args.meshcat:
@@ -55,6 +59,10 @@ def run(args) -> int:
           f"at margin {m['margin']:g}, time-optimal bound {bound}; tool error max {m['max_tool_error_mm']:.4f} mm, "
           f"RMS {m['rms_tool_error_mm']:.4f} mm, at the place points {m['max_place_error_mm']:.4f} mm; "
           f"peak torque / limit: {fractions}" + ("; SATURATED" if m["saturated"] else ""))
+    if m["cycles"] > 1:
+        for row in m["per_cycle"]:
+            print(f"  cycle {row['cycle']}: tool error max {row['max_tool_error_mm']:.4f} mm, RMS "
+                  f"{row['rms_tool_error_mm']:.4f} mm, at the place points {row['max_place_error_mm']:.4f} mm")
     print(f"wrote {out / 'cycle.json'}, {out / 'cycle.png'} and the results in {out}")
     if meshcat is not None:
         print(f"wrote {out / 'replay.html'} (opens offline in any browser)")
