@@ -51,6 +51,8 @@ MAX_PAYLOAD_KG = 50.0
 MAX_SCALE = 100.0
 MAX_SEED = 2**63 - 1
 TS_RANGE = (1e-5, 0.1)
+#: what the filter may estimate beside the state (EstimatorConfig.disturbance)
+DISTURBANCE_MODELS = ("none", "parameters", "forces", "parameters+forces")
 #: the parameters robot.scale may change (ScaraParameters.scaled keys; not geometry or gravity)
 SCALE_KEYS = ("m", "m1", "m2", "m3", "m4", "I", "I1", "I2", "I3", "I4", "b", "b1", "b2", "b3", "b4")
 
@@ -82,10 +84,15 @@ class _Frozen:
         raise dataclasses.FrozenInstanceError(f"cannot delete field {name!r}")
 
     def replace(self, **changes):
-        """A copy with ``changes`` (field names) applied."""
+        """A copy with ``changes`` (field names) applied. A dict given for a nested
+        configuration (``robot={"payload_kg": 2.0}``) changes only the fields it names."""
         unknown = sorted(set(changes) - {f.name for f in dataclasses.fields(self)})
         if unknown:
             raise ScenarioError(f"{type(self).__name__} has no field(s) {', '.join(unknown)}")
+        for name, value in changes.items():
+            current = getattr(self, name)
+            if isinstance(value, dict) and isinstance(current, _Frozen):
+                changes[name] = current.replace(**value)
         return dataclasses.replace(self, **changes)
 
 
@@ -117,16 +124,27 @@ class EstimatorConfig(_Frozen):
     """The H-infinity Kalman filter (eq. 103-104) that estimates the state from y.
 
     Attributes:
+        disturbance: what the filter estimates beside the state: ``none`` (the paper's
+            8-state filter), ``parameters`` (p1..p5, b1..b4 through the regressor: masses,
+            payload, friction), ``forces`` (generalized disturbance forces, random walks) or
+            ``parameters+forces``; None: the controller's default (the registry: ``hinf``
+            estimates the parameters, the others none).
         theta: the H-infinity parameter theta of eq. (103) (0: the standard Kalman filter).
         R: measurement noise variance [rad^2, m^2] (None: noise_std^2, at least 1e-10).
         gate: innovation gate in standard deviations of the innovation.
         resync_after: a channel gated this many samples in a row is accepted again.
+        payload_prior_kg: the prior standard deviation of an unknown payload on the tool [kg]:
+            the parameter estimate's prior covariance gains payload_prior_kg^2 v v^T along
+            v = d theta / d m_payload, so that the gravity the quill feels moves the masses
+            the arms carry with it (``parameters`` only; 0: independent priors).
     """
 
+    disturbance: str | None = None
     theta: float = 0.01
     R: float | None = None
     gate: float = 10.0
     resync_after: int = 5
+    payload_prior_kg: float = 0.0
 
 
 @dataclass(eq=True)
@@ -145,6 +163,8 @@ class TaskReference(_Frozen):
             the feedback's headroom).
         payload_kg: the payload declared to the planner (None: the robot's ``payload_kg``).
         elbow: the arm's branch for the whole path: auto, up or down.
+        cycles: drive the (closed) path this many times in a row; cycle.json reports each
+            cycle (the first carries the estimator's learning of an unknown payload).
     """
 
     waypoints_file: str | None = None
@@ -154,6 +174,7 @@ class TaskReference(_Frozen):
     margin: float = 0.8
     payload_kg: float | None = None
     elbow: str = "auto"
+    cycles: int = 1
 
     @property
     def name(self) -> str:
@@ -184,6 +205,9 @@ class Scenario(_Frozen):
         noise_std: standard deviation of the position measurement noise [rad or m].
         seed: noise seed; sample k of the noise is a pure function of (seed, k).
         Ts: sampling period of sensor, filter and controller [s].
+        log_every: keep every n-th sample in the results (1: all; 10 makes a 1 h run fit in
+            ~90 MB); the metrics are computed on the kept samples, the counters on every period,
+            and the attenuation of eq. (100), which needs every sample, only at 1.
         faults: injected faults (:mod:`scara_drake.faults`), e.g. ``sensor-nan:joint=2:t=3``.
         robot: the simulated robot (payload, perturbed parameters, URDF).
         initial_q: initial joint positions, at rest (None: the reference's own start).
@@ -201,6 +225,7 @@ class Scenario(_Frozen):
     noise_std: float = 1e-5
     seed: int = 0
     Ts: float = 1e-3
+    log_every: int = 1
     faults: list[str] = field(default_factory=list)
     robot: RobotConfig = field(default_factory=RobotConfig)
     initial_q: list[float] | None = None
@@ -239,6 +264,8 @@ class Scenario(_Frozen):
                 bad("reference.payload_kg", t.payload_kg, f"must be within [0, {MAX_PAYLOAD_KG:g}] kg")
             if t.elbow not in ("auto", "up", "down"):
                 bad("reference.elbow", t.elbow, "choose one of auto, up, down")
+            if isinstance(t.cycles, bool) or not isinstance(t.cycles, int) or not 1 <= t.cycles <= 1000:
+                bad("reference.cycles", t.cycles, "must be an integer in [1, 1000]")
         elif not isinstance(self.reference, str) or not self.reference.strip():
             bad("reference", self.reference, "a setpoint name (setpoint1..setpoint8), a CSV file or a task mapping")
         if self.duration_s is not None and not (_finite(self.duration_s) and 0 < self.duration_s <= MAX_DURATION_S):
@@ -254,11 +281,15 @@ class Scenario(_Frozen):
             bad("Ts", self.Ts, f"the sampling period must be within [{TS_RANGE[0]:g}, {TS_RANGE[1]:g}] s")
         if self.duration_s is not None and self.Ts > self.duration_s:
             bad("Ts", self.Ts, f"must not exceed duration_s = {self.duration_s:g} s")
+        if isinstance(self.log_every, bool) or not isinstance(self.log_every, int) or not 1 <= self.log_every <= 10**6:
+            bad("log_every", self.log_every, "must be an integer in [1, 1000000] (keep every n-th sample)")
         if not (_finite(self.noise_std) and 0 <= self.noise_std <= 1.0):
             bad("noise_std", self.noise_std, "must be finite, >= 0 and <= 1 (rad or m)")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed <= MAX_SEED:
             bad("seed", self.seed, f"must be an integer in [0, {MAX_SEED}]")
         e = self.estimator
+        if e.disturbance is not None and e.disturbance not in DISTURBANCE_MODELS:
+            bad("estimator.disturbance", e.disturbance, f"choose one of {', '.join(DISTURBANCE_MODELS)}")
         if not (_finite(e.theta) and e.theta >= 0):
             bad("estimator.theta", e.theta, "must be finite and >= 0")
         if e.R is not None and not (_finite(e.R) and e.R > 0):
@@ -267,6 +298,8 @@ class Scenario(_Frozen):
             bad("estimator.gate", e.gate, "the innovation gate (standard deviations) must be finite and > 0")
         if isinstance(e.resync_after, bool) or not isinstance(e.resync_after, int) or e.resync_after < 1:
             bad("estimator.resync_after", e.resync_after, "must be an integer >= 1")
+        if not (_finite(e.payload_prior_kg) and 0 <= e.payload_prior_kg <= MAX_PAYLOAD_KG):
+            bad("estimator.payload_prior_kg", e.payload_prior_kg, f"must be within [0, {MAX_PAYLOAD_KG:g}] kg")
         r = self.robot
         if not (_finite(r.payload_kg) and 0 <= r.payload_kg <= MAX_PAYLOAD_KG):
             bad("robot.payload_kg", r.payload_kg, f"must be within [0, {MAX_PAYLOAD_KG:g}] kg")

@@ -3,9 +3,10 @@
 import numpy as np
 import pytest
 
+from scara_drake.errors import ConfigError
+
 from scara_drake.systems.hinf_kalman_filter import (
     C_POSITIONS,
-    KF_COUNTERS,
     HinfKalmanFilter,
     ThetaTooLargeError,
     discretize,
@@ -21,18 +22,28 @@ def _context(kf, y, u=U, steps=0):
     kf.GetInputPort("y").FixValue(context, y)
     kf.GetInputPort("u").FixValue(context, u)
     if steps:
-        context.SetDiscreteState(2, [steps] + [0] * (len(KF_COUNTERS) - 1))
+        kf.set_posterior(context, updates=steps)
     return context
+
+
+def _after(kf, context):
+    """A copy of the context after the periodic update (read through the named accessors)."""
+    after = context.Clone()
+    after.SetDiscreteState(kf.EvalUniquePeriodicDiscreteUpdate(context))
+    return after
 
 
 def test_ports(model):
     kf = HinfKalmanFilter(model, x0=X0)
     assert [kf.get_input_port(i).get_name() for i in range(2)] == ["y", "u"]
-    assert kf.GetOutputPort("x_hat").size() == 8
+    assert [(kf.get_output_port(i).get_name(), kf.get_output_port(i).size()) for i in range(3)] == [
+        ("x_hat", 8), ("theta_hat", 9), ("d_hat", 4)]
     # x_hat at t_k uses y(t_k) and the torque held over the last period
     assert kf.HasDirectFeedthrough(kf.GetInputPort("y").get_index(), kf.GetOutputPort("x_hat").get_index())
-    assert not kf.HasDirectFeedthrough(kf.GetInputPort("y").get_index(),
-                                       kf.GetOutputPort("x_hat_latched").get_index())
+    # without parameter states the controller is given the nominal parameters and no force
+    context = _context(kf, X0[[0, 2, 4, 6]])
+    np.testing.assert_array_equal(kf.GetOutputPort("theta_hat").Eval(context), model.theta_params)
+    np.testing.assert_array_equal(kf.GetOutputPort("d_hat").Eval(context), np.zeros(4))
 
 
 def _by_hand(model, kf, x, P, y, u, theta, propagate=True):
@@ -52,26 +63,28 @@ def test_one_update_by_hand(model, theta):
     kf = HinfKalmanFilter(model, x0=X0, theta=theta, R=1e-6)
     y = X0[[0, 2, 4, 6]] + np.array([1e-3, -2e-3, 5e-4, 1e-3])
     context = _context(kf, y, steps=5)  # not the first sample: the time update runs
-    state = kf.EvalUniquePeriodicDiscreteUpdate(context)
+    after = _after(kf, context)
     x_expected, P_expected = _by_hand(model, kf, X0, kf.P0, y, U, theta)
-    np.testing.assert_allclose(state.get_vector(0).get_value(), x_expected, rtol=1e-12, atol=1e-14)
-    np.testing.assert_allclose(state.get_vector(1).get_value().reshape(8, 8), P_expected, rtol=1e-9, atol=1e-18)
-    np.testing.assert_allclose(kf.GetOutputPort("x_hat").Eval(context), x_expected, rtol=1e-12, atol=1e-14)
-    assert dict(zip(KF_COUNTERS, state.get_vector(2).get_value()))["updates"] == 6
+    z, P = kf.posterior(after)
+    # the Joseph form + the H-inf correction equal eq. (103)'s D form to round-off
+    np.testing.assert_allclose(z, x_expected, rtol=1e-10, atol=1e-14)
+    np.testing.assert_allclose(P, P_expected, rtol=1e-8, atol=1e-18)
+    np.testing.assert_allclose(kf.GetOutputPort("x_hat").Eval(context), x_expected, rtol=1e-10, atol=1e-14)
+    assert kf.counters(after)["updates"] == 6
 
 
 def test_first_sample_is_measurement_update_only(model):
     kf = HinfKalmanFilter(model, x0=X0, theta=0.0, R=1e-6)
     y = X0[[0, 2, 4, 6]] + 1e-3
     x_expected, _ = _by_hand(model, kf, X0, kf.P0, y, U, 0.0, propagate=False)
-    np.testing.assert_allclose(kf.GetOutputPort("x_hat").Eval(_context(kf, y)), x_expected, rtol=1e-12)
+    np.testing.assert_allclose(kf.GetOutputPort("x_hat").Eval(_context(kf, y)), x_expected, rtol=1e-10)
 
 
 def test_theta_zero_is_the_standard_kalman_filter(model):
     """With theta = 0, P(k) = (P^-^-1 + C^T R^-1 C)^-1: the standard information form."""
     kf = HinfKalmanFilter(model, x0=X0, theta=0.0, R=1e-6)
     y = X0[[0, 2, 4, 6]]
-    _, P = kf.measurement_update(X0, kf.P0, y)[:2]
+    _, P = kf.measurement_update(X0, kf.P0, y)[:2]  # the Joseph form of the full Kalman gain
     info = np.linalg.inv(kf.P0) + C_POSITIONS.T @ np.linalg.inv(kf.Rn) @ C_POSITIONS
     np.testing.assert_allclose(P, np.linalg.inv(info), rtol=1e-9)
 
@@ -94,38 +107,33 @@ def test_too_large_theta_fails_clearly(model):
 
 def test_too_large_theta_at_run_time_falls_back_and_counts(model):
     kf = HinfKalmanFilter(model, x0=X0, theta=1e6)
-    state = kf.EvalUniquePeriodicDiscreteUpdate(_context(kf, X0[[0, 2, 4, 6]], steps=3))
-    stats = dict(zip(KF_COUNTERS, state.get_vector(2).get_value()))
-    assert stats["theta_violations"] == 1
-    assert np.all(np.isfinite(state.get_vector(0).get_value()))
-
-
-def _stats(state):
-    return dict(zip(KF_COUNTERS, state.get_vector(2).get_value()))
+    after = _after(kf, _context(kf, X0[[0, 2, 4, 6]], steps=3))
+    assert kf.counters(after)["theta_violations"] == 1
+    assert np.all(np.isfinite(kf.posterior(after)[0]))
 
 
 def test_nonfinite_channel_is_rejected_and_the_others_used(model):
     kf = HinfKalmanFilter(model, x0=X0, R=1e-6)
     y = X0[[0, 2, 4, 6]] + 1e-3
     y[1] = np.nan
-    state = kf.EvalUniquePeriodicDiscreteUpdate(_context(kf, y, steps=2))
-    assert _stats(state)["rejected_measurements"] == 1 and _stats(state)["dropouts"] == 0
+    after = _after(kf, _context(kf, y, steps=2))
+    assert kf.counters(after)["rejected_measurements"] == 1 and kf.counters(after)["dropouts"] == 0
     # by hand: eq. (103) with C and R restricted to the three finite channels
     x_prior, P_prior = kf.time_update(X0, kf.P0, U)
     keep = [0, 2, 3]
     C, Rinv = C_POSITIONS[keep], np.linalg.inv(kf.Rn[np.ix_(keep, keep)])
     D = np.linalg.inv(np.eye(8) - kf.theta * kf.W @ P_prior + C.T @ Rinv @ C @ P_prior)
     x_expected = x_prior + P_prior @ D @ C.T @ Rinv @ (y[keep] - C @ x_prior)
-    np.testing.assert_allclose(state.get_vector(0).get_value(), x_expected, rtol=1e-10)
+    np.testing.assert_allclose(kf.posterior(after)[0], x_expected, rtol=1e-10)
 
 
 def test_dropout_is_predict_only(model):
     kf = HinfKalmanFilter(model, x0=X0)
-    state = kf.EvalUniquePeriodicDiscreteUpdate(_context(kf, np.full(4, np.nan), steps=2))
-    assert _stats(state)["dropouts"] == 1
-    np.testing.assert_allclose(state.get_vector(0).get_value(), rk4_step(model, X0, U, kf.Ts), rtol=1e-12)
-    P_prior = kf.time_update(X0, kf.P0, U)[1]
-    np.testing.assert_allclose(state.get_vector(1).get_value().reshape(8, 8), P_prior, rtol=1e-12)
+    after = _after(kf, _context(kf, np.full(4, np.nan), steps=2))
+    assert kf.counters(after)["dropouts"] == 1
+    z, P = kf.posterior(after)
+    np.testing.assert_allclose(z, rk4_step(model, X0, U, kf.Ts), rtol=1e-12)
+    np.testing.assert_allclose(P, kf.time_update(X0, kf.P0, U)[1], rtol=1e-12)
 
 
 def test_spike_is_gated(model):
@@ -134,10 +142,10 @@ def test_spike_is_gated(model):
     x_prior = kf.time_update(X0, kf.P0, U)[0]
     y = x_prior[[0, 2, 4, 6]].copy()
     y[2] += 0.05
-    state = kf.EvalUniquePeriodicDiscreteUpdate(_context(kf, y, steps=2))
-    assert _stats(state)["gated_measurements"] == 1
-    assert abs(state.get_vector(0).get_value()[4] - x_prior[4]) < 1e-9  # the spike did not move the quill
-    assert state.get_vector(3).get_value()[2] == 1  # one gated sample in a row on channel 3
+    after = _after(kf, _context(kf, y, steps=2))
+    assert kf.counters(after)["gated_measurements"] == 1
+    assert abs(kf.posterior(after)[0][4] - x_prior[4]) < 1e-9  # the spike did not move the quill
+    assert kf.gated_run(after)[2] == 1  # one gated sample in a row on channel 3
 
 
 def test_gated_channel_resyncs_after_a_run_of_rejections(model):
@@ -146,11 +154,11 @@ def test_gated_channel_resyncs_after_a_run_of_rejections(model):
     y = x_prior[[0, 2, 4, 6]].copy()
     y[2] += 0.05
     context = _context(kf, y, steps=2)
-    context.SetDiscreteState(3, [0, 0, 3, 0])  # channel 3 already gated 3 times in a row
-    state = kf.EvalUniquePeriodicDiscreteUpdate(context)
-    assert _stats(state)["gate_resyncs"] == 1 and _stats(state)["gated_measurements"] == 0
+    kf.set_posterior(context, gated_run=[0, 0, 3, 0])  # channel 3 already gated 3 times in a row
+    after = _after(kf, context)
+    assert kf.counters(after)["gate_resyncs"] == 1 and kf.counters(after)["gated_measurements"] == 0
     # accepted: with prior and noise variances equal (1e-10) the estimate moves half of the 0.05 jump
-    assert state.get_vector(0).get_value()[4] - x_prior[4] > 0.02
+    assert kf.posterior(after)[0][4] - x_prior[4] > 0.02
 
 
 def test_estimates_velocities_from_positions(model):
@@ -169,3 +177,81 @@ def test_estimates_velocities_from_positions(model):
     # 5.5e-4 (1.2e-3 after 10 ms), position errors 3.3e-6; bounds ~5x
     assert np.abs(x - x_true)[1::2].max() < 3e-3
     assert np.abs(x - x_true)[0::2].max() < 2e-5
+
+
+def test_payload_prior_correlates_the_parameters_along_the_payload_direction(model):
+    """payload_prior_kg = s adds s^2 v v^T to the parameters' prior covariance, v = d theta / d m
+    of a payload on the tool (p1..p4; not p5, not the friction)."""
+    plain = HinfKalmanFilter(model, parameters=True, kernels=False)
+    prior = HinfKalmanFilter(model, parameters=True, payload_prior_kg=2.0, kernels=False)
+    v = HinfKalmanFilter.payload_direction(model)
+    assert np.all(v[:4] > 0) and np.all(v[4:] == 0)
+    from scara_drake.model import ScaraModel
+
+    np.testing.assert_allclose(ScaraModel(model.params.with_payload(2.0)).theta_params,
+                               model.theta_params + 2.0 * v, rtol=1e-12)  # linear in the mass
+    t = prior.theta_slice
+    np.testing.assert_allclose(prior.P0[t, t] - plain.P0[t, t], 4.0 * np.outer(v, v), rtol=1e-12, atol=0)
+    np.testing.assert_array_equal(prior.P0[:8, :8], plain.P0[:8, :8])
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(ConfigError, match=f"payload_prior_kg = {bad!r}"):
+            HinfKalmanFilter(model, parameters=True, payload_prior_kg=bad)
+
+
+def test_payload_prior_moves_the_arm_masses_with_the_gravity_it_sees():
+    """The standard cycle with an unknown 2 kg payload, 20 ms in: without the prior only p4
+    (the quill's gravity) has moved; with a 2 kg prior p1..p3 follow it (measured: p1 at
+    0.001 and 0.876 of its true change, p4 at 0.87 and 0.93)."""
+    from scara_drake.closed_loop import build_closed_loop
+    from scara_drake.model import ScaraModel
+    from scara_drake.scenario import resolve_scenario
+
+    base = resolve_scenario("cycle_payload_2kg")
+    nominal = ScaraModel(base.replace(robot={"payload_kg": 0.0}).true_params()).theta_params
+    true = ScaraModel(base.true_params()).theta_params
+    share = {}
+    for sigma in (0.0, 2.0):
+        loop = build_closed_loop(base.replace(estimator={"payload_prior_kg": sigma}))
+        sim = loop.create_simulator()
+        sim.AdvanceTo(0.02)
+        z = loop.estimator.posterior(loop.estimator.GetMyContextFromRoot(sim.get_context()))[0]
+        share[sigma] = (z[loop.estimator.theta_slice] - nominal)[:4] / (true - nominal)[:4]
+    assert abs(share[0.0][0]) < 0.1 and share[0.0][3] > 0.5
+    assert np.all(share[2.0] > 0.5)
+
+
+def test_at_rest_only_the_quills_gravity_is_learned(model):
+    """A robot at rest under noise: p4 (gravity, seen at rest) still updates, the parameters
+    only motion reveals do not (they learned the noise: p3 drifted to 0.46 of its value after
+    190 s at rest, measured before the rest hold); with rest_speed = 0 they move."""
+    q = model.params.q_mid
+    x = np.zeros(8)
+    x[0::2] = q
+    u = model.inverse_dynamics(q, np.zeros(4), np.zeros(4))
+    rng = np.random.default_rng(0)
+    moved = {}
+    for rest_speed in (1e-2, 0.0):
+        kf = HinfKalmanFilter(model, parameters=True, x0=x, R=1e-10, rest_speed=rest_speed, kernels=False)
+        context = _context(kf, q, u)
+        for _ in range(300):
+            kf.GetInputPort("y").FixValue(context, q + rng.normal(0.0, 1e-5, 4))
+            context = _after(kf, context)
+        z = kf.posterior(context)[0]
+        moved[rest_speed] = z[kf.theta_slice] - kf.theta_nominal
+    held = np.delete(np.arange(9), 3)
+    np.testing.assert_array_equal(moved[1e-2][held], 0.0)
+    assert moved[1e-2][3] != 0.0
+    assert np.abs(moved[0.0][held]).max() > 0.0
+
+
+@pytest.mark.slow
+def test_a_long_rest_leaves_the_estimate_and_the_controller_alone():
+    """200 s of setpoint3 (at rest after ~1 s): no rho back-off, no projection, the controller's
+    parameters within 1e-3 of nominal (before the rest hold: 33,427 back-offs, 9,941
+    projections and p3 at 0.46; after: 0, 0, measured |theta_c / nominal - 1| = 0)."""
+    from scara_drake.simulate import simulate
+
+    r = simulate("setpoint3", duration_s=200.0, log_every=100, figures=False)
+    assert r.counters["controller_rho_backoffs"] == 0
+    assert r.counters["kf_parameter_projections"] == 0
+    assert r.metrics()["rmse_second_half"]["x5"] < 1e-5  # measured 1.1e-6

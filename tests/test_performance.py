@@ -13,7 +13,7 @@ from scara_drake import ScaraModel
 from scara_drake.bench import format_table, recorded_trajectory
 from scara_drake.riccati import HinfRiccatiSolver, hinf_gain, lyapunov, solve_hinf_riccati
 from scara_drake.simulate import simulate
-from scara_drake.systems.hinf_controller import default_hinf_weights
+from scara_drake.systems.hinf_controller import NonlinearHinfController
 
 
 def test_lapack_lyapunov_solves_the_equation():
@@ -27,20 +27,21 @@ def test_lapack_lyapunov_solves_the_equation():
 
 
 def test_fast_riccati_step_equals_the_reference_along_a_real_run():
-    """Along a recorded setpoint5 run (x_hat, u(t - Ts)) the warm-started, certified Newton
-    step gives the gain of scipy's validated solution to 5e-7 relative (measured), bound 5e-6;
-    every step took the fast path."""
+    """Along a recorded setpoint5 run (x_hat, u_ref: where it linearizes) the warm-started, certified Newton
+    step on the default controller's Riccati problem (the scheduled design: B = E, R = I, the
+    tuned Q and rho) gives the gain of scipy's validated solution to 5e-7 relative (measured),
+    bound 5e-6; every step took the fast path."""
     model = ScaraModel()
-    Q, R, rho = default_hinf_weights(model)
-    solver = HinfRiccatiSolver(Q, R, rho)
+    c = NonlinearHinfController(model)
+    solver = HinfRiccatiSolver(c.Q, c.R, c.rho, L=c.L, input_factor=c.solver.input_factor)
     x_hat, u_prev = recorded_trajectory(duration=1.0)
     P = None
     worst = 0.0
     for k, (x, u) in enumerate(zip(x_hat, u_prev)):
-        A, B = model.jacobians(x, u)
+        A, B = c.linearized(x, u)
         P = solver.solve(A, B, P)
         if k % 20 == 0:
-            P_ref = solve_hinf_riccati(A, B, Q, R, rho)
+            P_ref = solve_hinf_riccati(A, B, c.Q, c.R, c.rho, c.L, input_factor=c.solver.input_factor)
             K_ref = hinf_gain(B, solver.R, P_ref)
             worst = max(worst, np.abs(solver.gain(B, P) - K_ref).max() / np.abs(K_ref).max())
     assert worst < 5e-6
@@ -67,6 +68,27 @@ def test_bench_quick_reports_figures_and_ratios_of_the_same_run(tmp_path, cli_pr
     assert fast["n"] >= 400 and fast["median_us"] > 0
     assert results["ratios"]["speedup_vs_naive"] == pytest.approx(naive["median_us"] / fast["median_us"])
     assert results["closed_loop"]["H-inf + KF"]["realtime_factor"] > 0
+    plant = results["closed_loop"]["plant alone (recorded torques)"]["realtime_factor"]
+    assert results["ratios"]["loop_over_plant"] == pytest.approx(
+        results["closed_loop"]["H-inf + KF"]["realtime_factor"] / plant)
+    per_sample = results["per_sample"]
+    kf, ctrl = per_sample["filter: kf_step_into (kernel)"], per_sample["controller: ControllerKernel.step (kernel)"]
+    assert per_sample["filter + controller (kernels; sum)"]["median_us"] == pytest.approx(
+        kf["median_us"] + ctrl["median_us"])
+    assert kf["n"] == ctrl["n"] == 1000  # --quick: a 1 s recorded run
+    assert results["machine"]["blas_threads"]["OPENBLAS_NUM_THREADS"] is not None  # the CLI pinned it
     assert set(results["targets_met"]) == set(results["targets"])
     assert "targets:" in proc.out and "x fast" in proc.out
     assert format_table(results).splitlines()[0] == proc.out.splitlines()[0]
+
+
+def test_blas_is_pinned_to_one_thread_unless_the_user_chose(monkeypatch):
+    from scara_drake import threads
+
+    for name in threads.THREAD_VARIABLES:
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")  # the user's choice is kept
+    threads.pin_blas_threads()
+    seen = threads.blas_threads()
+    assert seen["OPENBLAS_NUM_THREADS"] == seen["MKL_NUM_THREADS"] == "1"
+    assert seen["OMP_NUM_THREADS"] == "3"

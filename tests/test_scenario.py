@@ -101,6 +101,9 @@ def test_scenarios_are_frozen():
     ("{robot: {scale: {m2: 0}}}", "scenario field robot.scale.m2 = 0.0: the factor must be > 0"),
     ("{robot: {scale: {l1: 1.1}}}", "scenario field robot.scale.l1 = 1.1: unknown parameter"),
     ("{estimator: {gate: 0}}", "scenario field estimator.gate = 0.0: the innovation gate"),
+    ("{log_every: 0}", "scenario field log_every = 0: must be an integer in [1, 1000000]"),
+    ("{reference: {cycles: 0}}", "scenario field reference.cycles = 0: must be an integer in [1, 1000]"),
+    ("{estimator: {payload_prior_kg: -1}}", "scenario field estimator.payload_prior_kg = -1.0: must be within [0, 50] kg"),
     ("{initial_q: [1, 2]}", "scenario field initial_q = [1.0, 2.0]: four finite joint positions"),
     ("{faults: [sensor-nan]}", "fault 'sensor-nan': 'sensor-nan' needs joint=1..4"),
     ("{bogus: 1}", "unknown scenario field(s) bogus"),
@@ -124,9 +127,8 @@ def test_simulator_on_the_bare_diagram_simulates_the_scenario_robot():
     assert plant.GetBodyByName("arm2").get_mass(context) == pytest.approx(8.0)
     assert plant.GetBodyByName("tool").get_mass(context) == pytest.approx(2.5)
     np.testing.assert_array_equal(plant.GetPositions(context), loop.x0[0::2])
-    x_hat0 = loop.estimator.GetOutputPort("x_hat_latched").Eval(loop.estimator.GetMyContextFromRoot(
-        simulator.get_context()))
-    np.testing.assert_array_equal(x_hat0, loop.x0)
+    x_hat0, _ = loop.estimator.posterior(loop.estimator.GetMyContextFromRoot(simulator.get_context()))
+    np.testing.assert_array_equal(x_hat0[:8], loop.x0)
     # the bare Simulator and the project's one integrate the same robot: they agree to the
     # difference of their integrators (Drake's default RK3 with error control vs fixed steps)
     simulator.AdvanceTo(0.2)
@@ -167,7 +169,7 @@ def test_a_perturbed_scenario_file_runs_through_every_command(tmp_path, cli):
 
 def test_the_station_composes_the_drake_way(model):
     """A script wires its own loop around the station, as with manipulation's station."""
-    scenario = Scenario(reference="setpoint1", controller="pd")
+    scenario = Scenario(reference="setpoint1", controller="computed-torque")
     builder = DiagramBuilder()
     station = add_scara_station(builder, scenario, q0=[0.2, 0.5, 0.06, 0.3])
     for name, size in (("y", 4), ("x", 8), ("plant_state", 8)):
@@ -175,7 +177,7 @@ def test_the_station_composes_the_drake_way(model):
     assert station.GetInputPort("u").size() == 4
     x0 = np.array([0.2, 0, 0.5, 0, 0.06, 0, 0.3, 0])
     estimator = builder.AddSystem(make_estimator(scenario, model, x0))
-    controller = builder.AddSystem(registry.create("pd", model, scenario.Ts))
+    controller = builder.AddSystem(registry.create("computed-torque", model, scenario.Ts))
     from scara_drake.reference import setpoint
 
     source = builder.AddSystem(ReferenceSource(setpoint(1)))
@@ -184,7 +186,7 @@ def test_the_station_composes_the_drake_way(model):
     simulator = Simulator(diagram)
     simulator.AdvanceTo(3.0)
     x = station.GetOutputPort("x").Eval(station.diagram.GetMyContextFromRoot(simulator.get_context()))
-    np.testing.assert_allclose(x[0::2], [0.5, 0.8, 0.10, 0.6], atol=5e-3)  # PD settles near setpoint1
+    np.testing.assert_allclose(x[0::2], [0.5, 0.8, 0.10, 0.6], atol=5e-3)  # settles at setpoint1
 
 
 def test_a_piecewise_polynomial_is_a_reference():

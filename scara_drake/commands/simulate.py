@@ -5,6 +5,7 @@ import sys
 
 from scara_drake.commands.args import (
     duration_float,
+    log_every_int,
     m2_change_float,
     name_text,
     noise_float,
@@ -35,6 +36,8 @@ def add_parser(sub):
     p.add_argument("--duration", type=duration_float, default=None,
                    help="seconds (default: the reference's duration, 10 s for the setpoints)")
     p.add_argument("--seed", type=seed_int, default=None, help="measurement noise seed (default 0)")
+    p.add_argument("--log-every", type=log_every_int, default=None, metavar="N",
+                   help="keep every N-th sample in the results (default 1; 10 for a 1 h run in ~90 MB)")
     p.add_argument("--noise", type=noise_float, default=None,
                    help="position measurement noise std [rad, m] (default 1e-5)")
     p.add_argument("--m2-change", type=m2_change_float, default=None,
@@ -74,6 +77,12 @@ def print_metrics(metrics: dict) -> None:
     print(f"{'max |u|':<24}" + "".join(f"{metrics['max_abs_u'][n]:>11.3f}" for n in inputs))
     events = {k: v for k, v in metrics["counters"].items() if not k.endswith("updates") or "saturated" in k}
     print("events: " + ", ".join(f"{k} = {v}" for k, v in events.items()))
+    for window, bound in (metrics.get("attenuation") or {}).items():
+        if bound["gamma2"] is not None:
+            print(f"attenuation (eq. 100, {window.replace('_', ' ')}): gamma^2 = {bound['gamma2']:.3g} against "
+                  f"rho^2 = {bound['rho2']:.4g} ({'holds' if bound['holds'] else 'VIOLATED'})")
+    if metrics.get("degraded"):
+        print("warning: this run degraded: " + "; ".join(metrics["degraded_reasons"]), file=sys.stderr)
 
 
 #: the files simulate writes into --out (figures in the chosen format)

@@ -1,5 +1,7 @@
 """Joint position sensor with seeded Gaussian noise."""
 
+import math
+
 import numpy as np
 from pydrake.systems.framework import BasicVector, LeafSystem
 
@@ -15,7 +17,8 @@ class PositionSensor(LeafSystem):
     Input ``plant_state`` (8, Drake's [q; v] order); output ``y`` (4). The noise is
     white Gaussian with standard deviation ``noise_std`` (scalar or one per joint), held
     over each sampling interval k = floor(t / Ts), then corrupted by the injected sensor
-    faults (``faults``, :mod:`scara_drake.faults`). Sample k is a pure function of
+    faults (``faults``, :mod:`scara_drake.faults`; a ``freeze`` repeats the first reading inside
+    its interval, the one stateful fault). Otherwise sample k is a pure function of
     ``(seed, k)`` (drawn in blocks of 4096 from a generator seeded with (seed, block)), so
     results do not depend on how often or in which order the port is evaluated.
     """
@@ -32,7 +35,9 @@ class PositionSensor(LeafSystem):
         self.seed = int(seed)
         self.Ts = float(Ts)
         self.faults = [f for f in faults if f.kind != "torque-limit"]
+        self._noisy = bool(self.noise_std.any())
         self._blocks = {}
+        self._held = {}  # what a freeze fault repeats (its first reading), by fault index
         self._state = self.DeclareVectorInputPort("plant_state", 8)
         self.DeclareVectorOutputPort("y", BasicVector(4), self._calc_y,
                                      prerequisites_of_calc={self.time_ticket(),
@@ -40,7 +45,7 @@ class PositionSensor(LeafSystem):
 
     def noise(self, k: int) -> np.ndarray:
         """The noise sample n(k) added on sampling interval k."""
-        if not self.noise_std.any():
+        if not self._noisy:
             return np.zeros(4)
         block, offset = divmod(int(k), _BLOCK)
         table = self._blocks.get(block)
@@ -50,13 +55,21 @@ class PositionSensor(LeafSystem):
             self._blocks = {block: table}  # keep one block: memory stays bounded
         return table[offset]
 
-    def sample_index(self, t: float) -> int:
-        return int(np.floor(t / self.Ts + 1e-6))
+    def noise_samples(self, n: int) -> np.ndarray:
+        """(n, 4): n(0) .. n(n - 1), the same values as :meth:`noise` (for replaying a run)."""
+        if not self.noise_std.any():
+            return np.zeros((n, 4))
+        blocks = [np.random.default_rng([self.seed, b]).standard_normal((_BLOCK, 4)) * self.noise_std
+                  for b in range((n + _BLOCK - 1) // _BLOCK)]
+        return np.concatenate(blocks)[:n]
 
-    def _calc_y(self, context, output):
+    def sample_index(self, t: float) -> int:
+        return math.floor(t / self.Ts + 1e-6)
+
+    def _calc_y(self, context, output):  # once per sample, in the filter's update: kept lean
         q = self._state.Eval(context)[:4]
-        k = self.sample_index(context.get_time())
-        y = q + self.noise(k)
+        k = math.floor(context.get_time() / self.Ts + 1e-6)
+        y = q + self.noise(k) if self._noisy else q
         if self.faults:
-            y = corrupt_measurement(y, k * self.Ts, self.faults)  # faults act per sample, too
+            y = corrupt_measurement(y, k * self.Ts, self.faults, self._held)  # faults act per sample, too
         output.SetFromVector(y)
