@@ -21,6 +21,16 @@ from scara_drake.errors import ConfigError
 #: the largest magnitude of any number a run reads: squares and products of two stay finite
 MAX_MAGNITUDE = 1e12
 
+#: the bounds of scenario fields, in one place for the scenario's validation and the flags
+#: that map onto the fields (the CLI reads them here without importing pydrake)
+MAX_DURATION_S = 24 * 3600.0
+MAX_SEED = 2**63 - 1
+MAX_PAYLOAD_KG = 50.0
+MAX_SCALE = 100.0
+TS_RANGE = (1e-5, 0.1)
+MAX_LOG_EVERY = 10**6
+MAX_CYCLES = 1000
+
 
 def _format(value) -> str:
     return f"{value:g}" if isinstance(value, float) else str(value)

@@ -40,17 +40,20 @@ from pydrake.systems.analysis import SimulatorConfig
 from scara_drake import registry
 from scara_drake.errors import ScaraError, ScenarioError
 from scara_drake.faults import parse_faults
-from scara_drake.numbers import MAX_MAGNITUDE
+from scara_drake.numbers import (
+    MAX_CYCLES,
+    MAX_DURATION_S,
+    MAX_LOG_EVERY,
+    MAX_MAGNITUDE,
+    MAX_PAYLOAD_KG,
+    MAX_SCALE,
+    MAX_SEED,
+    TS_RANGE,
+)
 from scara_drake.parameters import ScaraParameters
 
 _PACKAGED = Path(__file__).resolve().parent / "data" / "scenarios.yaml"
 
-#: bounds that keep every number a run reads far from overflow (and from hours of waiting)
-MAX_DURATION_S = 24 * 3600.0
-MAX_PAYLOAD_KG = 50.0
-MAX_SCALE = 100.0
-MAX_SEED = 2**63 - 1
-TS_RANGE = (1e-5, 0.1)
 #: what the filter may estimate beside the state (EstimatorConfig.disturbance)
 DISTURBANCE_MODELS = ("none", "parameters", "forces", "parameters+forces")
 #: the parameters robot.scale may change (ScaraParameters.scaled keys; not geometry or gravity)
@@ -264,8 +267,8 @@ class Scenario(_Frozen):
                 bad("reference.payload_kg", t.payload_kg, f"must be within [0, {MAX_PAYLOAD_KG:g}] kg")
             if t.elbow not in ("auto", "up", "down"):
                 bad("reference.elbow", t.elbow, "choose one of auto, up, down")
-            if isinstance(t.cycles, bool) or not isinstance(t.cycles, int) or not 1 <= t.cycles <= 1000:
-                bad("reference.cycles", t.cycles, "must be an integer in [1, 1000]")
+            if isinstance(t.cycles, bool) or not isinstance(t.cycles, int) or not 1 <= t.cycles <= MAX_CYCLES:
+                bad("reference.cycles", t.cycles, f"must be an integer in [1, {MAX_CYCLES}]")
         elif not isinstance(self.reference, str) or not self.reference.strip():
             bad("reference", self.reference, "a setpoint name (setpoint1..setpoint8), a CSV file or a task mapping")
         if self.duration_s is not None and not (_finite(self.duration_s) and 0 < self.duration_s <= MAX_DURATION_S):
@@ -281,8 +284,9 @@ class Scenario(_Frozen):
             bad("Ts", self.Ts, f"the sampling period must be within [{TS_RANGE[0]:g}, {TS_RANGE[1]:g}] s")
         if self.duration_s is not None and self.Ts > self.duration_s:
             bad("Ts", self.Ts, f"must not exceed duration_s = {self.duration_s:g} s")
-        if isinstance(self.log_every, bool) or not isinstance(self.log_every, int) or not 1 <= self.log_every <= 10**6:
-            bad("log_every", self.log_every, "must be an integer in [1, 1000000] (keep every n-th sample)")
+        if (isinstance(self.log_every, bool) or not isinstance(self.log_every, int)
+                or not 1 <= self.log_every <= MAX_LOG_EVERY):
+            bad("log_every", self.log_every, f"must be an integer in [1, {MAX_LOG_EVERY}] (keep every n-th sample)")
         if not (_finite(self.noise_std) and 0 <= self.noise_std <= 1.0):
             bad("noise_std", self.noise_std, "must be finite, >= 0 and <= 1 (rad or m)")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed <= MAX_SEED:

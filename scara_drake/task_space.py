@@ -86,6 +86,7 @@ from pydrake.trajectories import PiecewisePolynomial
 from scara_drake.errors import ScaraError, UnreachableError
 from scara_drake.kinematics import ELBOWS, ScaraKinematics
 from scara_drake.model import ScaraModel
+from scara_drake.numbers import MAX_CYCLES
 from scara_drake.parameters import ModelStructureError, ScaraParameters, default_urdf_path
 from scara_drake.plant import scara_joints
 from scara_drake.reference import Trajectory
@@ -1131,9 +1132,6 @@ ADEPT_HEIGHT_M = 0.025
 #: 81..89 deg with elbow up, far from the stretched arm and from theta2's 150 deg limit;
 #: theta1 -61..-19 deg, inside +-105 deg)
 ADEPT_START_XY = (0.40, -0.1525)
-MAX_CYCLES = 1000
-
-
 def repeat_path(path: TaskPath, cycles: int) -> TaskPath:
     """``path`` driven ``cycles`` times in a row: its waypoints after the first appended
     again (a repetition starts where the last one ended, without the first waypoint's

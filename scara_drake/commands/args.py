@@ -5,16 +5,21 @@ shared flags onto scenario fields (:func:`scenario_overrides`)."""
 import argparse
 
 from scara_drake.errors import ConfigError, ScenarioError
-from scara_drake.numbers import MAX_MAGNITUDE, check_number, parse_number
+from scara_drake.numbers import (
+    MAX_CYCLES,
+    MAX_DURATION_S,
+    MAX_LOG_EVERY,
+    MAX_MAGNITUDE,
+    MAX_PAYLOAD_KG,
+    MAX_SCALE,
+    MAX_SEED,
+    TS_RANGE,
+    check_number,
+    parse_number,
+)
 
-#: the ranges of the flags (the scenario's own bounds where a flag maps to a field:
-#: scara_drake.scenario MAX_DURATION_S, MAX_SEED, MAX_PAYLOAD_KG, MAX_SCALE, TS_RANGE)
-MAX_DURATION_S = 24 * 3600.0
-MAX_SEED = 2**63 - 1
-MAX_PAYLOAD_KG = 50.0
-MAX_SCALE = 100.0
-TS_RANGE = (1e-5, 0.1)
-#: sweeps: runs of one study and local worker processes
+#: the ranges of the flags that map to no scenario field (those that do use the scenario's
+#: bounds, from scara_drake.numbers); sweeps: runs of one study and local worker processes
 MAX_RUNS = 10_000
 MAX_JOBS = 256
 #: rho beyond ~1e5 makes scipy's Riccati weight numerically singular (docs/DEVELOPERS.md)
@@ -40,8 +45,8 @@ def number(lo=None, hi=None, *, integer: bool = False, open_lo: bool = False, na
 
 positive_int = number(1, MAX_RUNS * 100, integer=True, name="positive_int")
 seed_int = number(0, MAX_SEED, integer=True, name="seed")
-log_every_int = number(1, 10**6, integer=True, name="log-every")
-cycles_int = number(1, 1000, integer=True, name="cycles")
+log_every_int = number(1, MAX_LOG_EVERY, integer=True, name="log-every")
+cycles_int = number(1, MAX_CYCLES, integer=True, name="cycles")
 runs_int = number(1, MAX_RUNS, integer=True, name="runs")
 jobs_int = number(1, MAX_JOBS, integer=True, name="jobs")
 duration_float = number(0.0, MAX_DURATION_S, open_lo=True, name="duration", unit="s")
