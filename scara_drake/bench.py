@@ -177,25 +177,25 @@ def bench_per_sample(duration: float = 2.5, reference: str = "setpoint5") -> dic
 
     ctrl_row, _ = _timed(ctrl_step, [(k,) for k in range(len(r.t))])
     rows = {"filter: kf_step_into (kernel)": kf_row, "controller: ControllerKernel.step (kernel)": ctrl_row,
-            "filter + controller (kernels; sum)": {k: kf_row[k] + ctrl_row[k] for k in ("median_us", "p99_us", "mean_us")}
+            "filter + controller (kernels; sum)": {k: kf_row[k] + ctrl_row[k]
+                                                   for k in ("median_us", "p99_us", "mean_us")}
             | {"n": kf_row["n"]}}
     return rows
 
 
-def bench_plant_alone(duration: float = 10.0, reference: str = "setpoint3") -> dict:
+def bench_plant_alone(recorded, duration: float, reference: str = "setpoint3") -> dict:
     """The limit of any closed loop here: the station (plant, joint stops, sensor) with the
-    scenario's integrator, driven by a recorded torque sequence (a C++ TrajectorySource,
-    zero-order hold) instead of the filter and the controller."""
+    scenario's integrator, driven for ``duration`` s by the torques of ``recorded`` (a
+    closed-loop SimulationResult on ``reference``) through a C++ TrajectorySource (zero-order hold)
+    instead of the filter and the controller."""
     from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
     from pydrake.systems.framework import DiagramBuilder
     from pydrake.systems.primitives import TrajectorySource
     from pydrake.trajectories import PiecewisePolynomial
 
     from scara_drake.scenario import resolve_scenario
-    from scara_drake.simulate import simulate
     from scara_drake.station import add_scara_station
 
-    recorded = simulate(reference, duration_s=duration, noise_std=1e-5, figures=False)
     scenario = resolve_scenario(reference).replace(noise_std=1e-5, duration_s=duration)
     builder = DiagramBuilder()
     station = add_scara_station(builder, scenario)
@@ -213,14 +213,17 @@ def bench_plant_alone(duration: float = 10.0, reference: str = "setpoint3") -> d
 
 
 def bench_closed_loop(duration: float = 10.0):
+    """The three loops on setpoint3, then the plant alone driven by the H-inf run's torques."""
     from scara_drake.simulate import simulate
 
-    rows = {"plant alone (recorded torques)": bench_plant_alone(duration)}
+    rows, recorded = {}, None
     for name, controller in (("H-inf + KF", "hinf"), ("flatness + KF", "flatness"),
                              ("computed torque + KF", "computed-torque")):
         r = simulate("setpoint3", controller=controller, duration_s=duration, noise_std=1e-5, figures=False)
         rows[name] = {"simulated_s": duration, "wall_s": r.wall_time_s, "realtime_factor": duration / r.wall_time_s}
-    return rows
+        if controller == "hinf":
+            recorded = r  # its torques drive the plant alone
+    return {"plant alone (recorded torques)": bench_plant_alone(recorded, duration), **rows}
 
 
 SWEEP_VARIANTS = ("hinf", "computed-torque")
@@ -358,14 +361,16 @@ def format_table(results: dict) -> str:
     ctrl = results["per_sample"].get("controller: ControllerKernel.step (kernel)", {})
     both = results["per_sample"].get("filter + controller (kernels; sum)", {})
     loops = results["closed_loop"]
+    slowest = min(loops["flatness + KF"]["realtime_factor"], loops["computed torque + KF"]["realtime_factor"])
     lines.append("targets: " + "; ".join([
         f"controller update median {ctrl.get('median_us', float('nan')):.1f} us (<= {t['update_median_us']:.0f}: "
         f"{verdict('update_median_us')})",
         f"p99 {ctrl.get('p99_us', float('nan')):.1f} us (<= {t['update_p99_us']:.0f}: {verdict('update_p99_us')})",
         f"filter + controller {both.get('median_us', float('nan')):.1f} us (<= "
         f"{t['kf_plus_controller_median_us']:.0f}: {verdict('kf_plus_controller_median_us')})",
-        f"H-inf loop / plant alone {r['loop_over_plant']:.2f} (>= {t['loop_over_plant']}: {verdict('loop_over_plant')})",
-        f"flatness and computed-torque loops {min(loops['flatness + KF']['realtime_factor'], loops['computed torque + KF']['realtime_factor']):.1f}x "
+        f"H-inf loop / plant alone {r['loop_over_plant']:.2f} (>= {t['loop_over_plant']}: "
+        f"{verdict('loop_over_plant')})",
+        f"flatness and computed-torque loops {slowest:.1f}x "
         f"(>= {t['other_loops_realtime_factor']:.0f}: {verdict('other_loops_realtime_factor')})",
         f"{r['speedup_vs_naive']:.1f}x the naive path (>= {t['speedup_vs_naive']:.0f}: "
         f"{'met' if met['speedup_vs_naive'] else 'NOT met'})",

@@ -21,6 +21,7 @@ from scara_drake.io import atomic_savez, atomic_write_json, atomic_write_text, e
 from scara_drake.metrics import compute_metrics
 from scara_drake.model import ScaraModel
 from scara_drake.plots import plot_result
+from scara_drake.systems.joint_limits import limit_counts
 
 
 @dataclass
@@ -136,7 +137,7 @@ def simulate(scenario=None, *, controller=None, reference=None, meshcat=None, ou
     kept = logs.result()
     counters = loop.counters(context)
     if loop.station.joint_limits is not None:
-        counters.update({f"joint{j + 1}_at_limit_updates": int(c) for j, c in enumerate(logs.at_limit)})
+        counters.update(logs.at_limit)
     bound = (_attenuation(loop, kept["t"], kept["x"], kept["x_ref"], kept["u"], kept["V"])
              if sc.log_every == 1 else None)  # eq. (100) needs every sample
     label = sc.controller if controller is None or isinstance(controller, str) else controller.get_name()
@@ -172,9 +173,9 @@ class _Drain:
         self.out = {"t": np.empty(keep), "x": np.empty((keep, 8)), "x_hat": np.empty((keep, 8)),
                     "x_ref": np.empty((keep, 8)), "u": np.empty((keep, 4)), "V": np.empty(keep)}
         self.seen = 0  # log samples drained so far
-        self.at_limit = np.zeros(4, dtype=np.int64)
+        self.at_limit = {}  # limit_counts, summed over the drains
         params = loop.station.nominal_params
-        self.lower, self.upper = np.asarray(params.q_lower), np.asarray(params.q_upper)
+        self.lower, self.upper = params.q_lower, params.q_upper
 
     def drain(self) -> None:
         logs = {name: self.loop.loggers[name].FindMutableLog(self.context) for name in self.SERIES}
@@ -190,8 +191,8 @@ class _Drain:
         j = (i[inputs] - 1) // self.every
         self.out["u"][j] = data["u"][inputs]
         self.out["V"][j] = data["V"][inputs, 0]
-        q = data["x"][i < self.n][:, 0::2]
-        self.at_limit += ((q < self.lower) | (q > self.upper)).sum(axis=0)
+        for key, count in limit_counts(data["x"][i < self.n][:, 0::2], self.lower, self.upper).items():
+            self.at_limit[key] = self.at_limit.get(key, 0) + count
         self.seen += len(times)
         for log in logs.values():
             log.Clear()

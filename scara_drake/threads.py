@@ -11,18 +11,16 @@ environment). A value the user has set is kept.
 from __future__ import annotations
 
 import os
-import sys
 
 THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "BLIS_NUM_THREADS",
                     "VECLIB_MAXIMUM_THREADS")
 
 
-def pin_blas_threads(threads: int = 1) -> bool:
-    """Set each of THREAD_VARIABLES to ``threads`` unless already set; True if this process's
-    BLAS is pinned too (numpy not yet imported), False if only processes started from now on are."""
+def pin_blas_threads(threads: int = 1) -> None:
+    """Set each of THREAD_VARIABLES to ``threads`` unless already set: this process's BLAS
+    follows if numpy is not imported yet, processes started from now on always do."""
     for name in THREAD_VARIABLES:
         os.environ.setdefault(name, str(int(threads)))
-    return "numpy" not in sys.modules
 
 
 def blas_threads() -> dict:
