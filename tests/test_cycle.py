@@ -47,23 +47,34 @@ def test_nominal_cycle_meets_the_targets(nominal):
     assert len(m["place_errors_mm"]) == 2 and m["max_place_error_mm"] <= 0.1
 
 
-def test_cycle_metrics_by_hand():
-    """The tool error is |FK(x) - FK(x_ref)| in mm; the place errors sit at the dwell ends."""
+def _by_hand(duration, quill_offset, u1, payload_kg, bound_s):
+    """(result, kinematics, report) of a made-up run at rest: x_ref at theta2 = 1 rad, the
+    quill ``quill_offset(t)`` [m] above it, u1 constant."""
     from types import SimpleNamespace
 
     from scara_drake.kinematics import ScaraKinematics
 
-    kin = ScaraKinematics.from_urdf()
-    t = np.arange(0, 1.0, 1e-3)
+    t = np.arange(0, duration, 1e-3)
     x_ref = np.zeros((len(t), 8))
     x_ref[:, 2] = 1.0
     x = x_ref.copy()
-    x[:, 4] += 1e-4  # the quill 0.1 mm above its reference
-    result = SimpleNamespace(t=t, x=x, x_ref=x_ref, u=np.tile([75.0, 0, 0, 0], (len(t), 1)), counters={},
-                             config={"controller": "pd", "robot": {"payload_kg": 0.0}})
-    np.testing.assert_allclose(tool_errors_mm(result, kin), 0.1, rtol=1e-9)
-    report = SimpleNamespace(time_optimal_bound_s=0.8, planning_time_s=0.1, margin=0.8, payload_kg=0.0,
+    x[:, 4] += quill_offset(t)
+    u = np.zeros((len(t), 4))
+    u[:, 0] = u1
+    result = SimpleNamespace(t=t, x=x, x_ref=x_ref, u=u, counters={},
+                             config={"controller": "pd", "robot": {"payload_kg": payload_kg}})
+    report = SimpleNamespace(time_optimal_bound_s=bound_s, planning_time_s=0.1, margin=0.8, payload_kg=payload_kg,
                              worst_velocity_ratio=1.0, worst_torque_ratio=1.0)
+    return result, ScaraKinematics.from_urdf(), report
+
+
+def test_cycle_metrics_by_hand():
+    """The tool error is |FK(x) - FK(x_ref)| in mm; the place errors sit at the dwell ends."""
+    from types import SimpleNamespace
+
+    # the quill 0.1 mm above its reference
+    result, kin, report = _by_hand(1.0, lambda t: 1e-4, 75.0, 0.0, 0.8)
+    np.testing.assert_allclose(tool_errors_mm(result, kin), 0.1, rtol=1e-9)
     trajectory = SimpleNamespace(duration=1.0, report=report, dwell_intervals=((0.4, 0.45), (0.95, 1.0)))
     m = cycle_metrics(result, trajectory, kin, [150.0, 80.0, 300.0, 10.0])
     assert m["peak_torque_fraction"]["u1"] == pytest.approx(0.5) and not m["saturated"]
@@ -117,18 +128,8 @@ def test_cycle_metrics_per_cycle_by_hand():
     """Two repetitions: the headline is the worst over both, per_cycle has each one's."""
     from types import SimpleNamespace
 
-    from scara_drake.kinematics import ScaraKinematics
-
-    kin = ScaraKinematics.from_urdf()
-    t = np.arange(0, 2.0, 1e-3)
-    x_ref = np.zeros((len(t), 8))
-    x_ref[:, 2] = 1.0
-    x = x_ref.copy()
-    x[:, 4] += np.where(t < 1.0, 1e-3, 1e-5)  # 1 mm in the first cycle, 0.01 mm in the second
-    result = SimpleNamespace(t=t, x=x, x_ref=x_ref, u=np.zeros((len(t), 4)), counters={},
-                             config={"controller": "pd", "robot": {"payload_kg": 2.0}})
-    report = SimpleNamespace(time_optimal_bound_s=1.6, planning_time_s=0.1, margin=0.8, payload_kg=2.0,
-                             worst_velocity_ratio=1.0, worst_torque_ratio=1.0)
+    # 1 mm in the first cycle, 0.01 mm in the second
+    result, kin, report = _by_hand(2.0, lambda t: np.where(t < 1.0, 1e-3, 1e-5), 0.0, 2.0, 1.6)
     trajectory = SimpleNamespace(duration=2.0, report=report, dwell_intervals=((0.9, 0.95), (1.9, 1.95)),
                                  move_intervals=((0.0, 0.5), (0.5, 0.9), (1.0, 1.5), (1.5, 1.9)))
     m = cycle_metrics(result, trajectory, kin, [150.0, 80.0, 300.0, 10.0], cycles=2)

@@ -214,6 +214,16 @@ def _numpy_sample(kf, memory, y, u):
     return out, kf.for_controller(z, P)
 
 
+def _kf_start(kf, model):
+    """(kernel config, numpy memory, x at rest at mid-range, the kernel's out buffer) for a
+    filter run that starts at mid-range."""
+    memory = kf.CreateDefaultContext().get_discrete_state_vector().value().copy()
+    x = np.zeros(8)
+    x[0::2] = model.params.q_mid
+    memory[kf._slices["z"]][:8] = x
+    return K.kf_config(kf), memory, x, np.zeros(K.kf_out_size(kf.n))
+
+
 FILTERS = {"plain": {}, "parameters": {"parameters": True}, "forces": {"forces": True},
            "parameters+forces": {"parameters": True, "forces": True}}
 
@@ -252,12 +262,7 @@ def test_kf_step_equals_the_filter_along_a_run(name):
     model = ScaraModel()
     truth = model.with_theta(model.theta_params * np.r_[1.3, 1.3, 1.3, 1.3, 1.0, 1.3, 1.3, 1.3, 1.3])
     kf = HinfKalmanFilter(model, R=1e-10, freeze_after=20, kernels=False, **FILTERS[name])
-    cfg = K.kf_config(kf)
-    memory = kf.CreateDefaultContext().get_discrete_state_vector().value().copy()
-    x = np.zeros(8)
-    x[0::2] = model.params.q_mid
-    memory[kf._slices["z"]][:8] = x
-    out = np.zeros(K.kf_out_size(kf.n))
+    cfg, memory, x, out = _kf_start(kf, model)
     msize = memory.size
     rng = np.random.default_rng(16)
     worst = 0.0
@@ -712,12 +717,7 @@ def test_kf_step_equals_the_filter_at_rest_and_after():
     motion reveals are held, p4 learns), then 200 moving; kernel = numpy to 1e-12 relative."""
     model = ScaraModel()
     kf = HinfKalmanFilter(model, R=1e-10, parameters=True, kernels=False)
-    cfg = K.kf_config(kf)
-    memory = kf.CreateDefaultContext().get_discrete_state_vector().value().copy()
-    x = np.zeros(8)
-    x[0::2] = model.params.q_mid
-    memory[kf._slices["z"]][:8] = x
-    out = np.zeros(K.kf_out_size(kf.n))
+    cfg, memory, x, out = _kf_start(kf, model)
     msize = memory.size
     rng = np.random.default_rng(3)
     hold = model.inverse_dynamics(model.params.q_mid, np.zeros(4), np.zeros(4))
