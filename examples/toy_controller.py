@@ -4,7 +4,8 @@ A controller is a :class:`~scara_drake.systems.held_torque.HeldTorqueController`
 that implements ``control(x_hat, x_ref, a_ref, model) -> (u, V)``; the base class gives it the
 ports (x_hat, x_ref, a_ref, and the filter's theta_hat, d_hat -> u, V), the zero-order hold,
 clamping to the effort limits, the non-finite guard and named counters; with an estimator
-that estimates the robot's parameters, ``model`` is the model at the estimate. One ``register`` call makes its name work everywhere
+that estimates the robot's parameters, ``model`` is the model at the estimate. One
+``register`` call makes its name work everywhere
 a registry name does: ``simulate``, scenarios, ``build_closed_loop``, ``reproduce`` and
 ``montecarlo`` in this process.
 

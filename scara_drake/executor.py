@@ -31,8 +31,8 @@ from collections import deque
 
 from scara_drake.errors import ConfigError, ScaraError, SchedulerError, SweepError
 from scara_drake.experiments import run_one
-from scara_drake.threads import pin_blas_threads
 from scara_drake.progress import Progress
+from scara_drake.threads import pin_blas_threads
 
 #: seconds the scheduler check waits for a connection and for the scheduler's first message
 HANDSHAKE_TIMEOUT_S = 5.0

@@ -73,8 +73,8 @@ def _study_lines(studies, out, doc_dir, figure_format):
                   "|---|---|---|---|---|---|---|---|"]
         for r in rho_rows:
             lines.append(f"| {r['rho']:.4g} | {r['rho_factor']:g} | {r['gain_distance_from_lqr']:.3g} | "
-                         f"{r['fraction_within_bound']:.0%} | {r['median_worst_rmse']:.3g} | {r['max_worst_rmse']:.3g} | "
-                         f"{r['rho_backoff_share']:.2%} | {r['degraded_runs']} |")
+                         f"{r['fraction_within_bound']:.0%} | {r['median_worst_rmse']:.3g} | "
+                         f"{r['max_worst_rmse']:.3g} | {r['rho_backoff_share']:.2%} | {r['degraded_runs']} |")
         default = next((r for r in rho_rows if r["rho_factor"] == 1.2), None)
         if default:
             lines += ["", f"At the default rho ({default['rho']:.4g}) this is the Monte Carlo of the default "

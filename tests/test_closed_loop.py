@@ -1,8 +1,8 @@
 """The closed loop: plant + sensor + H-inf KF + H-inf controller on the 8 setpoint tests,
 simulate() outputs, reproducibility and the CLI (issue #3, items 6-9).
 
-Bounds come from measured runs (noise 1e-5, seed 0, 10 s, the default hinf controller and its parameter-estimating filter); the worst
-measured value over the 8 tests is quoted beside each bound.
+Bounds come from measured runs (noise 1e-5, seed 0, 10 s, the default hinf controller and its
+parameter-estimating filter); the worst measured value over the 8 tests is quoted beside each bound.
 """
 
 import json

@@ -4,7 +4,6 @@ import numpy as np
 import pytest
 
 from scara_drake.errors import ConfigError
-
 from scara_drake.systems.hinf_kalman_filter import (
     C_POSITIONS,
     HinfKalmanFilter,
