@@ -2254,6 +2254,98 @@ class ControllerKernel:
         controller_output_inplace(self.cfg, x_hat, x_ref, a_ref, theta, d_hat, u, V, mem)
 
 
+# ============================================================================ acceleration laws
+#: the laws of :func:`acceleration_law_step`: computed torque (gains Kp, Kd) and the
+#: flatness controller's two loops (gains K1, K2)
+LAW_COMPUTED_TORQUE = 0.0
+LAW_FLATNESS = 1.0
+_ALAW_HEAD = 5  # kind, Ts, g, midpoint, counters
+
+
+def acceleration_law_config(ctrl, law: str, gain1, gain2) -> np.ndarray:
+    """The constants of a computed-torque (``law="computed_torque"``, gains Kp, Kd) or
+    flatness controller (``"flatness"``, K1, K2), every input actuated, the three base
+    counters, packed for :func:`acceleration_law_step`: [kind, Ts, g, midpoint, counters,
+    theta (9), gain1 (4), gain2 (4), u_limit (4)]."""
+    kind = {"computed_torque": LAW_COMPUTED_TORQUE, "flatness": LAW_FLATNESS}[law]
+    head = [kind, ctrl.Ts, ctrl.model.params.g, float(ctrl.use_midpoint), len(ctrl.COUNTERS)]
+    parts = [np.array(head, float), ctrl.model.theta_params, gain1, gain2, ctrl.u_limit]
+    return np.concatenate([np.asarray(p, float).ravel() for p in parts])
+
+
+@njit(**_JIT)
+def acceleration_law_step(cfg, x_hat, x_ref, a_ref, theta, d_hat, u, V, mem):
+    """One update of HeldTorqueController._update for the laws u = inverse_dynamics(q, v, a)
+    of ComputedTorqueController.control (a = a_ref - Kd e' - Kp e) and
+    FlatnessController.control (eq. 114-115 corrected: a = z58_d' - K2 (v - z58_d),
+    z58_d = v_d - K1 e, z58_d' = a_ref - K1 e'), with the same operations: from the second
+    update on at the midpoint of the hold interval (HeldTorqueController.midpoint, the model
+    at ``theta``), then u - d_hat, the non-finite guard, the clamp and the counters; in place
+    on u (4), V (1) and mem ([a_prev (4), updates, nonfinite_outputs, saturated_updates])."""
+    kind, Ts, g, midpoint = cfg[0], cfg[1], cfg[2], cfg[3]
+    o = _ALAW_HEAD + 9
+    g1, g2, lim = cfg[o:o + 4], cfg[o + 4:o + 8], cfg[o + 8:o + 12]
+    mem[4] += 1.0
+    q, v, qd, vd, a = np.empty(4), np.empty(4), np.empty(4), np.empty(4), np.empty(4)
+    for i in range(4):
+        q[i], v[i], qd[i], vd[i], a[i] = x_hat[2 * i], x_hat[2 * i + 1], x_ref[2 * i], x_ref[2 * i + 1], a_ref[i]
+    if midpoint != 0.0 and mem[4] != 1.0:
+        h = 0.5 * Ts
+        uf = np.empty(4)
+        for i in range(4):
+            uf[i] = u[i] + d_hat[i]
+        a1, a2, a3, a4 = _qdd(x_hat, uf, _ZERO4, theta, g)
+        acc = (a1, a2, a3, a4)
+        for i in range(4):
+            q[i] = x_hat[2 * i] + h * x_hat[2 * i + 1]
+            v[i] = x_hat[2 * i + 1] + h * acc[i]
+            qd[i] = x_ref[2 * i] + h * x_ref[2 * i + 1] + 0.5 * h * h * a_ref[i]
+            vd[i] = x_ref[2 * i + 1] + h * a_ref[i]
+            a[i] = a_ref[i] + 0.5 * (a_ref[i] - mem[i])
+    cmd = np.empty(4)
+    Vn = 0.0
+    if kind == LAW_COMPUTED_TORQUE:
+        for i in range(4):
+            e, de = q[i] - qd[i], v[i] - vd[i]
+            cmd[i] = a[i] - g2[i] * de - g1[i] * e
+            Vn += de * de + e * (g1[i] * e)
+    else:
+        for i in range(4):
+            e = q[i] - qd[i]
+            z58_d = vd[i] - g1[i] * e
+            e58 = v[i] - z58_d
+            cmd[i] = (a[i] - g1[i] * (v[i] - vd[i])) - g2[i] * e58
+            Vn += e * e + e58 * e58
+    Vn *= 0.5
+    t1, t2, t3, t4 = _inverse_dynamics4(q[1], v, cmd, theta, g)
+    out = (t1 - d_hat[0], t2 - d_hat[1], t3 - d_hat[2], t4 - d_hat[3])
+    finite = True
+    for i in range(4):
+        if not np.isfinite(out[i]):
+            finite = False
+    held_ok = True
+    for i in range(4):
+        if not np.isfinite(u[i]):
+            held_ok = False
+    saturated = False
+    for i in range(4):
+        c = out[i] if finite else (u[i] if held_ok else 0.0)
+        if c > lim[i]:
+            c, saturated = lim[i], True
+        elif c < -lim[i]:
+            c, saturated = -lim[i], True
+        u[i] = c
+    if not finite:
+        mem[5] += 1.0
+    if saturated:
+        mem[6] += 1.0
+    if not np.isfinite(Vn):
+        Vn = V[0] if np.isfinite(V[0]) else 0.0
+    V[0] = Vn
+    for i in range(4):
+        mem[i] = a_ref[i]
+
+
 def warm_up() -> float:
     """Compile, or load from the on-disk cache, the hot-path kernels for the argument types the
     systems pass (the read-only state views of Drake's ``value()`` included): the filter with
@@ -2274,4 +2366,9 @@ def warm_up() -> float:
     k = ControllerKernel(ctrl)
     z4, z8 = np.zeros(4), np.zeros(8)
     k.step(z8, z8, z4, model.theta_params.copy(), z4, np.zeros(4), np.zeros(1), np.zeros(105))
+    from scara_drake.systems.baselines import ComputedTorqueController
+
+    ct = ComputedTorqueController(model, kernels=False)
+    acceleration_law_step(acceleration_law_config(ct, "computed_torque", ct.Kp, ct.Kd), z8, z8, z4,
+                          model.theta_params.copy(), z4, np.zeros(4), np.zeros(1), np.zeros(7))
     return time.perf_counter() - t0

@@ -19,6 +19,8 @@ from scara_drake.crosscheck import random_states
 from scara_drake.fastpath import numba_available
 from scara_drake.riccati import PRINTED_INPUT_FACTOR, HinfRiccatiSolver, lyapunov, solve_hinf_riccati
 from scara_drake.state import split
+from scara_drake.systems.baselines import ComputedTorqueController
+from scara_drake.systems.flatness_controller import FlatnessController
 from scara_drake.systems.hinf_controller import E_VELOCITY, NonlinearHinfController, default_hinf_weights
 from scara_drake.systems.hinf_kalman_filter import KF_COUNTERS, HinfKalmanFilter, rk4_step
 from scara_drake.tuning import CONSISTENT, hinf_tuning
@@ -668,6 +670,71 @@ def test_partial_tracking_uses_the_numpy_path():
     assert NonlinearHinfController(model).kernels == numba_available()
 
 
+#: the acceleration-law controllers on the kernel: (class, options)
+LAW_CONTROLLERS = {
+    "computed torque": (ComputedTorqueController, {}),
+    "computed torque, own gains": (ComputedTorqueController, {"Kp": [50.0, 80.0, 120.0, 60.0], "Kd": 15.0}),
+    "flatness": (FlatnessController, {}),
+    "flatness, own gains, no midpoint": (FlatnessController, {"K1": [4.0, 6.0, 8.0, 5.0], "K2": 12.0,
+                                                             "midpoint": False}),
+}
+
+
+@pytest.mark.parametrize("name", list(LAW_CONTROLLERS))
+def test_acceleration_law_kernel_equals_the_leaf_system(name):
+    """Computed torque and flatness with kernels (acceleration_law_step in place on the
+    discrete state) against kernels=False over 60 updates on their own torques, with a
+    changing theta_hat and d_hat, a non-finite estimate (the held torque, counted) and a
+    saturating jump: u, V and the memory within 1e-12 relative, the counters equal."""
+    cls, options = LAW_CONTROLLERS[name]
+    model = ScaraModel()
+    ctrls = [cls(model, kernels=k, **options) for k in (True, False)]
+    assert ctrls[0].kernels and not ctrls[1].kernels
+    contexts = [c.CreateDefaultContext() for c in ctrls]
+    rng = np.random.default_rng(5)
+    x_hat = np.r_[0.3, 0.5, 0.8, -0.3, 0.15, 0.05, 0.5, 2.0]
+    worst = 0.0
+    for k in range(60):
+        x_hat = x_hat + rng.normal(0, 0.002, 8)
+        x_in = np.full(8, np.nan) if k == 30 else x_hat
+        x_ref = x_hat + rng.normal(0, 0.01, 8)
+        a_ref = rng.normal(0, 3e3 if k == 40 else 3, 4)  # k = 40: beyond the effort limits
+        theta = model.theta_params * (1 + 0.05 * np.sin(k))
+        d_hat = rng.normal(0, 0.5, 4)
+        states = []
+        for c, context in zip(ctrls, contexts):
+            _fix(c, context, x_in, x_ref, a_ref, theta, d_hat)
+            context.SetDiscreteState(c.EvalUniquePeriodicDiscreteUpdate(context))
+            states.append([context.get_discrete_state(i).value().copy() for i in range(3)])
+        for a, b in zip(*states):
+            worst = max(worst, _rel(a, b))
+        assert ctrls[0].counters(contexts[0]) == ctrls[1].counters(contexts[1])
+    assert worst <= TOL, worst
+    counts = ctrls[0].counters(contexts[0])
+    assert counts["updates"] == 60 and counts["nonfinite_outputs"] == 1 and counts["saturated_updates"] >= 1
+
+
+def test_acceleration_law_kernel_only_for_the_plain_law():
+    """The kernel covers the plain laws with every input actuated; an absent actuator or a
+    subclass (which may change any step of the law, as the errata tests' printed variants
+    do) takes the numpy path."""
+    model = ScaraModel()
+
+    class Mine(ComputedTorqueController):
+        def control(self, x_hat, x_ref, a_ref, model=None):
+            return np.zeros(4), 0.0
+
+    class MyInput(FlatnessController):
+        def real_input(self, z, z58_d, z58_d_dot, model=None):
+            return np.zeros(4)
+
+    assert not ComputedTorqueController(model, actuated=(True, True, True, False)).kernels
+    assert not FlatnessController(model, kernels=False).kernels
+    assert not Mine(model).kernels and not MyInput(model).kernels
+    assert ComputedTorqueController(model).kernels == numba_available()
+    assert FlatnessController(model).kernels == numba_available()
+
+
 # ------------------------------------------------------------------------------ closed loop
 def test_closed_loop_with_kernels_equals_the_numpy_loop(monkeypatch):
     """setpoint3, 3 s, noise 1e-5, the default hinf (consistent design, parameter-estimating
@@ -687,6 +754,26 @@ def test_closed_loop_with_kernels_equals_the_numpy_loop(monkeypatch):
     assert np.abs(fast.u - slow.u).max() < 2.8e-10
     assert np.abs(fast.V - slow.V).max() < 1.7e-9
     assert np.all(np.isfinite(fast.u))
+
+
+@pytest.mark.parametrize("controller", ["computed-torque", "flatness"])
+def test_acceleration_law_loops_with_kernels_equal_the_numpy_loop(controller, monkeypatch):
+    """setpoint3, 3 s, noise 1e-5, computed torque and flatness on the parameter-estimating
+    filter: the kernel run against SCARA_DRAKE_KERNELS=0. Measured: states within 8.3e-15
+    rad, estimates within 3.8e-14, torques within 8.4e-13 N m (of 53), V within 1.4e-14 (of
+    70); bounds ~100x those. Every counter equal."""
+    from scara_drake.simulate import simulate
+
+    runs = {}
+    for mode in ("1", "0"):
+        monkeypatch.setenv("SCARA_DRAKE_KERNELS", mode)
+        runs[mode] = simulate("setpoint3", controller=controller, duration_s=3.0, noise_std=1e-5, figures=False)
+    fast, slow = runs["1"], runs["0"]
+    assert fast.counters == slow.counters and fast.counters["controller_updates"] == 3000
+    assert np.abs(fast.x - slow.x).max() < 1e-12
+    assert np.abs(fast.x_hat - slow.x_hat).max() < 4e-12
+    assert np.abs(fast.u - slow.u).max() < 1e-10
+    assert np.abs(fast.V - slow.V).max() < 2e-12
 
 
 # ------------------------------------------------------------------------------ import and cache

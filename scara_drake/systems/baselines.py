@@ -51,6 +51,7 @@ class ComputedTorqueController(HeldTorqueController):
         kp, kd = computed_torque_gains(omega, zeta)
         self.Kp = diagonal_gain(kp if Kp is None else Kp, "Kp")
         self.Kd = diagonal_gain(kd if Kd is None else Kd, "Kd")
+        self._enable_law_kernel(ComputedTorqueController, "computed_torque", self.Kp, self.Kd)
 
     def control(self, x_hat, x_ref, a_ref, model=None):
         m = model or self.model

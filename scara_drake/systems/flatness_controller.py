@@ -60,6 +60,7 @@ class FlatnessController(HeldTorqueController):
         k1, k2 = flatness_gains()
         self.K1 = diagonal_gain(k1 if K1 is None else K1, "K1")
         self.K2 = diagonal_gain(k2 if K2 is None else K2, "K2")
+        self._enable_law_kernel(FlatnessController, "flatness", self.K1, self.K2)
 
     # ---------------------------------------------------------------- the two loops
     def virtual_input(self, z14, z14_d, z14_d_dot):
