@@ -184,6 +184,45 @@ class Trajectory:
                     f"outside the joint limits [{lo[j]:.4g}, {hi[j]:.4g}]")
 
 
+def _segment_coefficients(profile, start: float, middle: float) -> np.ndarray:
+    """One joint's position on the segment that begins at ``start`` (a segment no step starts
+    or ends inside; ``middle`` is inside it) as coefficients in the local time t - start."""
+    if isinstance(profile, Constant):
+        return np.array([float(profile.value)])
+    total = np.polynomial.Polynomial([float(profile.initial)])
+    previous = profile.initial
+    blend = np.polynomial.Polynomial([0.0, 0.0, 0.0, 10.0, -15.0, 6.0])  # _quintic_blend
+    for t0, value in zip(profile.times, profile.values):
+        delta, previous = value - previous, value
+        if middle <= t0:
+            break  # later steps have not started either
+        if middle >= t0 + profile.transition:
+            total = total + delta
+        else:  # s = (t - t0) / T = (start - t0) / T + (t - start) / T
+            total = total + delta * blend(np.polynomial.Polynomial([(start - t0) / profile.transition,
+                                                                    1.0 / profile.transition]))
+    return total.coef
+
+
+def _quintic_pieces(profiles, duration) -> PiecewisePolynomial:
+    """The PiecewisePolynomial (4 x 1) of constant and step profiles, from min(0, first step)
+    to max(duration, the end of the last step), held beyond."""
+    from pydrake.polynomial import Polynomial
+
+    edges = {0.0}
+    for p in profiles:
+        if isinstance(p, Steps):
+            edges.update(float(t) for t in p.times)
+            edges.update(float(t) + p.transition for t in p.times)
+    end = max(max(edges), float(duration or 0.0))
+    breaks = sorted(edges | {end if end > max(edges) else max(edges) + 1.0})
+    segments = []
+    for a, b in zip(breaks[:-1], breaks[1:]):
+        column = [Polynomial(_segment_coefficients(p, a, 0.5 * (a + b))) for p in profiles]
+        segments.append(np.array(column, dtype=object).reshape(4, 1))
+    return PiecewisePolynomial(segments, breaks)
+
+
 class ProfileTrajectory(Trajectory):
     """Four independent :class:`JointProfile` s."""
 
@@ -196,6 +235,17 @@ class ProfileTrajectory(Trajectory):
 
     def events(self) -> tuple:
         return tuple(sorted({float(t) for p in self.profiles if isinstance(p, Steps) for t in p.times}))
+
+    def piecewise_polynomial(self):
+        """Constant and step profiles are piecewise quintics in time: the same positions as a
+        Drake PiecewisePolynomial (breaks at every step's start and end; equal to
+        :meth:`evaluate` to ~1e-15, tests/test_reference.py), so a C++ TrajectorySource plays
+        them. None when a profile is not polynomial (sines)."""
+        if not all(isinstance(p, (Constant, Steps)) for p in self.profiles):
+            return None
+        if getattr(self, "_pp", None) is None:
+            self._pp = _quintic_pieces(self.profiles, self.duration)
+        return self._pp
 
     def evaluate(self, t):
         if np.ndim(t) == 0:  # the simulation's case: one instant, plain floats

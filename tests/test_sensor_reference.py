@@ -106,6 +106,34 @@ def test_a_polynomial_reference_plays_in_cpp(tmp_path):
                                    rtol=1e-12, atol=1e-12)
 
 
+#: the setpoint tests made of constant and step profiles (piecewise quintics), and the others (sines)
+POLYNOMIAL_SETPOINTS = ("setpoint1", "setpoint2", "setpoint3", "setpoint6", "setpoint7")
+
+
+@pytest.mark.parametrize("name", setpoint_names())
+def test_step_setpoints_play_in_cpp_with_the_analytic_values(name):
+    """Constant and step profiles are piecewise quintics: the reference plays them through a
+    C++ TrajectorySource (no Python callback per sample) with the analytic values on the
+    sampling grid and between it, to 12 s (beyond the last step: held, at rest). Measured:
+    positions 8.2e-15, velocities 7.5e-14, accelerations 1.1e-12 (of 96 rad/s^2) apart;
+    bounds ~10x. Sines stay on the table."""
+    traj = setpoint(name)
+    source = ReferenceSource(traj)
+    if name not in POLYNOMIAL_SETPOINTS:
+        assert traj.piecewise_polynomial() is None
+        return
+    assert {type(s).__module__ for s in source.GetSystems()} == {"pydrake.systems.primitives"}
+    context = source.CreateDefaultContext()
+    times = np.r_[np.arange(0, 12001, 7) * 1e-3, np.linspace(0.0, 12.0, 997)]
+    worst = np.zeros(3)
+    for t in times:
+        context.SetTime(t)
+        value = source.GetOutputPort("reference").Eval(context)
+        for i, analytic in enumerate(traj.evaluate(float(t))):
+            worst[i] = max(worst[i], np.abs(value[4 * i:4 * i + 4] - analytic).max())
+    assert worst[0] <= 1e-13 and worst[1] <= 1e-12 and worst[2] <= 1e-11, worst
+
+
 def _csv(tmp_path, text):
     path = tmp_path / "traj.csv"
     path.write_text(text)
