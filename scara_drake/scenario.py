@@ -185,10 +185,13 @@ class TaskReference(_Frozen):
 
 
 def _default_simulator_config() -> SimulatorConfig:
-    # fixed-step RK3 at Ts/2: ~1e-10 rad against a 1e-12-accurate reference over 10 s
-    # (docs/DEVELOPERS.md "Integration"); the torque is constant between samples
-    return SimulatorConfig(integration_scheme="runge_kutta3", max_step_size=5e-4, accuracy=1e-6,
-                           use_error_control=False, publish_every_time_step=False)
+    # RK3 with error control (docs/DEVELOPERS.md "Integration": within 1e-8 rad of the
+    # fixed-step RK3 at 0.5 ms over the eight setpoint tests, ~1.4x faster). The torque is
+    # constant between samples, so a step never crosses a discontinuity and the sampling
+    # events end the steps; the cap is above Ts because a cap equal to Ts lands every third
+    # step one rounding error short of the sample, and a near-zero step follows.
+    return SimulatorConfig(integration_scheme="runge_kutta3", max_step_size=1.5e-3, accuracy=1e-6,
+                           use_error_control=True, publish_every_time_step=False)
 
 
 @dataclass(eq=True)
@@ -216,7 +219,8 @@ class Scenario(_Frozen):
         initial_q: initial joint positions, at rest (None: the reference's own start).
         joint_limits: enforce the URDF's joint limits on a continuous plant.
         plant_time_step: > 0 makes the plant a discrete MultibodyPlant (SAP) instead.
-        simulator_config: Drake's integrator settings (default fixed-step RK3 at 0.5 ms).
+        simulator_config: Drake's integrator settings (default RK3, error-controlled to
+            1e-6, steps up to 1.5 ms: the samples end them at Ts = 1 ms).
     """
 
     description: str = ""

@@ -183,3 +183,26 @@ def test_log_every_keeps_every_nth_sample_and_counts_every_period():
     assert kept.counters == full.counters
     assert kept.attenuation is None and full.attenuation is not None  # eq. (100) needs every sample
     assert kept.metrics()["measurements"] == full.metrics()["measurements"]
+
+
+def test_default_integrator_stays_within_1e_8_of_the_half_step_rk3():
+    """Issue #13: the default integrator (RK3, error control 1e-6, steps up to 1.5 ms: the
+    samples end them at 1 ms) against the previous default, fixed-step RK3 at Ts/2, on the
+    closed loop. setpoint5 is the worst of the eight tests in benchmarks/integrators.py:
+    measured 8.5e-9 rad (the bound is the issue's 1e-8), with about half the steps."""
+    from pydrake.systems.analysis import SimulatorConfig
+
+    previous = SimulatorConfig(integration_scheme="runge_kutta3", max_step_size=5e-4, use_error_control=False,
+                               publish_every_time_step=False)
+    runs, steps = {}, {}
+    for name, config in (("default", None), ("previous", previous)):
+        overrides = {} if config is None else {"simulator_config": config}
+        loop = build_closed_loop("setpoint5", **overrides)
+        sim = loop.create_simulator()
+        sim.AdvanceTo(10.0)
+        runs[name] = loop.loggers["x"].FindLog(sim.get_context()).data().T
+        steps[name] = sim.get_integrator().get_num_steps_taken()
+    n = min(len(runs["default"]), len(runs["previous"]))
+    assert n == 10001
+    assert np.abs(runs["default"][:n, 0::2] - runs["previous"][:n, 0::2]).max() <= 1e-8
+    assert steps["previous"] == 20000 and steps["default"] < 0.6 * steps["previous"]

@@ -56,7 +56,9 @@ def test_defaults_are_the_cli_defaults():
     """One default per setting: the API's Scenario() is what the CLI runs (noise 1e-5...)."""
     s = Scenario()
     assert (s.controller, s.noise_std, s.seed, s.Ts) == ("hinf", 1e-5, 0, 1e-3)
-    assert s.simulator_config.max_step_size == 5e-4 and not s.simulator_config.use_error_control
+    c = s.simulator_config
+    assert (c.integration_scheme, c.max_step_size, c.accuracy, c.use_error_control) == (
+        "runge_kutta3", 1.5e-3, 1e-6, True)
 
 
 def test_packaged_scenarios_cover_the_paper_tests():
