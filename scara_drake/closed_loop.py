@@ -17,10 +17,11 @@ the URDF with the scenario's perturbation, its default positions are the initial
 the filter starts there), so ``Simulator(loop.diagram)`` simulates what the scenario says.
 
 Plant integration (measured, see docs/DEVELOPERS.md "Integration"): the plant is a
-continuous MultibodyPlant integrated by fixed-step RK3 at h = Ts/2 by default
-(``Scenario.simulator_config``). The torque is piecewise constant between controller
-updates, so the integrator never steps across a discontinuity; at h = 0.5 ms its error
-against a 1e-12-accurate reference is ~1e-10 rad over 10 s.
+continuous MultibodyPlant integrated by RK3 with error control (accuracy 1e-6, steps up to
+1 ms) by default (``Scenario.simulator_config``). The torque is piecewise constant between
+controller updates, so the integrator never steps across a discontinuity; over the eight
+setpoint tests its positions stay within 8.5e-9 rad of the fixed-step RK3 at 0.5 ms and
+within 1e-8 rad of a 1e-12-accurate RK5 reference.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
 from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem
-from pydrake.systems.primitives import LogVectorOutput
+from pydrake.systems.primitives import Demultiplexer, LogVectorOutput, Multiplexer
 from pydrake.trajectories import PiecewisePolynomial
 
 from scara_drake import registry
@@ -41,7 +42,7 @@ from scara_drake.reference import PolynomialTrajectory, Trajectory, resolve
 from scara_drake.scenario import Scenario, TaskReference, resolve_scenario
 from scara_drake.state import join
 from scara_drake.station import Station, add_scara_station
-from scara_drake.systems.hinf_kalman_filter import HinfKalmanFilter
+from scara_drake.systems.hinf_kalman_filter import ESTIMATE_PARTS, HinfKalmanFilter
 from scara_drake.systems.reference_source import ReferenceSource
 from scara_drake.task_space import adept_cycle_path, load_waypoints, plan, repeat_path
 
@@ -155,20 +156,79 @@ def _check_controller(controller) -> None:
                                     f"{get(name).size()}, needs {size}")
 
 
-def connect_loop(builder, station, estimator, controller, reference_source) -> None:
+def estimate_ports(builder, estimator) -> dict:
+    """The estimator's ``x_hat``, ``theta_hat`` and ``d_hat`` outputs, as ports to connect:
+    for a filter with the stacked ``estimate`` output (HinfKalmanFilter), the outputs of a C++
+    Demultiplexer of it (one Python call per sample for all three), else its own ports."""
+    if not estimator.HasOutputPort("estimate"):
+        return {name: estimator.GetOutputPort(name) for name in ESTIMATE_PARTS if estimator.HasOutputPort(name)}
+    split = builder.AddNamedSystem(f"{estimator.get_name()}_split", Demultiplexer(list(ESTIMATE_PARTS.values())))
+    builder.Connect(estimator.GetOutputPort("estimate"), split.get_input_port())
+    return {name: split.get_output_port(i) for i, name in enumerate(ESTIMATE_PARTS)}
+
+
+def connect_loop(builder, station, estimator, controller, reference_source) -> dict:
     """Wire station -> estimator -> controller -> station, with the reference. The filter is
     told the torque the actuators applied; the estimated parameters and disturbance forces go
-    to the controller when the filter estimates them and the controller takes them."""
+    to the controller when the filter estimates them and the controller takes them. Returns
+    the ports the estimate was connected from (:func:`estimate_ports`)."""
     builder.Connect(station.GetOutputPort("y"), estimator.GetInputPort("y"))
     builder.Connect(station.GetOutputPort("u_applied"), estimator.GetInputPort("u"))
-    builder.Connect(estimator.GetOutputPort("x_hat"), controller.GetInputPort("x_hat"))
+    ports = estimate_ports(builder, estimator)
+    builder.Connect(ports["x_hat"], controller.GetInputPort("x_hat"))
     for name, used in (("theta_hat", getattr(estimator, "parameters", False)),
                        ("d_hat", getattr(estimator, "forces", False))):
         if used and controller.HasInputPort(name):
-            builder.Connect(estimator.GetOutputPort(name), controller.GetInputPort(name))
+            builder.Connect(ports[name], controller.GetInputPort(name))
     builder.Connect(reference_source.GetOutputPort("x_ref"), controller.GetInputPort("x_ref"))
     builder.Connect(reference_source.GetOutputPort("a_ref"), controller.GetInputPort("a_ref"))
     builder.Connect(controller.GetOutputPort("u"), station.GetInputPort("u"))
+    return ports
+
+
+#: the series logged at Ts, in the order of the one logger's rows
+LOG_SERIES = {"x": 8, "x_hat": 8, "x_ref": 8, "u": 4, "V": 1}
+
+
+class SeriesLogger:
+    """One series of the loop's logger (one VectorLogSink of every series stacked by a C++
+    Multiplexer: one publish event per sample instead of five), used as a VectorLogSink:
+    ``FindLog(context)`` gives ``sample_times()`` and ``data()`` (this series' rows)."""
+
+    def __init__(self, sink, rows: slice):
+        self.sink, self.rows = sink, rows
+
+    def FindLog(self, context):  # noqa: N802 - a VectorLogSink's spelling
+        return _SeriesLog(self.sink.FindLog(context), self.rows)
+
+
+class _SeriesLog:
+    def __init__(self, log, rows):
+        self._log, self._rows = log, rows
+
+    def sample_times(self):
+        return self._log.sample_times()
+
+    def data(self):
+        return self._log.data()[self._rows]
+
+    def num_samples(self):
+        return self._log.num_samples()
+
+
+def add_loggers(builder, Ts: float, ports: dict) -> dict:
+    """One logger at Ts of ``ports`` (name -> output port, sizes as LOG_SERIES), stacked by a
+    Multiplexer; returns name -> :class:`SeriesLogger`, and ``"all"`` -> the VectorLogSink."""
+    mux = builder.AddNamedSystem("log_stack", Multiplexer(list(LOG_SERIES.values())))
+    for i, name in enumerate(LOG_SERIES):
+        builder.Connect(ports[name], mux.get_input_port(i))
+    sink = LogVectorOutput(mux.get_output_port(), builder, Ts)
+    sink.set_name("log")
+    loggers, row = {"all": sink}, 0
+    for name, size in LOG_SERIES.items():
+        loggers[name] = SeriesLogger(sink, slice(row, row + size))
+        row += size
+    return loggers
 
 
 #: samples a channel must repeat bit for bit to count as a frozen sensor (with noise declared)
@@ -211,7 +271,8 @@ def build_closed_loop(scenario=None, *, controller=None, reference=None, referen
             instead of a ReferenceSource (e.g. the live
             :class:`~scara_drake.systems.teleop_reference.TeleopReference`); the reference
             then only gives the default initial state and ``ClosedLoop.trajectory``.
-        log: add loggers at Ts for x, x_hat, x_ref, u, V.
+        log: log x, x_hat, x_ref, u, V at Ts (``loop.loggers``: one VectorLogSink, ``"all"``,
+            and a :class:`SeriesLogger` per series).
         overrides: Scenario fields to replace (``noise_std=0``, ``duration_s=2``...).
     """
     scenario = resolve_scenario(Scenario() if scenario is None else scenario)
@@ -247,20 +308,13 @@ def build_closed_loop(scenario=None, *, controller=None, reference=None, referen
     builder.AddSystem(controller)
     source = builder.AddSystem(reference_source if reference_source is not None
                                else ReferenceSource(trajectory, scenario.Ts))
-    connect_loop(builder, station, estimator, controller, source)
+    estimate = connect_loop(builder, station, estimator, controller, source)
 
     loggers = {}
     if log:
-        Ts = scenario.Ts
-        loggers = {
-            "x": LogVectorOutput(station.GetOutputPort("x"), builder, Ts),
-            "x_hat": LogVectorOutput(estimator.GetOutputPort("x_hat"), builder, Ts),
-            "x_ref": LogVectorOutput(source.GetOutputPort("x_ref"), builder, Ts),
-            "u": LogVectorOutput(controller.GetOutputPort("u"), builder, Ts),
-            "V": LogVectorOutput(controller.GetOutputPort("V"), builder, Ts),
-        }
-        for name, logger in loggers.items():
-            logger.set_name(f"log_{name}")
+        loggers = add_loggers(builder, scenario.Ts, {
+            "x": station.GetOutputPort("x"), "x_hat": estimate["x_hat"], "x_ref": source.GetOutputPort("x_ref"),
+            "u": controller.GetOutputPort("u"), "V": controller.GetOutputPort("V")})
     diagram = builder.Build()
     diagram.set_name(f"scara_closed_loop_{scenario.controller}")
     return ClosedLoop(diagram=diagram, scenario=scenario, station=station, controller=controller,

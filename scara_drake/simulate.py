@@ -178,10 +178,11 @@ class _Drain:
         self.lower, self.upper = params.q_lower, params.q_upper
 
     def drain(self) -> None:
-        logs = {name: self.loop.loggers[name].FindMutableLog(self.context) for name in self.SERIES}
-        times = logs["x"].sample_times()
+        log = self.loop.loggers["all"].FindMutableLog(self.context)
+        times = log.sample_times()
         i = np.arange(self.seen, self.seen + len(times))
-        data = {name: log.data().T for name, log in logs.items()}
+        stacked = log.data().T
+        data = {name: stacked[:, self.loop.loggers[name].rows] for name in self.SERIES}
         states = (i < self.n) & (i % self.every == 0)
         j = i[states] // self.every
         self.out["t"][j] = times[states]
@@ -194,8 +195,7 @@ class _Drain:
         for key, count in limit_counts(data["x"][i < self.n][:, 0::2], self.lower, self.upper).items():
             self.at_limit[key] = self.at_limit.get(key, 0) + count
         self.seen += len(times)
-        for log in logs.values():
-            log.Clear()
+        log.Clear()
 
     def result(self) -> dict:
         if self.seen < self.n + 1:

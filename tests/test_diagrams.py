@@ -90,10 +90,11 @@ def test_normalization_removes_the_process_dependent_ids():
 
 
 def test_hinf_diagram_is_the_papers_loop():
-    """Fig. 2 of the paper: plant -> sensor -> H-inf KF -> controller -> plant, reference ->
-    controller; the plant and the sensor inside the station, reached through its ports. The
-    filter predicts with the torque the station applied (its u_applied output, after any actuator
-    limit), not with the controller's command."""
+    """Fig. 2 of the paper: plant -> sensor -> H-inf KF -> controller -> plant (the estimate
+    through a Demultiplexer), reference -> controller; the plant and the sensor inside the
+    station, reached through its ports. The filter predicts with the torque the station
+    applied (its u_applied output, after any actuator limit), not with the controller's
+    command."""
     text = diagrams.closed_loop_dot("hinf")
     node = {name: sid for sid, name in re.findall(r"^(s\d+) \[.*?name=([\w-]+)", text, re.S | re.M)}
     node.update({name + ":" + side: f"s{n}{side}" for n, name in
@@ -103,9 +104,11 @@ def test_hinf_diagram_is_the_papers_loop():
     diagram_ports = {node[f"{name}:{side}"] for name in ("scara_station", "reference") for side in ("in", "out")}
     plant_in, plant_out = sorted(set(re.findall(r"^(s\d+(?:in|out)) \[", text, re.M)) - diagram_ports)
     sensor, kf, ctrl, command = (node[n] for n in ("sensor", "hinf_kalman_filter", "hinf_controller", "command"))
+    split = node["hinf_kalman_filter_split"]  # the filter's stacked estimate, split in C++
     ref = node["reference:out"]  # the reference is a Diagram (a table or a TrajectorySource, split in C++)
     station_in, station_out = node["scara_station:in"], node["scara_station:out"]
-    for src, dst in [(plant_out, sensor), (sensor, station_out), (station_out, kf), (kf, ctrl), (ctrl, station_in),
+    for src, dst in [(plant_out, sensor), (sensor, station_out), (station_out, kf), (kf, split), (split, ctrl),
+                     (ctrl, station_in),
                      (station_in, command), (command, plant_in), (ref, ctrl)]:
         assert (src, dst) in edges, (src, dst)
     assert (ctrl, kf) not in edges

@@ -23,6 +23,9 @@ MOTION_PARAMETERS = np.array([0, 1, 2, 4, 5, 6, 7, 8])
 
 #: C of eq. (79): the sensor measures theta1..theta4 = x1, x3, x5, x7.
 C_POSITIONS = np.eye(8)[POSITION_INDICES]
+#: output ``estimate``: [x_hat (8), theta_hat (9), d_hat (4)]
+ESTIMATE_PARTS = {"x_hat": 8, "theta_hat": 9, "d_hat": 4}
+ESTIMATE_SIZE = sum(ESTIMATE_PARTS.values())
 
 #: the parameters' random-walk spread, relative to their nominal values (p1..p5, b1..b4): the
 #: inertias and gravity (a payload) move most, I4 (p5) least, the friction in between
@@ -107,7 +110,9 @@ class HinfKalmanFilter(LeafSystem):
     Ports: inputs ``y`` (4) and ``u`` (4, the torque the actuators applied over the last
     period); outputs ``x_hat`` (8, x(k) at t_k: direct feedthrough from y and u),
     ``theta_hat`` (9, theta_c; the nominal parameters without ``parameters``) and ``d_hat``
-    (4; zeros without ``forces``). The estimate is one cache entry, computed once per sample.
+    (4; zeros without ``forces``), and ``estimate`` (21), the three stacked: the closed loop
+    splits it with a C++ Demultiplexer, one Python call per sample instead of three. The
+    estimate is one cache entry, computed once per sample.
 
     ``kernels`` (default: when numba imports, :func:`scara_drake.fastpath.use_kernels`): the
     sample is computed by :func:`scara_drake.kernels.kf_step_into` (equal to :meth:`step` to
@@ -214,16 +219,19 @@ class HinfKalmanFilter(LeafSystem):
             size = K.kf_out_size(n)
             allocate = lambda: AbstractValue.Make(_KernelEstimate(size))  # noqa: E731
             calcs = (self._calc_estimate_kernel, self._x_hat_kernel, self._theta_hat_kernel, self._d_hat_kernel,
-                     self._update_kernel)
+                     self._update_kernel, self._estimate_kernel)
         else:
             allocate = lambda: AbstractValue.Make(_Estimate(n))  # noqa: E731
-            calcs = (self._calc_estimate, self._calc_x_hat, self._calc_theta_hat, self._calc_d_hat, self._update)
+            calcs = (self._calc_estimate, self._calc_x_hat, self._calc_theta_hat, self._calc_d_hat, self._update,
+                     self._calc_estimate_port)
         self._cache = self.DeclareCacheEntry(
             description="estimate", prerequisites_of_calc=tickets,
             value_producer=ValueProducer(allocate=allocate, calc=calcs[0]))
         self.DeclareVectorOutputPort("x_hat", BasicVector(8), calcs[1], prerequisites_of_calc=tickets)
         self.DeclareVectorOutputPort("theta_hat", BasicVector(9), calcs[2], prerequisites_of_calc=tickets)
         self.DeclareVectorOutputPort("d_hat", BasicVector(4), calcs[3], prerequisites_of_calc=tickets)
+        # the three in one vector: a loop that splits it in C++ pays one Python call per sample
+        self.DeclareVectorOutputPort("estimate", BasicVector(ESTIMATE_SIZE), calcs[5], prerequisites_of_calc=tickets)
         self.DeclarePeriodicDiscreteUpdateEvent(period_sec=self.Ts, offset_sec=0.0, update=calcs[4])
 
     @staticmethod
@@ -439,6 +447,11 @@ class HinfKalmanFilter(LeafSystem):
     def _calc_d_hat(self, context, output):
         output.SetFromVector(self.split(self._estimate(context).z)[1])
 
+    def _calc_estimate_port(self, context, output):
+        e = self._estimate(context)
+        out = output.get_mutable_value()
+        out[:8], out[8:17], out[17:21] = e.z[:8], e.theta_c, self.split(e.z)[1]
+
     def _update(self, context, discrete_state):
         e = self._estimate(context)
         memory = context.get_discrete_state(self._memory).get_value().copy()
@@ -467,6 +480,11 @@ class HinfKalmanFilter(LeafSystem):
     def _d_hat_kernel(self, context, output):
         m = self._msize + 9
         output.SetFromVector(self._cache.Eval(context).out[m:m + 4])
+
+    def _estimate_kernel(self, context, output):
+        out, m = self._cache.Eval(context).out, self._msize
+        value = output.get_mutable_value()
+        value[:8], value[8:] = out[:8], out[m:m + 13]
 
     def _update_kernel(self, context, discrete_state):
         discrete_state.set_value(0, self._cache.Eval(context).out[:self._msize])

@@ -5,14 +5,14 @@ them, but is first order and ~1e-2 rad off here: docs/DEVELOPERS.md). :class:`Jo
 adds a stiff one-sided spring-damper on every joint beyond its URDF limit, applied through the
 plant's ``applied_generalized_force`` port. It sits on the continuous path (every integrator
 stage evaluates it), so it is a Diagram of C++ primitives (AffineSystem, Saturation,
-MatrixGain, Multiplexer): no Python runs while the plant is integrated.
+MatrixGain): no Python runs while the plant is integrated.
 """
 
 from __future__ import annotations
 
 import numpy as np
 from pydrake.systems.framework import Diagram, DiagramBuilder
-from pydrake.systems.primitives import AffineSystem, MatrixGain, Multiplexer, Saturation
+from pydrake.systems.primitives import AffineSystem, MatrixGain, Saturation
 
 #: slope of the damper's onset [1/s]: the damping reaches c v once the penetration is |v| / K
 #: (1 um at 1 m/s), so a joint entering its stop is not pulled back by it
@@ -38,9 +38,14 @@ class JointLimitForces(Diagram):
     Built from piecewise-linear C++ primitives, with relu = Saturation(0, inf) and
     min(a, b) = a - relu(a - b):
 
-        pen+ = relu(q - q_upper),  pen- = relu(q_lower - q),  v+ = relu(v),  v- = relu(-v)
-        d_up = min(v+, K pen+),    d_lo = min(v-, K pen-)       (K = DAMPING_ONSET)
+        r1   = relu([q - q_upper, q_lower - q, v, -v]) = [pen+, pen-, v+, v-]
+        r2   = relu([r1, v+ - K pen+, v- - K pen-])     (r1 >= 0 passes unchanged; K = DAMPING_ONSET)
+        d_up = min(v+, K pen+) = v+ - r2[16:20],  d_lo = min(v-, K pen-) = v- - r2[20:24]
         tau  = -k (pen+ - pen-) - c (d_up - d_lo)
+
+    Five systems in a chain (Affine, Saturation, MatrixGain, Saturation, MatrixGain): each
+    integrator stage evaluates all of them, so r1 rides through the second relu instead of
+    a Multiplexer beside it.
 
     d_up is v while the joint is above its upper limit and moving up (0 otherwise), except
     in the first |v| / K of penetration, where it ramps in. The time spent at the limits is
@@ -62,23 +67,21 @@ class JointLimitForces(Diagram):
         shift = builder.AddNamedSystem("offsets", AffineSystem(
             np.zeros((0, 0)), np.zeros((0, 8)), np.zeros(0), np.zeros((16, 0)), D1, offset))
         relu1 = builder.AddNamedSystem("relu_penetration_velocity", Saturation(np.zeros(16), np.full(16, np.inf)))
-        # z2 = [v+ - K pen+, v- - K pen-] -> r2 = relu(z2); then min(v+, K pen+) = v+ - r2[0:4]
-        D2 = np.zeros((8, 16))
-        D2[0:4, 8:12], D2[0:4, 0:4], D2[4:8, 12:16], D2[4:8, 4:8] = eye, -K * eye, eye, -K * eye
-        excess = builder.AddNamedSystem("damper_onset", MatrixGain(D2))
-        relu2 = builder.AddNamedSystem("relu_onset", Saturation(np.zeros(8), np.full(8, np.inf)))
-        mux = builder.AddNamedSystem("stack", Multiplexer([16, 8]))
-        # tau = -k (pen+ - pen-) - c [(v+ - r2a) - (v- - r2b)]
+        # z2 = [r1, v+ - K pen+, v- - K pen-] -> r2 = relu(z2); min(v+, K pen+) = v+ - r2[16:20]
+        D2 = np.zeros((24, 16))
+        D2[0:16, 0:16] = np.eye(16)
+        D2[16:20, 8:12], D2[16:20, 0:4], D2[20:24, 12:16], D2[20:24, 4:8] = eye, -K * eye, eye, -K * eye
+        onset = builder.AddNamedSystem("damper_onset", MatrixGain(D2))
+        relu2 = builder.AddNamedSystem("relu_onset", Saturation(np.zeros(24), np.full(24, np.inf)))
+        # tau = -k (pen+ - pen-) - c [(v+ - r2[16:20]) - (v- - r2[20:24])]
         T = np.zeros((4, 24))
         T[:, 0:4], T[:, 4:8] = -np.diag(k), np.diag(k)
         T[:, 8:12], T[:, 16:20], T[:, 12:16], T[:, 20:24] = -np.diag(c), np.diag(c), np.diag(c), -np.diag(c)
         force = builder.AddNamedSystem("spring_damper", MatrixGain(T))
         builder.Connect(shift.get_output_port(), relu1.get_input_port())
-        builder.Connect(relu1.get_output_port(), excess.get_input_port())
-        builder.Connect(excess.get_output_port(), relu2.get_input_port())
-        builder.Connect(relu1.get_output_port(), mux.get_input_port(0))
-        builder.Connect(relu2.get_output_port(), mux.get_input_port(1))
-        builder.Connect(mux.get_output_port(), force.get_input_port())
+        builder.Connect(relu1.get_output_port(), onset.get_input_port())
+        builder.Connect(onset.get_output_port(), relu2.get_input_port())
+        builder.Connect(relu2.get_output_port(), force.get_input_port())
         builder.ExportInput(shift.get_input_port(), "plant_state")
         builder.ExportOutput(force.get_output_port(), "generalized_force")
         builder.BuildInto(self)
