@@ -186,11 +186,12 @@ def bench_per_sample(duration: float = 2.5, reference: str = "setpoint5") -> dic
 def bench_plant_alone(recorded, duration: float, reference: str = "setpoint3") -> dict:
     """The limit of any closed loop here: the station (plant, joint stops, sensor) with the
     scenario's integrator, driven for ``duration`` s by the torques of ``recorded`` (a
-    closed-loop SimulationResult on ``reference``) through a C++ TrajectorySource (zero-order hold)
-    instead of the filter and the controller."""
+    closed-loop SimulationResult on ``reference``) through a C++ TrajectorySource sampled by a
+    ZeroOrderHold at Ts instead of the filter and the controller: the same sampling events,
+    so the error-controlled integrator takes the closed loop's steps."""
     from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
     from pydrake.systems.framework import DiagramBuilder
-    from pydrake.systems.primitives import TrajectorySource
+    from pydrake.systems.primitives import TrajectorySource, ZeroOrderHold
     from pydrake.trajectories import PiecewisePolynomial
 
     from scara_drake.scenario import resolve_scenario
@@ -201,7 +202,9 @@ def bench_plant_alone(recorded, duration: float, reference: str = "setpoint3") -
     station = add_scara_station(builder, scenario)
     torque = builder.AddSystem(TrajectorySource(PiecewisePolynomial.ZeroOrderHold(
         np.r_[recorded.t, recorded.t[-1] + scenario.Ts], np.vstack([recorded.u, recorded.u[-1]]).T)))
-    builder.Connect(torque.get_output_port(), station.GetInputPort("u"))
+    hold = builder.AddSystem(ZeroOrderHold(scenario.Ts, 4))
+    builder.Connect(torque.get_output_port(), hold.get_input_port())
+    builder.Connect(hold.get_output_port(), station.GetInputPort("u"))
     diagram = builder.Build()
     simulator = Simulator(diagram)
     ApplySimulatorConfig(scenario.simulator_config, simulator)
@@ -212,18 +215,29 @@ def bench_plant_alone(recorded, duration: float, reference: str = "setpoint3") -
     return {"simulated_s": duration, "wall_s": wall, "realtime_factor": duration / wall}
 
 
-def bench_closed_loop(duration: float = 10.0):
-    """The three loops on setpoint3, then the plant alone driven by the H-inf run's torques."""
+#: closed-loop runs per row; the row is the fastest (as timeit: noise only ever adds time)
+LOOP_REPEATS = 3
+
+
+def bench_closed_loop(duration: float = 10.0, repeats: int = LOOP_REPEATS):
+    """The three loops on setpoint3, then the plant alone driven by the H-inf run's torques;
+    each the fastest of ``repeats`` runs, the runs' walls kept beside it."""
     from scara_drake.simulate import simulate
 
     rows, recorded = {}, None
     for name, controller in (("H-inf + KF", "hinf"), ("flatness + KF", "flatness"),
                              ("computed torque + KF", "computed-torque")):
-        r = simulate("setpoint3", controller=controller, duration_s=duration, noise_std=1e-5, figures=False)
-        rows[name] = {"simulated_s": duration, "wall_s": r.wall_time_s, "realtime_factor": duration / r.wall_time_s}
+        walls = []
+        for _ in range(repeats):
+            r = simulate("setpoint3", controller=controller, duration_s=duration, noise_std=1e-5, figures=False)
+            walls.append(r.wall_time_s)
+        rows[name] = {"simulated_s": duration, "wall_s": min(walls), "realtime_factor": duration / min(walls),
+                      "walls_s": walls}
         if controller == "hinf":
-            recorded = r  # its torques drive the plant alone
-    return {"plant alone (recorded torques)": bench_plant_alone(recorded, duration), **rows}
+            recorded = r  # its torques drive the plant alone (every run's are the same)
+    plant = [bench_plant_alone(recorded, duration) for _ in range(repeats)]
+    best = min(plant, key=lambda row: row["wall_s"])
+    return {"plant alone (recorded torques)": best | {"walls_s": [row["wall_s"] for row in plant]}, **rows}
 
 
 SWEEP_VARIANTS = ("hinf", "computed-torque")
@@ -271,7 +285,7 @@ def run(quick: bool = False, progress=None) -> dict:
         per_sample = bench_per_sample(duration=1.0 if quick else 2.5)
         meter.advance(weights["per-sample kernels"])
         stage("closed loop")
-        loop = bench_closed_loop(duration=2.0 if quick else 10.0)
+        loop = bench_closed_loop(duration=2.0 if quick else 10.0, repeats=1 if quick else LOOP_REPEATS)
         meter.advance(weights["closed loop"])
         if quick:
             sweep = {"skipped": "not run with --quick"}
@@ -337,13 +351,15 @@ def format_table(results: dict) -> str:
         else:
             lines.append(f"{name:<64}{row['median_us']:>11.1f}{row['p99_us']:>10.1f}{row['n']:>7}")
     lines.append("")
-    lines.append("closed loop, setpoint3 at 1 kHz, noise 1e-5")
-    lines.append(f"{'loop':<30}{'simulated s':>12}{'wall s':>10}{'x real time':>13}")
+    lines.append("closed loop, setpoint3 at 1 kHz, noise 1e-5 (the fastest of the runs; every run's wall beside)")
+    lines.append(f"{'loop':<30}{'simulated s':>12}{'wall s':>10}{'x real time':>13}  runs' wall s")
     for name, row in results["closed_loop"].items():
         if "skipped" in row:
             lines.append(f"{name:<30}  ({row['skipped']})")
         else:
-            lines.append(f"{name:<30}{row['simulated_s']:>12.1f}{row['wall_s']:>10.2f}{row['realtime_factor']:>12.1f}x")
+            walls = " ".join(f"{w:.2f}" for w in row.get("walls_s", []))
+            lines.append(f"{name:<30}{row['simulated_s']:>12.1f}{row['wall_s']:>10.2f}{row['realtime_factor']:>12.1f}x"
+                         f"  {walls}")
     lines.append("")
     sweep = results["sweep"]
     if "skipped" in sweep:
