@@ -2152,6 +2152,15 @@ def controller_output_inplace(cfg, x_hat, x_ref, a_ref, theta, d_hat, u, V, mem)
         Vn += s * e[i]
     for r in range(4):
         un[r] = un[r] - d_hat[r]
+    _held_torque_guard(un, Vn, u_lim, a_ref, u, V, mem)
+
+
+@njit(**_JIT)
+def _held_torque_guard(un, Vn, u_lim, a_ref, u, V, mem):
+    """The end of HeldTorqueController._update on the law's torque ``un`` (4, d_hat already
+    taken off; overwritten) and V ``Vn``: a non-finite torque becomes the held one ``u`` (or
+    zero) and is counted (mem[5]), the clamp to +-u_lim is counted (mem[6]), a non-finite V
+    keeps the last; writes u, V and a_ref into mem[0:4] (the next update's a_prev)."""
     if not np.all(np.isfinite(un)):
         mem[5] += 1.0
         if np.all(np.isfinite(u)):
@@ -2318,32 +2327,8 @@ def acceleration_law_step(cfg, x_hat, x_ref, a_ref, theta, d_hat, u, V, mem):
             Vn += e * e + e58 * e58
     Vn *= 0.5
     t1, t2, t3, t4 = _inverse_dynamics4(q[1], v, cmd, theta, g)
-    out = (t1 - d_hat[0], t2 - d_hat[1], t3 - d_hat[2], t4 - d_hat[3])
-    finite = True
-    for i in range(4):
-        if not np.isfinite(out[i]):
-            finite = False
-    held_ok = True
-    for i in range(4):
-        if not np.isfinite(u[i]):
-            held_ok = False
-    saturated = False
-    for i in range(4):
-        c = out[i] if finite else (u[i] if held_ok else 0.0)
-        if c > lim[i]:
-            c, saturated = lim[i], True
-        elif c < -lim[i]:
-            c, saturated = -lim[i], True
-        u[i] = c
-    if not finite:
-        mem[5] += 1.0
-    if saturated:
-        mem[6] += 1.0
-    if not np.isfinite(Vn):
-        Vn = V[0] if np.isfinite(V[0]) else 0.0
-    V[0] = Vn
-    for i in range(4):
-        mem[i] = a_ref[i]
+    cmd[0], cmd[1], cmd[2], cmd[3] = t1 - d_hat[0], t2 - d_hat[1], t3 - d_hat[2], t4 - d_hat[3]
+    _held_torque_guard(cmd, Vn, lim, a_ref, u, V, mem)
 
 
 def warm_up() -> float:

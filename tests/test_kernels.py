@@ -592,6 +592,18 @@ def _fix(ctrl, context, x_hat, x_ref, a_ref, theta=None, d_hat=None):
         ctrl.GetInputPort("d_hat").FixValue(context, d_hat)
 
 
+def _lockstep(ctrls, contexts, x_in, x_ref, a_ref, theta, d_hat) -> float:
+    """One update of each controller on the same inputs; the largest relative difference of
+    their discrete states (u, V, memory), the counters asserted equal."""
+    states = []
+    for c, context in zip(ctrls, contexts):
+        _fix(c, context, x_in, x_ref, a_ref, theta, d_hat)
+        context.SetDiscreteState(c.EvalUniquePeriodicDiscreteUpdate(context))
+        states.append([context.get_discrete_state(i).value().copy() for i in range(3)])
+    assert ctrls[0].counters(contexts[0]) == ctrls[1].counters(contexts[1])
+    return max(_rel(a, b) for a, b in zip(*states))
+
+
 @pytest.mark.parametrize("name", list(CONTROLLERS))
 def test_controller_kernel_equals_the_leaf_system(name):
     """The controller with kernels (ControllerKernel in place on the discrete state) against
@@ -612,14 +624,7 @@ def test_controller_kernel_equals_the_leaf_system(name):
         a_ref = rng.normal(0, 3, 4)
         theta = model.theta_params * (1 + 0.05 * np.sin(k)) if with_theta else None
         d_hat = rng.normal(0, 0.5, 4) if with_d else None
-        states = []
-        for c, context in zip(ctrls, contexts):
-            _fix(c, context, x_in, x_ref, a_ref, theta, d_hat)
-            context.SetDiscreteState(c.EvalUniquePeriodicDiscreteUpdate(context))
-            states.append([context.get_discrete_state(i).value().copy() for i in range(3)])
-        for a, b in zip(*states):
-            worst = max(worst, _rel(a, b))
-        assert ctrls[0].counters(contexts[0]) == ctrls[1].counters(contexts[1])
+        worst = max(worst, _lockstep(ctrls, contexts, x_in, x_ref, a_ref, theta, d_hat))
     assert worst <= TOL, worst
     assert ctrls[0].solver.stats == ctrls[1].solver.stats
     counts = ctrls[0].counters(contexts[0])
@@ -701,14 +706,7 @@ def test_acceleration_law_kernel_equals_the_leaf_system(name):
         a_ref = rng.normal(0, 3e3 if k == 40 else 3, 4)  # k = 40: beyond the effort limits
         theta = model.theta_params * (1 + 0.05 * np.sin(k))
         d_hat = rng.normal(0, 0.5, 4)
-        states = []
-        for c, context in zip(ctrls, contexts):
-            _fix(c, context, x_in, x_ref, a_ref, theta, d_hat)
-            context.SetDiscreteState(c.EvalUniquePeriodicDiscreteUpdate(context))
-            states.append([context.get_discrete_state(i).value().copy() for i in range(3)])
-        for a, b in zip(*states):
-            worst = max(worst, _rel(a, b))
-        assert ctrls[0].counters(contexts[0]) == ctrls[1].counters(contexts[1])
+        worst = max(worst, _lockstep(ctrls, contexts, x_in, x_ref, a_ref, theta, d_hat))
     assert worst <= TOL, worst
     counts = ctrls[0].counters(contexts[0])
     assert counts["updates"] == 60 and counts["nonfinite_outputs"] == 1 and counts["saturated_updates"] >= 1
