@@ -734,32 +734,19 @@ def test_acceleration_law_kernel_only_for_the_plain_law():
 
 
 # ------------------------------------------------------------------------------ closed loop
-def test_closed_loop_with_kernels_equals_the_numpy_loop(monkeypatch):
-    """setpoint3, 3 s, noise 1e-5, the default hinf (consistent design, parameter-estimating
-    filter): the kernel run against SCARA_DRAKE_KERNELS=0. Measured: states within 1.4e-14
-    rad, estimates within 4.1e-14, torques within 2.8e-12 N m (of 45), V within 1.7e-11 (of
-    1.2e3); bounds 100x those. Every counter equal."""
-    from scara_drake.simulate import simulate
-
-    runs = {}
-    for mode in ("1", "0"):
-        monkeypatch.setenv("SCARA_DRAKE_KERNELS", mode)
-        runs[mode] = simulate("setpoint3", duration_s=3.0, noise_std=1e-5, figures=False)
-    fast, slow = runs["1"], runs["0"]
-    assert fast.counters == slow.counters and fast.counters["controller_updates"] == 3000
-    assert np.abs(fast.x - slow.x).max() < 1.4e-12
-    assert np.abs(fast.x_hat - slow.x_hat).max() < 4.1e-12
-    assert np.abs(fast.u - slow.u).max() < 2.8e-10
-    assert np.abs(fast.V - slow.V).max() < 1.7e-9
-    assert np.all(np.isfinite(fast.u))
+#: controller -> bounds on the kernel-vs-numpy differences of (x, x_hat, u, V), ~100x the
+#: measured: hinf 1.4e-14 rad, 4.1e-14, 2.8e-12 N m (of 45), 1.7e-11 (of 1.2e3); computed
+#: torque and flatness 8.3e-15 rad, 3.8e-14, 8.4e-13 N m (of 53), 1.4e-14 (of 70)
+LOOP_BOUNDS = {"hinf": (1.4e-12, 4.1e-12, 2.8e-10, 1.7e-9),
+               "computed-torque": (1e-12, 4e-12, 1e-10, 2e-12),
+               "flatness": (1e-12, 4e-12, 1e-10, 2e-12)}
 
 
-@pytest.mark.parametrize("controller", ["computed-torque", "flatness"])
-def test_acceleration_law_loops_with_kernels_equal_the_numpy_loop(controller, monkeypatch):
-    """setpoint3, 3 s, noise 1e-5, computed torque and flatness on the parameter-estimating
-    filter: the kernel run against SCARA_DRAKE_KERNELS=0. Measured: states within 8.3e-15
-    rad, estimates within 3.8e-14, torques within 8.4e-13 N m (of 53), V within 1.4e-14 (of
-    70); bounds ~100x those. Every counter equal."""
+@pytest.mark.parametrize("controller", list(LOOP_BOUNDS))
+def test_closed_loop_with_kernels_equals_the_numpy_loop(controller, monkeypatch):
+    """setpoint3, 3 s, noise 1e-5, on the parameter-estimating filter (the default hinf:
+    consistent design): the kernel run against SCARA_DRAKE_KERNELS=0, every counter equal
+    and the series within LOOP_BOUNDS."""
     from scara_drake.simulate import simulate
 
     runs = {}
@@ -768,10 +755,9 @@ def test_acceleration_law_loops_with_kernels_equal_the_numpy_loop(controller, mo
         runs[mode] = simulate("setpoint3", controller=controller, duration_s=3.0, noise_std=1e-5, figures=False)
     fast, slow = runs["1"], runs["0"]
     assert fast.counters == slow.counters and fast.counters["controller_updates"] == 3000
-    assert np.abs(fast.x - slow.x).max() < 1e-12
-    assert np.abs(fast.x_hat - slow.x_hat).max() < 4e-12
-    assert np.abs(fast.u - slow.u).max() < 1e-10
-    assert np.abs(fast.V - slow.V).max() < 2e-12
+    for name, bound in zip(("x", "x_hat", "u", "V"), LOOP_BOUNDS[controller]):
+        assert np.abs(getattr(fast, name) - getattr(slow, name)).max() < bound, name
+    assert np.all(np.isfinite(fast.u))
 
 
 # ------------------------------------------------------------------------------ import and cache
