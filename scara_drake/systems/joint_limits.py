@@ -33,7 +33,8 @@ class JointLimitForces(Diagram):
     k_i = m_i omega^2 and c_i = 2 m_i omega (critically damped) with m_i the diagonal of M(q)
     at mid-range and omega = 150 rad/s: stiff enough that the 300 N quill actuator pushes at
     most 300 / k3 ~ 5 mm past its stop, soft enough for RK3 at the default 1 ms steps
-    (omega h = 0.15; the error control shortens them where it must). Input ``plant_state`` (8, Drake order); output ``generalized_force`` (4).
+    (omega h = 0.15; the error control shortens them where it must). Input ``plant_state``
+    (8, Drake order); output ``generalized_force`` (4).
 
     Built from piecewise-linear C++ primitives, with relu = Saturation(0, inf) and
     min(a, b) = a - relu(a - b):
