@@ -42,11 +42,32 @@ def mismatch(t_x, u, nominal, true):
     return d, tau
 
 
+#: samples per block of the per-sample terms: the model's temporaries stay ~10 MB whatever
+#: the run's length (at once they were 1.6x the run's logged data: +47 MiB at 120 s)
+BLOCK = 8192
+
+
+def per_sample_terms(x, x_ref, u, Q, nominal, true, block: int = BLOCK):
+    """(e'Qe (N,), |d~|^2 (N,), tau^2 (N, 4)) of the run, computed ``block`` samples at a time
+    (every value as computed at once: each row is a function of its own sample only)."""
+    x, x_ref, u, Q = (np.asarray(a, dtype=float) for a in (x, x_ref, u, Q))
+    n = len(x)
+    eQe, w_model, tau2 = np.empty(n), np.empty(n), np.empty((n, 4))
+    for i in range(0, n, block):
+        s = slice(i, min(i + block, n))
+        e = x[s] - x_ref[s]
+        eQe[s] = np.einsum("ni,ij,nj->n", e, Q, e)
+        d, tau = mismatch(x[s], u[s], nominal, true)
+        w_model[s] = np.einsum("ni,ni->n", d, d)
+        tau2[s] = tau ** 2
+    return eQe, w_model, tau2
+
+
 def _window(t, t0, t1):
     return (t >= t0 - 1e-12) & (t < t1 - 1e-12)
 
 
-def attenuation(t, x, x_ref, u, V, Q, rho, nominal, true, noise=None, windows=None) -> dict:
+def attenuation(t, x, x_ref, u, V, Q, rho, nominal, true, noise=None, windows=None, block: int = BLOCK) -> dict:
     """The realized attenuation of eq. (100) per window.
 
     Args:
@@ -56,6 +77,7 @@ def attenuation(t, x, x_ref, u, V, Q, rho, nominal, true, noise=None, windows=No
         nominal, true: ScaraModel of the controller's model and of the simulated robot.
         noise: (N, 4) the measurement noise added at each sample, or None.
         windows: {name: (t0, t1)}; default: the whole run and its second half.
+        block: samples per block of the per-sample terms (:func:`per_sample_terms`).
 
     Returns {name: {...}} with the terms of eq. (100), gamma^2 = the realized ratio, rho^2,
     ``holds`` (gamma^2 <= rho^2) and ``margin`` = rho^2 / gamma^2 (None when gamma^2 <= 0: the
@@ -63,10 +85,7 @@ def attenuation(t, x, x_ref, u, V, Q, rho, nominal, true, noise=None, windows=No
     """
     t = np.asarray(t, dtype=float)
     Ts = float(t[1] - t[0]) if len(t) > 1 else 1e-3
-    e = np.asarray(x, float) - np.asarray(x_ref, float)
-    eQe = np.einsum("ni,ij,nj->n", e, np.asarray(Q, float), e)
-    d, tau = mismatch(x, u, nominal, true)
-    w_model = np.einsum("ni,ni->n", d, d)
+    eQe, w_model, tau2 = per_sample_terms(x, x_ref, u, Q, nominal, true, block)
     w_noise = np.zeros(len(t)) if noise is None else np.einsum("ni,ni->n", noise, noise)
     V = np.asarray(V, dtype=float)
     duration = float(t[-1] + Ts)
@@ -92,7 +111,7 @@ def attenuation(t, x, x_ref, u, V, Q, rho, nominal, true, noise=None, windows=No
             "two_V_end": float(2.0 * V[i1]),
             "integral_w2_model": integral_model,
             "integral_w2_noise": integral_noise,
-            "rms_mismatch_torque": [float(v) for v in np.sqrt((tau[k] ** 2).mean(axis=0))],
+            "rms_mismatch_torque": [float(v) for v in np.sqrt(tau2[k].mean(axis=0))],
             "gamma2": None if gamma2 is None else float(gamma2),
             "rho2": rho2,
             "holds": gamma2 is not None and bool(gamma2 <= rho2),

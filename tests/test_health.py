@@ -88,6 +88,31 @@ def test_the_ratio_is_eq_100_by_hand(model):
     assert out["holds"] == (expected <= 9.0) and out["margin"] == pytest.approx(9.0 / expected)
 
 
+def test_attenuation_in_blocks_equals_it_at_once():
+    """The per-sample terms are computed in blocks (memory flat in the run's length); any
+    block size gives the result of the whole run at once, on a perturbed robot (model
+    mismatch) with noise: to round-off (measured <= 4e-16 relative per sample; numpy's
+    einsum sums in another order on other shapes), asserted 1e-13 on every number."""
+    rng = np.random.default_rng(4)
+    n, Ts = 2500, 1e-3
+    t = np.arange(n) * Ts
+    x = join(rng.uniform(0.1, 0.5, (n, 4)), rng.normal(0, 0.3, (n, 4)))
+    x_ref = x + rng.normal(0, 1e-4, (n, 8))
+    u = rng.normal(0, 5, (n, 4))
+    V = np.linspace(1.0, 1.5, n) * 1e-9
+    nominal = ScaraModel()
+    true = ScaraModel(nominal.params.with_payload(1.0))
+    noise = rng.normal(size=(n, 4)) * 1e-5
+    args = (t, x, x_ref, u, V, np.diag(np.arange(1.0, 9.0)), 3.0, nominal, true, noise)
+    at_once = attenuation(*args, block=n)
+    assert at_once["run"]["integral_w2_model"] > 0
+    for block in (1, 7, 1000):
+        blocks = attenuation(*args, block=block)
+        for window, terms in at_once.items():
+            for key, value in terms.items():
+                assert blocks[window][key] == (value if isinstance(value, bool) else pytest.approx(value, rel=1e-13))
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("controller", ["hinf", "hinf-nominal"])
 def test_the_attenuation_bound_holds_on_the_perturbed_runs(controller):
