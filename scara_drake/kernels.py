@@ -488,17 +488,25 @@ def cholesky_ok(M):
 
 
 @njit(**_JIT)
+def _pivot(A, k, n):
+    """Partial pivoting: the row p in k..n-1 with the largest |A[p, k]| (the first on ties;
+    k when A[k, k] is NaN)."""
+    p = k
+    big = abs(A[k, k])
+    for i in range(k + 1, n):
+        if abs(A[i, k]) > big:
+            big = abs(A[i, k])
+            p = i
+    return p
+
+
+@njit(**_JIT)
 def _lu_inplace(A, piv, row):
     """LU with partial pivoting (LAPACK's pivot choice: first largest |a|), in place; row:
     work (n). Returns False on an exactly zero pivot (numpy.linalg.inv's LinAlgError)."""
     n = A.shape[0]
     for k in range(n):
-        p = k
-        big = abs(A[k, k])
-        for i in range(k + 1, n):
-            if abs(A[i, k]) > big:
-                big = abs(A[i, k])
-                p = i
+        p = _pivot(A, k, n)
         piv[k] = p
         if p != k:
             for j in range(n):
@@ -958,13 +966,8 @@ def _small_solve(Ms, b, m):
     """Ms[:m, :m] y = b[:m] (m <= 4) in place by Gaussian elimination with partial
     pivoting; False if singular."""
     for k in range(m):
-        p = k
-        big = abs(Ms[k, k])
-        for r in range(k + 1, m):
-            if abs(Ms[r, k]) > big:
-                big = abs(Ms[r, k])
-                p = r
-        if not big > 0.0:
+        p = _pivot(Ms, k, m)
+        if not abs(Ms[p, k]) > 0.0:
             return False
         if p != k:
             for c in range(m):
@@ -1902,12 +1905,7 @@ def _inv_gauss_jordan(M, out, A):
             A[i, j] = M[i, j]
             out[i, j] = 1.0 if i == j else 0.0
     for k in range(n):
-        p = k
-        big = abs(A[k, k])
-        for i in range(k + 1, n):
-            if abs(A[i, k]) > big:
-                big = abs(A[i, k])
-                p = i
+        p = _pivot(A, k, n)
         if p != k:
             for j in range(n):
                 t = A[k, j]
