@@ -124,24 +124,31 @@ class HeldTorqueController(LeafSystem):
         self.DeclarePeriodicDiscreteUpdateEvent(period_sec=self.Ts, offset_sec=0.0, update=self._update)
         self._kernels_option = kernels
         self.kernels = False
-        self._law_kernel = None
+        self._kernel_step = None
+
+    def _use_kernel(self, step) -> None:
+        """Compute every update with ``step(x_hat, x_ref, a_ref, theta, d_hat, u, V, memory)``,
+        a compiled kernel that updates this system's discrete state in place (one call per
+        update; the numpy path is :meth:`law`)."""
+        self.kernels = True
+        self._kernel_step = step
+        self._theta_nominal = self.model.theta_params.copy()
+        self._zero4 = np.zeros(4)  # writeable, as the ports' values (one numba specialization)
 
     def _enable_law_kernel(self, law_class, kind, gain1, gain2) -> None:
-        """Compute every update with :func:`scara_drake.kernels.acceleration_law_step` (one call,
-        in place on the discrete state) when the kernels are in use
-        (:func:`scara_drake.fastpath.use_kernels` of the ``kernels`` option) and the update is
-        the plain one of ``law_class``: this system is a ``law_class`` itself (a subclass may
-        change any step of the law), every input actuated. Else the numpy path."""
+        """Compute every update with :func:`scara_drake.kernels.acceleration_law_step` when the
+        kernels are in use (:func:`scara_drake.fastpath.use_kernels` of the ``kernels`` option)
+        and the update is the plain one of ``law_class``: this system is a ``law_class`` itself
+        (a subclass may change any step of the law), every input actuated. Else the numpy path."""
         from scara_drake.fastpath import use_kernels
 
         plain = type(self) is law_class and self.actuated.all() and tuple(self.COUNTERS) == BASE_COUNTERS
-        self.kernels = use_kernels(self._kernels_option) and plain
-        if self.kernels:
+        if use_kernels(self._kernels_option) and plain:
+            from functools import partial
+
             from scara_drake import kernels as K
 
-            self._law_kernel = (K.acceleration_law_step, K.acceleration_law_config(self, kind, gain1, gain2))
-            self._theta_nominal = self.model.theta_params.copy()
-            self._zero4 = np.zeros(4)  # writeable, as the ports' values (one numba specialization)
+            self._use_kernel(partial(K.acceleration_law_step, K.acceleration_law_config(self, kind, gain1, gain2)))
 
     # ---------------------------------------------------------------- the law
     def control(self, x_hat, x_ref, a_ref, model=None):  # pragma: no cover - interface
@@ -175,13 +182,12 @@ class HeldTorqueController(LeafSystem):
         return model, d_hat
 
     def _update(self, context, discrete_state):
-        if self._law_kernel is not None:  # the kernel path: the same update in one call
-            step, cfg = self._law_kernel
+        if self._kernel_step is not None:  # the kernel path: the same update in one call
             theta = self._theta_hat.Eval(context) if self._theta_hat.HasValue(context) else self._theta_nominal
             d_hat = self._d_hat.Eval(context) if self._d_hat.HasValue(context) else self._zero4
-            step(cfg, self._x_hat.Eval(context), self._x_ref.Eval(context), self._a_ref.Eval(context), theta, d_hat,
-                 discrete_state.get_mutable_value(0), discrete_state.get_mutable_value(1),
-                 discrete_state.get_mutable_value(2))
+            self._kernel_step(self._x_hat.Eval(context), self._x_ref.Eval(context), self._a_ref.Eval(context), theta,
+                              d_hat, discrete_state.get_mutable_value(0), discrete_state.get_mutable_value(1),
+                              discrete_state.get_mutable_value(2))
             return
         x_hat = self._x_hat.Eval(context)
         x_ref = self._x_ref.Eval(context)

@@ -166,13 +166,11 @@ class NonlinearHinfController(HeldTorqueController):
         self.law_name = law
         self.riccati_method = riccati_method
         self.feedforward_midpoint = bool(feedforward_midpoint)
-        self.kernels = use_kernels(kernels) and self._full
-        if self.kernels:
+        if use_kernels(kernels) and self._full:
             from scara_drake.kernels import ControllerKernel
 
             self._kernel = ControllerKernel(self)
-            self._theta_nominal = self.model.theta_params.copy()
-            self._zero4 = np.zeros(4)  # writeable, as the ports' values (one numba specialization)
+            self._use_kernel(self._kernel.step)
 
     # ---------------------------------------------------------------- the linearization
     def linearized(self, x, u, model=None):
@@ -259,16 +257,6 @@ class NonlinearHinfController(HeldTorqueController):
         return u, 0.5 * e @ P @ e
 
     # ---------------------------------------------------------------- the update
-    def _update(self, context, discrete_state):
-        """The kernel path (one call, in place on the discrete state), else the numpy path."""
-        if not self.kernels:
-            return super()._update(context, discrete_state)
-        theta = self._theta_hat.Eval(context) if self._theta_hat.HasValue(context) else self._theta_nominal
-        d_hat = self._d_hat.Eval(context) if self._d_hat.HasValue(context) else self._zero4
-        self._kernel.step(self._x_hat.Eval(context), self._x_ref.Eval(context), self._a_ref.Eval(context), theta,
-                          d_hat, discrete_state.get_mutable_value(0), discrete_state.get_mutable_value(1),
-                          discrete_state.get_mutable_value(2))
-
     def _solve(self, A, B, P, counters):
         """P at (A, B): the warm-started solver at rho, then the back-off rhos; None if all fail."""
         try:
