@@ -69,12 +69,7 @@ class PositionSensor(LeafSystem):
     def _calc_y(self, context, output):  # once per sample, in the filter's update: kept lean
         q = self._state.Eval(context)[:4]
         k = math.floor(context.get_time() / self.Ts + 1e-6)
-        if self._noisy:
-            block, offset = divmod(k, _BLOCK)
-            table = self._blocks.get(block)
-            y = q + (self.noise(k) if table is None else table[offset])
-        else:
-            y = q
+        y = q + self.noise(k) if self._noisy else q
         if self.faults:
             y = corrupt_measurement(y, k * self.Ts, self.faults, self._held)  # faults act per sample, too
         output.SetFromVector(y)
