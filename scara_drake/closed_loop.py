@@ -18,10 +18,10 @@ the filter starts there), so ``Simulator(loop.diagram)`` simulates what the scen
 
 Plant integration (measured, see docs/DEVELOPERS.md "Integration"): the plant is a
 continuous MultibodyPlant integrated by RK3 with error control (accuracy 1e-6, steps up to
-1 ms) by default (``Scenario.simulator_config``). The torque is piecewise constant between
-controller updates, so the integrator never steps across a discontinuity; over the eight
-setpoint tests its positions stay within 8.5e-9 rad of the fixed-step RK3 at 0.5 ms and
-within 1e-8 rad of a 1e-12-accurate RK5 reference.
+1.5 ms, which the 1 ms samples end) by default (``Scenario.simulator_config``). The torque is
+piecewise constant between controller updates, so the integrator never steps across a
+discontinuity; over the eight setpoint tests its positions stay within 8.6e-9 rad of the
+fixed-step RK3 at 0.5 ms and within 7.9e-9 rad of a 1e-12-accurate RK5 reference.
 """
 
 from __future__ import annotations

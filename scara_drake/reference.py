@@ -205,8 +205,8 @@ def _segment_coefficients(profile, start: float, middle: float) -> np.ndarray:
 
 
 def _quintic_pieces(profiles, duration) -> PiecewisePolynomial:
-    """The PiecewisePolynomial (4 x 1) of constant and step profiles, from min(0, first step)
-    to max(duration, the end of the last step), held beyond."""
+    """The PiecewisePolynomial (4 x 1) of constant and step profiles, from 0 (or the first
+    step) to the duration, or 1 s past the end of the last step if that is later; held beyond."""
     from pydrake.polynomial import Polynomial
 
     edges = {0.0}
@@ -214,8 +214,9 @@ def _quintic_pieces(profiles, duration) -> PiecewisePolynomial:
         if isinstance(p, Steps):
             edges.update(float(t) for t in p.times)
             edges.update(float(t) + p.transition for t in p.times)
-    end = max(max(edges), float(duration or 0.0))
-    breaks = sorted(edges | {end if end > max(edges) else max(edges) + 1.0})
+    last = max(edges)
+    end = float(duration) if duration and duration > last else last + 1.0  # a last, constant segment
+    breaks = sorted(edges | {end})
     segments = []
     for a, b in zip(breaks[:-1], breaks[1:]):
         column = [Polynomial(_segment_coefficients(p, a, 0.5 * (a + b))) for p in profiles]
