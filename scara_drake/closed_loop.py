@@ -157,14 +157,20 @@ def _check_controller(controller) -> None:
 
 
 def estimate_ports(builder, estimator) -> dict:
-    """The estimator's ``x_hat``, ``theta_hat`` and ``d_hat`` outputs, as ports to connect:
-    for a filter with the stacked ``estimate`` output (HinfKalmanFilter), the outputs of a C++
-    Demultiplexer of it (one Python call per sample for all three), else its own ports."""
-    if not estimator.HasOutputPort("estimate"):
+    """The estimator's ``x_hat``, ``theta_hat`` and ``d_hat`` outputs, as ports to connect: for
+    a HinfKalmanFilter the outputs of a C++ Demultiplexer of its whole sample (``posterior``,
+    the kernel path) or of its stacked ``estimate`` (the numpy path), one Python call per
+    sample for all three; else the estimator's own ports."""
+    if estimator.HasOutputPort("posterior"):
+        parts = estimator.posterior_parts()
+        port = estimator.GetOutputPort("posterior")
+    elif estimator.HasOutputPort("estimate"):
+        parts, port = ESTIMATE_PARTS, estimator.GetOutputPort("estimate")
+    else:
         return {name: estimator.GetOutputPort(name) for name in ESTIMATE_PARTS if estimator.HasOutputPort(name)}
-    split = builder.AddNamedSystem(f"{estimator.get_name()}_split", Demultiplexer(list(ESTIMATE_PARTS.values())))
-    builder.Connect(estimator.GetOutputPort("estimate"), split.get_input_port())
-    return {name: split.get_output_port(i) for i, name in enumerate(ESTIMATE_PARTS)}
+    split = builder.AddNamedSystem(f"{estimator.get_name()}_split", Demultiplexer(list(parts.values())))
+    builder.Connect(port, split.get_input_port())
+    return {name: split.get_output_port(i) for i, name in enumerate(parts) if name in ESTIMATE_PARTS}
 
 
 def connect_loop(builder, station, estimator, controller, reference_source) -> dict:

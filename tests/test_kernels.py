@@ -321,8 +321,10 @@ def test_kf_step_theta_and_projection(theta):
 
 @pytest.mark.parametrize("name", list(FILTERS))
 def test_filter_system_kernel_path_equals_the_numpy_path(name):
-    """The LeafSystem with kernels (cache entry, ports, update) against kernels=False: the
-    outputs x_hat, theta_hat, d_hat and the stored memory over 50 updates."""
+    """The LeafSystem with kernels (the ``posterior`` port, ports, update) against
+    kernels=False: the outputs x_hat, theta_hat, d_hat and the stored memory over 50 updates;
+    the ``posterior`` port, split by its parts as the closed loop's Demultiplexer does, holds
+    the same x_hat, theta_hat, d_hat and the memory the update stores."""
     model = ScaraModel()
     x = np.r_[0.3, 0.0, 0.8, 0.0, 0.15, 0.0, 0.5, 0.0]
     systems = [HinfKalmanFilter(model, x0=x, kernels=k, **FILTERS[name]) for k in (True, False)]
@@ -336,7 +338,16 @@ def test_filter_system_kernel_path_equals_the_numpy_path(name):
             s.GetInputPort("y").FixValue(c, y)
             s.GetInputPort("u").FixValue(c, u)
             outs.append([s.GetOutputPort(p).Eval(c).copy() for p in ("x_hat", "theta_hat", "d_hat")])
+            if s.kernels:
+                sizes = s.posterior_parts()
+                pieces = np.split(s.GetOutputPort("posterior").Eval(c), np.cumsum(list(sizes.values()))[:-1])
+                parts = dict(zip(sizes, pieces))
+                for i, port in enumerate(("x_hat", "theta_hat", "d_hat")):
+                    assert np.array_equal(parts[port], outs[-1][i])
+                memory = np.r_[parts["x_hat"], parts["memory_rest"]]
             c.SetDiscreteState(s.EvalUniquePeriodicDiscreteUpdate(c))
+            if s.kernels:
+                assert np.array_equal(c.get_discrete_state_vector().value(), memory)
         for a, b in zip(*outs):
             assert _rel(a, b) <= TOL if np.abs(b).max() > 0 else not a.any()
         m0, m1 = (c.get_discrete_state_vector().value() for c in contexts)

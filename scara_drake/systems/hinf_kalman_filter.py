@@ -110,9 +110,11 @@ class HinfKalmanFilter(LeafSystem):
     Ports: inputs ``y`` (4) and ``u`` (4, the torque the actuators applied over the last
     period); outputs ``x_hat`` (8, x(k) at t_k: direct feedthrough from y and u),
     ``theta_hat`` (9, theta_c; the nominal parameters without ``parameters``) and ``d_hat``
-    (4; zeros without ``forces``), and ``estimate`` (21), the three stacked: the closed loop
-    splits it with a C++ Demultiplexer, one Python call per sample instead of three. The
-    estimate is one cache entry, computed once per sample.
+    (4; zeros without ``forces``), and ``estimate`` (21), the three stacked. The sample is
+    computed once: on the numpy path in a cache entry, on the kernel path as the value of a
+    fifth output, ``posterior`` (:meth:`posterior_parts`: the memory stored by the update,
+    whose head is x_hat, then theta_hat and d_hat), which the closed loop splits with a C++
+    Demultiplexer: one Python call per sample for the three estimates and the update.
 
     ``kernels`` (default: when numba imports, :func:`scara_drake.fastpath.use_kernels`): the
     sample is computed by :func:`scara_drake.kernels.kf_step_into` (equal to :meth:`step` to
@@ -212,26 +214,28 @@ class HinfKalmanFilter(LeafSystem):
         self._memory = self.DeclareDiscreteState(memory)
         tickets = {self.xd_ticket(), self._y.ticket(), self._u.ticket()}
         self.kernels = use_kernels(kernels)
-        if self.kernels:  # one kernel call per sample into one buffer; the ports and the update copy slices
+        if self.kernels:  # one kernel call per sample, into the value of the ``posterior`` port
             from scara_drake import kernels as K
 
             self._kcfg, self._kstep, self._msize = K.kf_config(self), K.kf_step_into, offset
-            size = K.kf_out_size(n)
-            allocate = lambda: AbstractValue.Make(_KernelEstimate(size))  # noqa: E731
-            calcs = (self._calc_estimate_kernel, self._x_hat_kernel, self._theta_hat_kernel, self._d_hat_kernel,
-                     self._update_kernel, self._estimate_kernel)
+            calcs = (None, self._x_hat_kernel, self._theta_hat_kernel, self._d_hat_kernel, self._update_kernel,
+                     self._estimate_kernel)
         else:
-            allocate = lambda: AbstractValue.Make(_Estimate(n))  # noqa: E731
             calcs = (self._calc_estimate, self._calc_x_hat, self._calc_theta_hat, self._calc_d_hat, self._update,
                      self._calc_estimate_port)
-        self._cache = self.DeclareCacheEntry(
-            description="estimate", prerequisites_of_calc=tickets,
-            value_producer=ValueProducer(allocate=allocate, calc=calcs[0]))
+            self._cache = self.DeclareCacheEntry(
+                description="estimate", prerequisites_of_calc=tickets,
+                value_producer=ValueProducer(allocate=lambda: AbstractValue.Make(_Estimate(n)), calc=calcs[0]))
         self.DeclareVectorOutputPort("x_hat", BasicVector(8), calcs[1], prerequisites_of_calc=tickets)
         self.DeclareVectorOutputPort("theta_hat", BasicVector(9), calcs[2], prerequisites_of_calc=tickets)
         self.DeclareVectorOutputPort("d_hat", BasicVector(4), calcs[3], prerequisites_of_calc=tickets)
         # the three in one vector: a loop that splits it in C++ pays one Python call per sample
         self.DeclareVectorOutputPort("estimate", BasicVector(ESTIMATE_SIZE), calcs[5], prerequisites_of_calc=tickets)
+        if self.kernels:
+            # the port is the sample's cache (Drake caches output ports): no cache entry between
+            # the kernel and the C++ Demultiplexer that splits it, one Python call per sample
+            self._posterior = self.DeclareVectorOutputPort(
+                "posterior", BasicVector(K.kf_out_size(n)), self._calc_posterior_kernel, prerequisites_of_calc=tickets)
         self.DeclarePeriodicDiscreteUpdateEvent(period_sec=self.Ts, offset_sec=0.0, update=calcs[4])
 
     @staticmethod
@@ -466,28 +470,33 @@ class HinfKalmanFilter(LeafSystem):
         discrete_state.get_mutable_vector(self._memory).SetFromVector(memory)
 
     # ---------------------------------------------------------------- the kernel path
-    def _calc_estimate_kernel(self, context, value):
+    def _calc_posterior_kernel(self, context, output):
         self._kstep(self._kcfg, context.get_discrete_state_vector().value(), self._y.Eval(context),
-                    self._u.Eval(context), value.get_mutable_value().out)
+                    self._u.Eval(context), output.get_mutable_value())
+
+    def posterior_parts(self) -> dict:
+        """The ``posterior`` port's layout (kernel path): name -> size, in order; ``x_hat`` is
+        the head of the stored memory, ``memory_rest`` the remainder of it."""
+        return {"x_hat": 8, "memory_rest": self._msize - 8, "theta_hat": 9, "d_hat": 4}
 
     def _x_hat_kernel(self, context, output):
-        output.SetFromVector(self._cache.Eval(context).out[:8])
+        output.SetFromVector(self._posterior.Eval(context)[:8])
 
     def _theta_hat_kernel(self, context, output):
         m = self._msize
-        output.SetFromVector(self._cache.Eval(context).out[m:m + 9])
+        output.SetFromVector(self._posterior.Eval(context)[m:m + 9])
 
     def _d_hat_kernel(self, context, output):
         m = self._msize + 9
-        output.SetFromVector(self._cache.Eval(context).out[m:m + 4])
+        output.SetFromVector(self._posterior.Eval(context)[m:m + 4])
 
     def _estimate_kernel(self, context, output):
-        out, m = self._cache.Eval(context).out, self._msize
+        out, m = self._posterior.Eval(context), self._msize
         value = output.get_mutable_value()
         value[:8], value[8:] = out[:8], out[m:m + 13]
 
     def _update_kernel(self, context, discrete_state):
-        discrete_state.set_value(0, self._cache.Eval(context).out[:self._msize])
+        discrete_state.set_value(0, self._posterior.Eval(context)[:self._msize])
 
     # ---------------------------------------------------------------- inspection
     def posterior(self, context):
@@ -529,13 +538,6 @@ class _Estimate:
     def set(self, z, P, increments, gated_run, blind, frozen_run, y):
         self.z, self.P, self.increments, self.gated_run = z, P, increments, gated_run
         self.blind, self.frozen_run, self.y = blind, frozen_run, np.array(y, dtype=float)
-
-
-class _KernelEstimate:
-    """The cache entry of the kernel path: kf_step_into's output buffer."""
-
-    def __init__(self, size: int):
-        self.out = np.zeros(size)
 
 
 def _block_diag(blocks) -> np.ndarray:
