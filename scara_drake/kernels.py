@@ -1447,6 +1447,12 @@ def _garrote_into(theta, P, t0, th_nom, k, out):
 def plausible(th):
     """ScaraModel.plausible: p1..p5 > 0, b >= 0 and the (theta1, theta2, theta4) block of M
     positive definite at cos(theta2) = -1 and +1 (by Cholesky, as eigvalsh's min > 0)."""
+    return _plausible_into(th, np.empty((3, 3)), np.empty((3, 3)))
+
+
+@njit(**_JIT)
+def _plausible_into(th, M, L):
+    """:func:`plausible` with M, L: work (3, 3)."""
     for i in range(5):  # (NaN passes, as min() <= 0 in ScaraModel.plausible)
         if th[i] <= 0.0:
             return False
@@ -1454,8 +1460,6 @@ def plausible(th):
         if th[i] < 0.0:
             return False
     p1, p2, p3, p5 = th[0], th[1], th[2], th[4]
-    M = np.empty((3, 3))
-    L = np.empty((3, 3))
     for c2 in (-1.0, 1.0):
         M[0, 0], M[0, 1], M[0, 2] = p1 + p2 * c2, p3 + 0.5 * p2 * c2, -p5
         M[1, 0], M[1, 1], M[1, 2] = M[0, 1], p3, -p5
@@ -1463,6 +1467,23 @@ def plausible(th):
         if not _cholesky_ok(M, L):
             return False
     return True
+
+
+@njit(**_JIT)
+def _all_finite(a):
+    """np.all(np.isfinite(a)), without the boolean temporary."""
+    for v in a.flat:
+        if not np.isfinite(v):
+            return False
+    return True
+
+
+@njit(**_JIT)
+def _kf_scratch_size(n):
+    """kf_step_into's float work in values for n augmented states: five (n, n), (n, 8), four
+    (4, n), two n-vectors, and the small ones (th 9, force 4, Bx 32, J and its work 2 x 36 + 8,
+    rk 40, nu 4, S 16, LU 16, xs 4, tc 9, _hinf_correction's 5 x 64, plausible's 2 x 9)."""
+    return 5 * n * n + 26 * n + 9 + 4 + 32 + 2 * 36 + 8 + 40 + 4 + 16 + 16 + 4 + 9 + 5 * 64 + 18
 
 
 @njit(**_JIT)
@@ -1525,7 +1546,67 @@ def kf_step_into(cfg, mem, y, u, out):
     d_out = out[msize + 9:msize + 13]
 
     first = counters[0] == 0.0
-    frozen = np.zeros(4, np.bool_)
+    # every temporary of the sample carved from three buffers (float, bool, int): one allocation
+    # each instead of ~40 (in the loop the allocator's calls cost more than the arithmetic)
+    fw = np.empty(_kf_scratch_size(n))
+    bw = np.zeros(16, np.bool_)
+    iw = np.empty(n + 4, np.int64)
+    o = 0
+    zp = fw[o:o + n]
+    o += n
+    Pp = fw[o:o + nn].reshape((n, n))
+    o += nn
+    work = fw[o:o + nn].reshape((n, n))
+    o += nn
+    work2 = fw[o:o + nn].reshape((n, n))
+    o += nn
+    F = fw[o:o + nn].reshape((n, n))
+    o += nn
+    Pn_buf = fw[o:o + nn].reshape((n, n))
+    o += nn
+    TW = fw[o:o + 8 * n].reshape((n, 8))
+    o += 8 * n
+    X = fw[o:o + 4 * n].reshape((4, n))
+    o += 4 * n
+    K0 = fw[o:o + 4 * n].reshape((n, 4))
+    o += 4 * n
+    K0T = fw[o:o + 4 * n].reshape((4, n))
+    o += 4 * n
+    Kg_buf = fw[o:o + 4 * n].reshape((n, 4))
+    o += 4 * n
+    row = fw[o:o + n]
+    o += n
+    th = fw[o:o + 9]
+    o += 9
+    force = fw[o:o + 4]
+    o += 4
+    Bx = fw[o:o + 32].reshape((8, 4))
+    o += 32
+    J = fw[o:o + 36].reshape((4, N_THETA))
+    o += 36
+    Jy = fw[o:o + 36].reshape((4, N_THETA))
+    o += 36
+    Jv = fw[o:o + 4]
+    Ja = fw[o + 4:o + 8]
+    o += 8
+    rk = fw[o:o + 40].reshape((5, 8))
+    o += 40
+    nu = fw[o:o + 4]
+    o += 4
+    Su = fw[o:o + 16].reshape((4, 4))
+    o += 16
+    LU = fw[o:o + 16].reshape((4, 4))
+    o += 16
+    xs = fw[o:o + 4]
+    o += 4
+    tc = fw[o:o + 9]
+    o += 9
+    hw = fw[o:o + 5 * 64].reshape((5, 8, 8))  # _hinf_correction's 8 x 8 work
+    o += 5 * 64
+    M3 = fw[o:o + 9].reshape((3, 3))
+    L3 = fw[o + 9:o + 18].reshape((3, 3))
+    frozen, fin, use, gated = bw[0:4], bw[4:8], bw[8:12], bw[12:16]
+    piv, ch = iw[:n], iw[n:n + 4]
     any_frozen = False
     for c in range(4):
         frun_out[c] = frun[c] + 1.0 if (np.isfinite(y[c]) and y[c] == y_last[c]) else 0.0
@@ -1533,15 +1614,10 @@ def kf_step_into(cfg, mem, y, u, out):
         any_frozen = any_frozen or frozen[c]
 
     # ---- time update (eq. 104; E22): z^- by RK4 at theta, P^- = Phi P Phi^T + Qn
-    zp = np.empty(n)
-    Pp = np.empty((n, n))
-    work = np.empty((n, n))
-    work2 = np.empty((n, n))
     if first:
         zp[:] = z_last
         Pp[:, :] = P_last
     else:
-        th = np.empty(9)
         if npar:
             if blind > 0:  # blind: the model at theta_c
                 _garrote_into(z_last[t0:t0 + 9], P_last, t0, th_nom, k_sig, th)
@@ -1549,37 +1625,29 @@ def kf_step_into(cfg, mem, y, u, out):
                 th[:] = z_last[t0:t0 + 9]
         else:
             th[:] = th_nom
-        force = np.empty(4)
         for i in range(4):
             force[i] = u[i] + (z_last[8 + i] if nd else 0.0)
-        F = np.zeros((n, n))
-        Bx = np.zeros((8, 4))
+        F[:, :] = 0.0
+        Bx[:, :] = 0.0
         _jacobians_into(z_last, force, _ZERO4, th, g, F, Bx)
         if nd:  # dx'/dd = g(x)
             for r in range(1, 8, 2):
                 for j in range(N_DIST):
                     F[r, 8 + j] = Bx[r, j]
         if npar:  # dx'/dtheta = [0; -M^-1 Y(q, v, q'')]
-            J = np.empty((4, N_THETA))
-            _dqdd_dtheta_into(z_last, force, _ZERO4, th, g, J, np.empty((4, N_THETA)), np.empty(4),
-                              np.empty(4))
+            _dqdd_dtheta_into(z_last, force, _ZERO4, th, g, J, Jy, Jv, Ja)
             for i in range(4):
                 for k in range(N_THETA):
                     F[2 * i + 1, t0 + k] = J[i, k]
-        if np.all(np.isfinite(F)) and np.all(np.isfinite(P_last)):
+        if _all_finite(F) and _all_finite(P_last):
             _propagate_into(P_last, F, Qn, Ts, Pp, work, work2)
         else:  # dense, so that NaN and Inf propagate as in numpy
             _covariance_update_into(P_last, F, Qn, Ts, Pp, work, work2)
         zp[:] = z_last
-        rk = np.empty((5, 8))
         _rk4_into(z_last, force, _ZERO4, th, g, Ts, zp, rk[0], rk[1], rk[2], rk[3], rk[4])
 
     # ---- screen: finite, not frozen, inside the gate (or resynced); NIS of the used channels
-    fin = np.empty(4, np.bool_)
-    use = np.empty(4, np.bool_)
-    gated = np.empty(4, np.bool_)
-    nu = np.zeros(4)
-    ch = np.empty(4, np.int64)
+    nu[:] = 0.0
     m = 0
     any_rejected, all_rejected, any_gated, any_resync = False, True, False, False
     for c in range(4):
@@ -1597,16 +1665,11 @@ def kf_step_into(cfg, mem, y, u, out):
         if use[c]:
             ch[m] = c
             m += 1
-    Su = np.empty((4, 4))
     for a in range(m):
         for b in range(m):
             Su[a, b] = Pp[2 * ch[a], 2 * ch[b]] + Rn[ch[a], ch[b]]
-    LU = np.empty((4, 4))
-    piv = np.empty(n, np.int64)
-    row = np.empty(n)
     nis = 0.0
     if m > 0:
-        xs = np.empty(4)
         for a in range(m):
             xs[a] = nu[ch[a]]
         if _small_lu_solve(Su, xs, m, LU, piv, row):
@@ -1626,7 +1689,6 @@ def kf_step_into(cfg, mem, y, u, out):
                 if not abs(zp[2 * i + 1]) < rest_speed:
                     rest = False
         # K0 = P^- C^T S^-1: solve S X = C P^- (m x n), K0 = X^T
-        X = np.empty((4, n))
         if not _lu_inplace_m(Su, LU, m, piv, row):
             reset = True
         else:
@@ -1636,7 +1698,6 @@ def kf_step_into(cfg, mem, y, u, out):
                 _lu_solve_inplace(LU[:m, :m], piv[:m], row[:m])
                 for a in range(m):
                     X[a, j] = row[a]
-            K0 = np.empty((n, 4))
             for i in range(n):
                 for a in range(m):
                     K0[i, a] = X[a, i]
@@ -1660,7 +1721,6 @@ def kf_step_into(cfg, mem, y, u, out):
                     r = 2 * ch[a]
                     for j in range(n):
                         T[i, j] -= c * Pp[r, j]
-            K0T = np.empty((4, n))
             for a in range(m):
                 for j in range(n):
                     K0T[a, j] = K0[j, a]
@@ -1678,9 +1738,7 @@ def kf_step_into(cfg, mem, y, u, out):
             Kg = K0
             Pn = P0m
             if theta > 0:
-                Pn_buf = np.empty((n, n))
-                Kg_buf = np.empty((n, 4))
-                theta_ok, fine = _hinf_correction(P0m, K0, m, W, theta, Pn_buf, Kg_buf, piv, row)
+                theta_ok, fine = _hinf_correction(P0m, K0, m, W, theta, Pn_buf, Kg_buf, piv, row, hw, TW)
                 if not fine:
                     reset = True  # numpy's inv of P0 raises: the step resets
                 elif theta_ok:
@@ -1697,7 +1755,6 @@ def kf_step_into(cfg, mem, y, u, out):
                     for j in range(n):
                         P[i, j] = 0.5 * (Pn[i, j] + Pn[j, i])
                 if npar:  # bounds and plausibility, else the prior's theta (HinfKalmanFilter._project)
-                    tc = np.empty(9)
                     for i in range(N_THETA):
                         v = z[t0 + i]  # np.clip: NaN stays NaN
                         if v < lo[i]:
@@ -1708,7 +1765,7 @@ def kf_step_into(cfg, mem, y, u, out):
                     if np.isnan(tc[0]) or np.isnan(tc[1]) or np.isnan(tc[2]) or np.isnan(tc[4]):
                         reset = True  # numpy's eigvalsh of M raises on NaN: the step resets
                     else:
-                        if not plausible(tc):
+                        if not _plausible_into(tc, M3, L3):
                             tc[:] = zp[t0:t0 + 9]
                         for i in range(N_THETA):
                             if tc[i] != z[t0 + i]:
@@ -1719,9 +1776,9 @@ def kf_step_into(cfg, mem, y, u, out):
         P[:, :] = Pp
 
     if not reset:
-        reset = not (np.all(np.isfinite(z)) and np.all(np.isfinite(P)))
+        reset = not (_all_finite(z) and _all_finite(P))
     if reset:  # restart from the measured positions with P0 and the nominal parameters
-        if np.all(np.isfinite(z_last)):
+        if _all_finite(z_last):
             z[:] = z_last
         else:
             z[:] = 0.0
@@ -1756,7 +1813,7 @@ def kf_step_into(cfg, mem, y, u, out):
 
 
 @njit(**_JIT)
-def _hinf_correction(P0, K0, m, W, theta, P_out, K_out, piv, row):
+def _hinf_correction(P0, K0, m, W, theta, P_out, K_out, piv, row, hw, TW):
     """P = (P0^-1 - theta W)^-1 = G P0 and K = G K0 with G = (I - theta P0 W)^-1 (eq. 103),
     for W zero outside the 8 x 8 state block (as the filter's): then I - theta P0 W is block
     lower triangular and G = [[G8, 0], [theta P0_r8 W8 G8, I]], G8 = (I - theta P0_88 W8)^-1.
@@ -1766,17 +1823,14 @@ def _hinf_correction(P0, K0, m, W, theta, P_out, K_out, piv, row):
     Cholesky of the symmetrized inverse of the full P0 (the same decision but within rounding
     of the boundary). Returns (theta_ok, fine): fine False where P0_88 is exactly singular
     (the numpy path's inv raises), theta_ok False where the check fails or G8 is singular
-    (the numpy path then keeps K0, P0)."""
+    (the numpy path then keeps K0, P0). hw: work (5, 8, 8); TW: work (n, 8)."""
     n = P0.shape[0]
-    info = np.empty((8, 8))
-    LU = np.empty((8, 8))
-    P88 = np.empty((8, 8))
+    info, LU, P88, WL, Gm = hw[0], hw[1], hw[2], hw[3], hw[4]
     for i in range(8):
         for j in range(8):
             P88[i, j] = P0[i, j]
     if _cholesky_ok(P88, LU):
         # P88 = L L^T > 0: P88^-1 - theta W8 > 0 iff I - theta L^T W8 L > 0 (congruence by L)
-        WL = np.empty((8, 8))
         for i in range(8):
             for j in range(8):
                 s = 0.0
@@ -1806,14 +1860,13 @@ def _hinf_correction(P0, K0, m, W, theta, P_out, K_out, piv, row):
                 info[j, i] = v
         if not _cholesky_ok(info, LU):
             return False, True
-    TW = np.empty((n, 8))  # theta P0[:, :8] W8
+    # TW = theta P0[:, :8] W8
     for i in range(n):
         for j in range(8):
             s = 0.0
             for k in range(8):
                 s += (theta * P0[i, k]) * W[k, j]
             TW[i, j] = s
-    Gm = np.empty((8, 8))
     for i in range(8):
         for j in range(8):
             Gm[i, j] = (1.0 if i == j else 0.0) - TW[i, j]
