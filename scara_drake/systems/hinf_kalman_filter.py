@@ -3,6 +3,8 @@ augmented with the robot's parameters (through the regressor) and with disturban
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 from pydrake.common.containers import namedview
 from pydrake.common.value import AbstractValue
@@ -218,8 +220,10 @@ class HinfKalmanFilter(LeafSystem):
             from scara_drake import kernels as K
 
             self._kcfg, self._kstep, self._msize = K.kf_config(self), K.kf_step_into, offset
-            calcs = (None, self._x_hat_kernel, self._theta_hat_kernel, self._d_hat_kernel, self._update_kernel,
-                     self._estimate_kernel)
+            edges = np.cumsum([0, *self.posterior_parts().values()])
+            self._parts = {name: slice(a, b) for name, a, b in zip(self.posterior_parts(), edges[:-1], edges[1:])}
+            part = {name: functools.partial(self._posterior_part, name) for name in ESTIMATE_PARTS}
+            calcs = (None, part["x_hat"], part["theta_hat"], part["d_hat"], self._update_kernel, self._estimate_kernel)
         else:
             calcs = (self._calc_estimate, self._calc_x_hat, self._calc_theta_hat, self._calc_d_hat, self._update,
                      self._calc_estimate_port)
@@ -479,21 +483,12 @@ class HinfKalmanFilter(LeafSystem):
         the head of the stored memory, ``memory_rest`` the remainder of it."""
         return {"x_hat": 8, "memory_rest": self._msize - 8, "theta_hat": 9, "d_hat": 4}
 
-    def _x_hat_kernel(self, context, output):
-        output.SetFromVector(self._posterior.Eval(context)[:8])
-
-    def _theta_hat_kernel(self, context, output):
-        m = self._msize
-        output.SetFromVector(self._posterior.Eval(context)[m:m + 9])
-
-    def _d_hat_kernel(self, context, output):
-        m = self._msize + 9
-        output.SetFromVector(self._posterior.Eval(context)[m:m + 4])
+    def _posterior_part(self, name, context, output):
+        output.SetFromVector(self._posterior.Eval(context)[self._parts[name]])
 
     def _estimate_kernel(self, context, output):
-        out, m = self._posterior.Eval(context), self._msize
-        value = output.get_mutable_value()
-        value[:8], value[8:] = out[:8], out[m:m + 13]
+        out = self._posterior.Eval(context)
+        output.get_mutable_value()[:] = np.concatenate([out[self._parts[name]] for name in ESTIMATE_PARTS])
 
     def _update_kernel(self, context, discrete_state):
         discrete_state.set_value(0, self._posterior.Eval(context)[:self._msize])
