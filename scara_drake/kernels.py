@@ -2048,6 +2048,17 @@ def riccati_solve(solver, A, B, P_guess=None, method=LYAP_AUTO):
 
 # ============================================================================ controller
 @njit(**_JIT)
+def _reference_midpoint_into(x_ref, a_ref, a_prev, h, q, v, a):
+    """The reference h ahead (HeldTorqueController.midpoint, h = Ts/2) into q, v, a (4 each):
+    q_d + h v_d + h^2/2 a_ref, v_d + h a_ref, a_ref + (a_ref - a_prev) / 2."""
+    hh = 0.5 * h * h
+    for i in range(4):
+        q[i] = x_ref[2 * i] + h * x_ref[2 * i + 1] + hh * a_ref[i]
+        v[i] = x_ref[2 * i + 1] + h * a_ref[i]
+        a[i] = a_ref[i] + 0.5 * (a_ref[i] - a_prev[i])
+
+
+@njit(**_JIT)
 def feedforward(x_ref, a_ref, a_prev, theta, g, Ts, midpoint):
     """NonlinearHinfController.feedforward: u_ref = M(q_d) q_d'' + C + G + d~ at the
     reference, extrapolated to t_k + Ts/2 when ``midpoint`` (a_prev: the last a_ref)."""
@@ -2055,12 +2066,7 @@ def feedforward(x_ref, a_ref, a_prev, theta, g, Ts, midpoint):
     v = np.empty(4)
     a = np.empty(4)
     if midpoint:
-        h = 0.5 * Ts
-        hh = 0.5 * h * h
-        for i in range(4):
-            q[i] = x_ref[2 * i] + h * x_ref[2 * i + 1] + hh * a_ref[i]
-            v[i] = x_ref[2 * i + 1] + h * a_ref[i]
-            a[i] = a_ref[i] + 0.5 * (a_ref[i] - a_prev[i])
+        _reference_midpoint_into(x_ref, a_ref, a_prev, 0.5 * Ts, q, v, a)
     else:
         for i in range(4):
             q[i] = x_ref[2 * i]
@@ -2359,9 +2365,7 @@ def acceleration_law_step(cfg, x_hat, x_ref, a_ref, theta, d_hat, u, V, mem):
         for i in range(4):
             q[i] = x_hat[2 * i] + h * x_hat[2 * i + 1]
             v[i] = x_hat[2 * i + 1] + h * acc[i]
-            qd[i] = x_ref[2 * i] + h * x_ref[2 * i + 1] + 0.5 * h * h * a_ref[i]
-            vd[i] = x_ref[2 * i + 1] + h * a_ref[i]
-            a[i] = a_ref[i] + 0.5 * (a_ref[i] - mem[i])
+        _reference_midpoint_into(x_ref, a_ref, mem[0:4], h, qd, vd, a)
     cmd = np.empty(4)
     Vn = 0.0
     if kind == LAW_COMPUTED_TORQUE:
