@@ -31,6 +31,7 @@ from collections import deque
 
 from scara_drake.errors import ConfigError, ScaraError, SchedulerError, SweepError
 from scara_drake.experiments import run_one
+from scara_drake.numbers import is_integer_in
 from scara_drake.progress import Progress
 from scara_drake.threads import pin_blas_threads
 
@@ -230,7 +231,7 @@ def run_all(specs, cache=None, jobs: int = 1, scheduler: str | None = None, prog
     tqdm bar on standard error (None: only on a terminal). Raises SweepError (a ScaraError)
     naming the runs that failed on their input, RuntimeError if any failed otherwise (a bug),
     after storing every run that succeeded. KeyboardInterrupt ends the workers first."""
-    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
+    if not is_integer_in(jobs, 1):
         raise ConfigError(f"jobs = {jobs!r}: must be an integer >= 1")
     specs = list(specs)
     # keys are computed once: they hash the source, which may change while a long sweep runs

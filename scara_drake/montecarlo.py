@@ -20,6 +20,7 @@ from scara_drake.errors import ConfigError
 from scara_drake.executor import run_all
 from scara_drake.experiments import Run
 from scara_drake.io import atomic_write_json, atomic_write_text, ensure_writable_dir
+from scara_drake.numbers import is_integer_in
 from scara_drake.scenario import Scenario
 
 MASS_RANGE = (0.4, 1.6)
@@ -61,7 +62,7 @@ def plan(runs: int, seed: int = 0, variant: str = "hinf", reference: str = "setp
     """The runs of a study: ``base`` (default: the reference with the controller, duration and
     noise given) on ``runs`` perturbed robots (1..MAX_RUNS). ``progress`` (a
     :class:`~scara_drake.progress.Progress`) advances once per planned run."""
-    if isinstance(runs, bool) or not isinstance(runs, int) or not 1 <= runs <= MAX_RUNS:
+    if not is_integer_in(runs, 1, MAX_RUNS):
         raise ConfigError(f"runs = {runs!r}: must be an integer within [1, {MAX_RUNS}]")
     registry.get(variant)
     if base is None:

@@ -32,6 +32,12 @@ MAX_LOG_EVERY = 10**6
 MAX_CYCLES = 1000
 
 
+def is_integer_in(value, lo: int, hi: int | None = None) -> bool:
+    """``value`` is an int (a bool is not) within [lo, hi] (no upper bound when hi is None):
+    the test of the integer fields whose own error names them."""
+    return isinstance(value, int) and not isinstance(value, bool) and lo <= value and (hi is None or value <= hi)
+
+
 def _format(value) -> str:
     return f"{value:g}" if isinstance(value, float) else str(value)
 

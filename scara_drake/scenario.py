@@ -49,6 +49,7 @@ from scara_drake.numbers import (
     MAX_SCALE,
     MAX_SEED,
     TS_RANGE,
+    is_integer_in,
 )
 from scara_drake.parameters import ScaraParameters
 
@@ -271,7 +272,7 @@ class Scenario(_Frozen):
                 bad("reference.payload_kg", t.payload_kg, f"must be within [0, {MAX_PAYLOAD_KG:g}] kg")
             if t.elbow not in ("auto", "up", "down"):
                 bad("reference.elbow", t.elbow, "choose one of auto, up, down")
-            if isinstance(t.cycles, bool) or not isinstance(t.cycles, int) or not 1 <= t.cycles <= MAX_CYCLES:
+            if not is_integer_in(t.cycles, 1, MAX_CYCLES):
                 bad("reference.cycles", t.cycles, f"must be an integer in [1, {MAX_CYCLES}]")
         elif not isinstance(self.reference, str) or not self.reference.strip():
             bad("reference", self.reference, "a setpoint name (setpoint1..setpoint8), a CSV file or a task mapping")
@@ -288,12 +289,11 @@ class Scenario(_Frozen):
             bad("Ts", self.Ts, f"the sampling period must be within [{TS_RANGE[0]:g}, {TS_RANGE[1]:g}] s")
         if self.duration_s is not None and self.Ts > self.duration_s:
             bad("Ts", self.Ts, f"must not exceed duration_s = {self.duration_s:g} s")
-        if (isinstance(self.log_every, bool) or not isinstance(self.log_every, int)
-                or not 1 <= self.log_every <= MAX_LOG_EVERY):
+        if not is_integer_in(self.log_every, 1, MAX_LOG_EVERY):
             bad("log_every", self.log_every, f"must be an integer in [1, {MAX_LOG_EVERY}] (keep every n-th sample)")
         if not (_finite(self.noise_std) and 0 <= self.noise_std <= 1.0):
             bad("noise_std", self.noise_std, "must be finite, >= 0 and <= 1 (rad or m)")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed <= MAX_SEED:
+        if not is_integer_in(self.seed, 0, MAX_SEED):
             bad("seed", self.seed, f"must be an integer in [0, {MAX_SEED}]")
         e = self.estimator
         if e.disturbance is not None and e.disturbance not in DISTURBANCE_MODELS:
@@ -304,7 +304,7 @@ class Scenario(_Frozen):
             bad("estimator.R", e.R, "the measurement variance must be finite and > 0")
         if not (_finite(e.gate) and e.gate > 0):
             bad("estimator.gate", e.gate, "the innovation gate (standard deviations) must be finite and > 0")
-        if isinstance(e.resync_after, bool) or not isinstance(e.resync_after, int) or e.resync_after < 1:
+        if not is_integer_in(e.resync_after, 1):
             bad("estimator.resync_after", e.resync_after, "must be an integer >= 1")
         if not (_finite(e.payload_prior_kg) and 0 <= e.payload_prior_kg <= MAX_PAYLOAD_KG):
             bad("estimator.payload_prior_kg", e.payload_prior_kg, f"must be within [0, {MAX_PAYLOAD_KG:g}] kg")

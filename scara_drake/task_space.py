@@ -86,7 +86,7 @@ from pydrake.trajectories import PiecewisePolynomial
 from scara_drake.errors import ScaraError, UnreachableError
 from scara_drake.kinematics import ELBOWS, ScaraKinematics
 from scara_drake.model import ScaraModel
-from scara_drake.numbers import MAX_CYCLES
+from scara_drake.numbers import MAX_CYCLES, is_integer_in
 from scara_drake.parameters import ModelStructureError, ScaraParameters, default_urdf_path
 from scara_drake.plant import scara_joints
 from scara_drake.reference import Trajectory
@@ -1132,11 +1132,13 @@ ADEPT_HEIGHT_M = 0.025
 #: 81..89 deg with elbow up, far from the stretched arm and from theta2's 150 deg limit;
 #: theta1 -61..-19 deg, inside +-105 deg)
 ADEPT_START_XY = (0.40, -0.1525)
+
+
 def repeat_path(path: TaskPath, cycles: int) -> TaskPath:
     """``path`` driven ``cycles`` times in a row: its waypoints after the first appended
     again (a repetition starts where the last one ended, without the first waypoint's
     dwell). Only a closed path repeats: it must end where it starts (pose and yaw)."""
-    if isinstance(cycles, bool) or not isinstance(cycles, int) or not 1 <= cycles <= MAX_CYCLES:
+    if not is_integer_in(cycles, 1, MAX_CYCLES):
         raise WaypointError(f"cycles = {cycles!r}: must be an integer in [1, {MAX_CYCLES}]")
     if cycles == 1:
         return path
@@ -1146,8 +1148,6 @@ def repeat_path(path: TaskPath, cycles: int) -> TaskPath:
                             f"{tuple(round(float(v), 6) for v in last.p)} must be the first "
                             f"{tuple(round(float(v), 6) for v in first.p)}, with the same yaw)")
     return TaskPath(path.waypoints + path.waypoints[1:] * (cycles - 1), name=path.name)
-
-
 
 
 def adept_cycle_path(distance_m: float = ADEPT_DISTANCE_M, height_m: float = ADEPT_HEIGHT_M,
