@@ -18,8 +18,8 @@ import errno
 import io
 import json
 import os
+import secrets
 import stat
-import tempfile
 from pathlib import Path
 
 from scara_drake.errors import ConfigError, ScaraError
@@ -148,13 +148,21 @@ def atomic_write_bytes(path, data: bytes) -> Path:
     fd = None
     tmp = None
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+        # named before it exists (mkstemp returns the name only after creating the file, so an
+        # interrupt in between left it behind): whatever interrupts, the finally removes it
+        while True:
+            tmp = str(target.parent / f".{target.name}.{secrets.token_hex(6)}.tmp")
+            try:
+                fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+                break
+            except FileExistsError:
+                tmp = None  # another writer's: not ours to remove
         with os.fdopen(fd, "wb") as fh:
             fd = None
             fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp makes 0600; results are meant to be shared
+        os.chmod(tmp, 0o644)  # created 0600 (as mkstemp does); results are meant to be shared
         os.replace(tmp, target)
         tmp = None
     except OSError as err:

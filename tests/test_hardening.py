@@ -377,6 +377,27 @@ def test_a_link_to_a_regular_file_is_written_through(tmp_path):
     assert link.is_symlink() and target.read_text() == "new" and leftovers(tmp_path) == []
 
 
+def test_an_interrupt_as_the_temporary_file_appears_leaves_nothing(tmp_path, monkeypatch):
+    """Ctrl-C between the temporary file's creation and the return of its name (inside
+    tempfile.mkstemp) left a .tmp in a sweep's cache (seen once in CI: the interrupt test
+    below)."""
+    from scara_drake.io import atomic_write_text
+
+    real_open, fds = os.open, []
+
+    def open_then_interrupt(*args, **kwargs):
+        fds.append(real_open(*args, **kwargs))  # the file exists; its descriptor is never returned
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(os, "open", open_then_interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        atomic_write_text(tmp_path / "metrics.json", "{}")
+    monkeypatch.undo()
+    for fd in fds:
+        os.close(fd)
+    assert len(fds) == 1 and list(tmp_path.iterdir()) == []
+
+
 def test_disk_full_is_one_line_naming_the_file_and_leaves_nothing(tmp_path, cli, monkeypatch):
     import scara_drake.io as sio
 
