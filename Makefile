@@ -6,7 +6,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test lint check-model clean
+.PHONY: demo test lint check-model clean kernels
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -16,11 +16,16 @@ $(STAMP): pyproject.toml | $(BIN)/python
 	$(BIN)/python -m pip install --quiet -e ".[dev]"
 	touch $(STAMP)
 
-demo: $(STAMP)
+# the per-sample kernels compiled ahead of time (scara_drake/compiled.py; a no-op when the
+# module of the current sources exists); without a C compiler numba's JIT kernels run instead
+kernels: $(STAMP)
+	$(BIN)/scara-drake build-kernels || echo "make: the kernels are not compiled ahead of time; numba's JIT kernels will run"
+
+demo: kernels
 	$(BIN)/scara-drake check-model --states 50
 	$(BIN)/scara-drake simulate --controller hinf --reference setpoint3 --out out/demo
 
-test: $(STAMP)
+test: kernels
 	MPLBACKEND=Agg $(BIN)/python -m pytest -q
 
 lint: $(STAMP)

@@ -42,7 +42,9 @@ held-torque guard), and :class:`ControllerKernel` around them with the Python de
 Numba's dispatch costs ~50 ns per array argument, so the constants are packed in one vector
 and the results written into the caller's arrays. Importing this module compiles nothing;
 each kernel is compiled, or loaded from the on-disk cache, on its first call (``warm_up()``
-does all the hot-path ones). Numba's cache is per source file and does not notice a change
+does all the hot-path ones), and numba itself is imported then (:mod:`scara_drake.jit`), so
+a process that runs the ahead-of-time compiled hot path (:mod:`scara_drake.compiled`) uses
+the layouts and helpers here without numba. Numba's cache is per source file and does not notice a change
 in another file, so every kernel and everything it calls lives in this one file.
 """
 
@@ -51,7 +53,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+
+from scara_drake.jit import njit  # numba.njit, imported on a kernel's first call (jit.py)
 
 _JIT = dict(cache=True, nogil=True, error_model="numpy")
 
@@ -2260,10 +2263,14 @@ class ControllerKernel:
     NonlinearHinfController._solve (validation, the scipy solver, the rho back-off), with
     ``solver.stats`` and the counters updated as the numpy path does."""
 
-    def __init__(self, ctrl, method=None):
+    def __init__(self, ctrl, method=None, hot=None):
+        from scara_drake.compiled import hot_path
+
         self.ctrl = ctrl
         self.method = method
         self.scratch = np.zeros(CTRL_SCRATCH)
+        hot = hot if hot is not None else hot_path()  # compiled ahead of time, else numba's
+        self._step, self._output = hot.controller_step_inplace, hot.controller_output_inplace
         self.refresh()
 
     def refresh(self) -> None:
@@ -2278,7 +2285,7 @@ class ControllerKernel:
         s = self.ctrl.solver
         if s.LLt_rho2 is not self._llt or s.warm_start != self._warm or s.stats is not self.stats:
             self.refresh()
-        status = controller_step_inplace(self.cfg, x_hat, x_ref, a_ref, theta, d_hat, u, V, mem, self.scratch)
+        status = self._step(self.cfg, x_hat, x_ref, a_ref, theta, d_hat, u, V, mem, self.scratch)
         if status == RICCATI_ACCEPTED:
             self.stats["newton"] += 1
             self.stats["newton_iterations"] += int(self.scratch[160])
@@ -2317,7 +2324,7 @@ class ControllerKernel:
         else:
             mem[9:41] = s.gain(B, P).ravel()
             mem[41:105] = P.ravel()
-        controller_output_inplace(self.cfg, x_hat, x_ref, a_ref, theta, d_hat, u, V, mem)
+        self._output(self.cfg, x_hat, x_ref, a_ref, theta, d_hat, u, V, mem)
 
 
 # ============================================================================ acceleration laws

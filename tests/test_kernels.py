@@ -773,13 +773,15 @@ def test_closed_loop_with_kernels_equals_the_numpy_loop(controller, monkeypatch)
 
 # ------------------------------------------------------------------------------ import and cache
 def test_import_compiles_nothing_and_the_cache_is_used():
-    """Importing the module defines the kernels and does no other work (no compilation, no
-    scipy.linalg, no pydrake); a fresh process loads a kernel from the on-disk
-    cache instead of compiling it."""
+    """Importing the module defines the kernels and does no other work (no numba until a
+    kernel is used: scara_drake/jit.py; no compilation, no scipy.linalg, no pydrake); a fresh
+    process loads a kernel from the on-disk cache instead of compiling it."""
     code = (
         "import sys\n"
         "import scara_drake.kernels as k\n"
+        "assert 'numba' not in sys.modules and k.kf_config and k.ControllerKernel\n"
         "assert all(not f.signatures for f in vars(k).values() if hasattr(f, 'signatures'))\n"
+        "assert 'numba' in sys.modules\n"
         "assert 'scipy.linalg' not in sys.modules and 'pydrake' not in sys.modules\n"
         "import numpy as np\n"
         "k.xdot(np.zeros(8), np.zeros(4), np.ones(9), 9.81)\n"

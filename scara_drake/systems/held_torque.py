@@ -136,7 +136,8 @@ class HeldTorqueController(LeafSystem):
         self._zero4 = np.zeros(4)  # writeable, as the ports' values (one numba specialization)
 
     def _enable_law_kernel(self, law_class, kind, gain1, gain2) -> None:
-        """Compute every update with :func:`scara_drake.kernels.acceleration_law_step` when the
+        """Compute every update with :func:`scara_drake.kernels.acceleration_law_step` (compiled
+        ahead of time when built, :func:`scara_drake.compiled.hot_path`) when the
         kernels are in use (:func:`scara_drake.fastpath.use_kernels` of the ``kernels`` option)
         and the update is the plain one of ``law_class``: this system is a ``law_class`` itself
         (a subclass may change any step of the law), every input actuated. Else the numpy path."""
@@ -147,8 +148,10 @@ class HeldTorqueController(LeafSystem):
             from functools import partial
 
             from scara_drake import kernels as K
+            from scara_drake.compiled import hot_path
 
-            self._use_kernel(partial(K.acceleration_law_step, K.acceleration_law_config(self, kind, gain1, gain2)))
+            config = K.acceleration_law_config(self, kind, gain1, gain2)
+            self._use_kernel(partial(hot_path().acceleration_law_step, config))
 
     # ---------------------------------------------------------------- the law
     def control(self, x_hat, x_ref, a_ref, model=None):  # pragma: no cover - interface

@@ -218,8 +218,9 @@ class HinfKalmanFilter(LeafSystem):
         self.kernels = use_kernels(kernels)
         if self.kernels:  # one kernel call per sample, into the value of the ``posterior`` port
             from scara_drake import kernels as K
+            from scara_drake.compiled import hot_path
 
-            self._kcfg, self._kstep, self._msize = K.kf_config(self), K.kf_step_into, offset
+            self._kcfg, self._kstep, self._msize = K.kf_config(self), hot_path().kf_step_into, offset
             edges = np.cumsum([0, *self.posterior_parts().values()])
             self._parts = {name: slice(a, b) for name, a, b in zip(self.posterior_parts(), edges[:-1], edges[1:])}
             part = {name: functools.partial(self._posterior_part, name) for name in ESTIMATE_PARTS}
