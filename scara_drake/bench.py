@@ -10,7 +10,9 @@
 2. per sample, the numba kernels the LeafSystems call: the filter, the controller, both;
 3. closed-loop speed: simulated seconds per wall second of 10 s runs at 1 kHz, beside the
    plant alone (the station driven by recorded torques) measured in the same run;
-4. sweep scaling: wall time of ``reproduce --quick`` with 1 and 2 workers.
+4. sweep scaling: wall time of ``reproduce --quick`` with 1 and 2 workers;
+5. start-up and memory: ``--help`` of the CLI and of every subcommand (fresh processes), and
+   the peak memory of a 120 s ``simulate`` with figures.
 
 The CLI pins BLAS to one thread before numpy loads (:mod:`scara_drake.threads`); the JSON
 records the variables as the run saw them.
@@ -19,8 +21,12 @@ records the variables as the run saw them.
 from __future__ import annotations
 
 import json
+import os
 import platform
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -28,7 +34,7 @@ from scara_drake.threads import blas_threads
 
 TARGETS = {"update_median_us": 30.0, "update_p99_us": 100.0, "kf_plus_controller_median_us": 40.0,
            "loop_realtime_factor": 10.0, "other_loops_realtime_factor": 15.0, "loop_over_plant": 0.4,
-           "speedup_vs_naive": 15.0}
+           "speedup_vs_naive": 15.0, "help_s": 0.25, "simulate_peak_mib": 300.0}
 
 
 def _timed(fn, items, repeat=1):
@@ -259,16 +265,58 @@ def bench_sweep():
     return rows
 
 
+def _cli(*args) -> list:
+    return [sys.executable, "-m", "scara_drake", *map(str, args)]
+
+
+def bench_startup(repeats: int = 3) -> dict:
+    """Wall time of ``scara-drake --help`` and of each subcommand's ``--help``, each the
+    fastest of ``repeats`` fresh processes (what a user waits for at the prompt)."""
+    from scara_drake.cli import COMMANDS
+
+    rows = {}
+    for command in ("", *(name.replace("_", "-") for name in COMMANDS)):
+        walls = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            subprocess.run(_cli(*([command] if command else []), "--help"), check=True, stdout=subprocess.DEVNULL)
+            walls.append(time.perf_counter() - t0)
+        rows[f"scara-drake {command} --help".replace("  ", " ")] = {"wall_s": min(walls)}
+    return rows
+
+
+#: the run whose peak memory is measured (issue #13: <= 300 MiB)
+MEMORY_RUN = ("simulate", "--scenario", "setpoint3", "--duration", "120")
+
+
+def bench_memory() -> dict:
+    """Peak resident memory of ``scara-drake simulate --scenario setpoint3 --duration 120``
+    with its figures, in a fresh process (the kernels as that process finds them)."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as out:
+        t0 = time.perf_counter()
+        proc = subprocess.Popen(_cli(*MEMORY_RUN, "--out", out), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        _, status, usage = os.wait4(proc.pid, 0)
+        wall = time.perf_counter() - t0
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        if proc.returncode != 0:
+            raise RuntimeError(f"{' '.join(MEMORY_RUN)} failed ({proc.returncode}): {proc.stderr.read().decode()}")
+        figures = len(list(Path(out).glob("*.png")))
+    return {"command": "scara-drake " + " ".join(MEMORY_RUN), "peak_mib": usage.ru_maxrss / 1024.0,
+            "wall_s": wall, "figures": figures}
+
+
 def run(quick: bool = False, progress=None) -> dict:
     """All the measurements. ``progress`` receives a line as each stage starts (with the
     elapsed time and the ETA); on a terminal a tqdm bar shows the stages too."""
     from scara_drake.progress import Progress
 
     stages = ["controller update", "per-sample kernels", "closed loop"] + (
-        [] if quick else ["sweep scaling (reproduce --quick)"])
+        [] if quick else ["sweep scaling (reproduce --quick)"]) + ["start-up", "memory"]
     # rough shares of the wall time, measured on the 2-core machine: the ETA's weights
     weights = {"controller update": 1.0, "per-sample kernels": 0.5, "closed loop": 2.0,
-               "sweep scaling (reproduce --quick)": 6.0}
+               "sweep scaling (reproduce --quick)": 6.0, "start-up": 0.3, "memory": 1.5}
     meter = Progress(sum(weights[s] for s in stages), desc="bench", unit="stage", lines=progress)
 
     def stage(name):
@@ -293,6 +341,12 @@ def run(quick: bool = False, progress=None) -> dict:
             stage("sweep scaling (reproduce --quick)")
             sweep = bench_sweep()
             meter.advance(weights["sweep scaling (reproduce --quick)"])
+        stage("start-up")
+        startup = bench_startup(repeats=1 if quick else 3)
+        meter.advance(weights["start-up"])
+        stage("memory")
+        memory = bench_memory()
+        meter.advance(weights["memory"])
     finally:
         meter.close()
     hinf = loop.get("H-inf + KF", {})
@@ -300,14 +354,18 @@ def run(quick: bool = False, progress=None) -> dict:
     ctrl = per_sample.get("controller: ControllerKernel.step (kernel)", {})
     both = per_sample.get("filter + controller (kernels; sum)", {})
     others = [loop[k]["realtime_factor"] for k in ("flatness + KF", "computed torque + KF")]
+    from scara_drake.compiled import hot_path
+
     results = {
         "machine": {"python": platform.python_version(), "processor": platform.processor() or platform.machine(),
-                    "blas_threads": blas_threads()},
+                    "blas_threads": blas_threads(), "kernels": hot_path().origin},
         "controller_update": update,
         "per_sample": per_sample,
         "fast_path_max_relative_gain_error": worst,
         "closed_loop": loop,
         "sweep": sweep,
+        "startup": startup,
+        "memory": memory,
         "ratios": {
             "speedup_vs_naive": naive["median_us"] / fast["median_us"],
             "speedup_vs_reference": update["reference: analytic Jacobian + scipy CARE (validated)"]["median_us"]
@@ -326,6 +384,8 @@ def run(quick: bool = False, progress=None) -> dict:
         "other_loops_realtime_factor": min(others) >= TARGETS["other_loops_realtime_factor"],
         "loop_over_plant": results["ratios"]["loop_over_plant"] >= TARGETS["loop_over_plant"],
         "speedup_vs_naive": results["ratios"]["speedup_vs_naive"] >= TARGETS["speedup_vs_naive"],
+        "help_s": max(row["wall_s"] for row in startup.values()) <= TARGETS["help_s"],
+        "simulate_peak_mib": memory["peak_mib"] <= TARGETS["simulate_peak_mib"],
     }
     return results
 
@@ -343,7 +403,8 @@ def format_table(results: dict) -> str:
     worst = results["fast_path_max_relative_gain_error"]
     lines.append(f"fast path: max relative gain error vs the reference path {worst:.1e}")
     lines.append("")
-    lines.append("per 1 ms sample, timed outside Drake along a recorded setpoint5 run (numba kernels)")
+    lines.append("per 1 ms sample, timed outside Drake along a recorded setpoint5 run (kernels: "
+                 f"{results['machine']['kernels']})")
     lines.append(f"{'step':<64}{'median us':>11}{'p99 us':>10}{'n':>7}")
     for name, row in results["per_sample"].items():
         if "skipped" in row:
@@ -369,6 +430,14 @@ def format_table(results: dict) -> str:
             lines.append(f"reproduce --quick ({', '.join(SWEEP_VARIANTS)}, 20 runs), {name}: {row['wall_s']:.1f} s"
                          if isinstance(row, dict) else f"reproduce --quick speedup 1 -> 2 workers: {row:.2f}x")
     lines.append("")
+    slowest_help = max(results["startup"].items(), key=lambda kv: kv[1]["wall_s"])
+    fastest_help = min(results["startup"].items(), key=lambda kv: kv[1]["wall_s"])
+    lines.append(f"start-up: {len(results['startup'])} --help commands, {fastest_help[1]['wall_s']:.3f} s "
+                 f"({fastest_help[0]}) to {slowest_help[1]['wall_s']:.3f} s ({slowest_help[0]})")
+    mem = results["memory"]
+    lines.append(f"memory: {mem['command']} (with its {mem['figures']} figures): peak {mem['peak_mib']:.0f} MiB, "
+                 f"{mem['wall_s']:.1f} s wall")
+    lines.append("")
     r, t, met = results["ratios"], results["targets"], results["targets_met"]
 
     def verdict(key):
@@ -391,7 +460,10 @@ def format_table(results: dict) -> str:
         f"{r['speedup_vs_naive']:.1f}x the naive path (>= {t['speedup_vs_naive']:.0f}: "
         f"{'met' if met['speedup_vs_naive'] else 'NOT met'})",
         f"H-inf loop {results['closed_loop'].get('H-inf + KF', {}).get('realtime_factor', 0):.1f}x real time "
-        f"(>= {t['loop_realtime_factor']:.0f}: {'met' if met['loop_realtime_factor'] else 'NOT met'})"]))
+        f"(>= {t['loop_realtime_factor']:.0f}: {'met' if met['loop_realtime_factor'] else 'NOT met'})",
+        f"slowest --help {slowest_help[1]['wall_s']:.3f} s (<= {t['help_s']}: {verdict('help_s')})",
+        f"120 s simulate peak {mem['peak_mib']:.0f} MiB (<= {t['simulate_peak_mib']:.0f}: "
+        f"{verdict('simulate_peak_mib')})"]))
     return "\n".join(lines)
 
 

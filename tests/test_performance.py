@@ -11,6 +11,8 @@ import pytest
 
 from scara_drake import ScaraModel
 from scara_drake.bench import format_table, recorded_trajectory
+from scara_drake.cli import COMMANDS
+from scara_drake.compiled import hot_path
 from scara_drake.riccati import HinfRiccatiSolver, hinf_gain, lyapunov, solve_hinf_riccati
 from scara_drake.simulate import simulate
 from scara_drake.systems.hinf_controller import NonlinearHinfController
@@ -78,6 +80,12 @@ def test_bench_quick_reports_figures_and_ratios_of_the_same_run(tmp_path, cli_pr
     assert kf["n"] == ctrl["n"] == 1000  # --quick: a 1 s recorded run
     assert results["machine"]["blas_threads"]["OPENBLAS_NUM_THREADS"] is not None  # the CLI pinned it
     assert set(results["targets_met"]) == set(results["targets"])
+    memory, startup = results["memory"], results["startup"]
+    assert memory["figures"] >= 1 and memory["peak_mib"] > 0  # a real 120 s simulate with its figures
+    met, target = results["targets_met"]["simulate_peak_mib"], results["targets"]["simulate_peak_mib"]
+    assert met == (memory["peak_mib"] <= target)
+    assert len(startup) == len(COMMANDS) + 1 and all(row["wall_s"] > 0 for row in startup.values())
+    assert results["machine"]["kernels"] == hot_path().origin
     assert "targets:" in proc.out and "x fast" in proc.out
     assert format_table(results).splitlines()[0] == proc.out.splitlines()[0]
 
