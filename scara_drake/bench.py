@@ -21,7 +21,6 @@ records the variables as the run saw them.
 from __future__ import annotations
 
 import json
-import os
 import platform
 import subprocess
 import sys
@@ -289,22 +288,38 @@ def bench_startup(repeats: int = 3) -> dict:
 MEMORY_RUN = ("simulate", "--scenario", "setpoint3", "--duration", "120")
 
 
+#: runs the CLI and writes the process's peak resident memory (VmHWM, kB) to the file argv[1]:
+#: the kernel's ru_maxrss of a child started by a large parent counts the parent's pages
+#: (exec keeps the high-water mark of the vfork'ed image), so the child reports its own
+_PEAK = ("import atexit, runpy, sys\n"
+         "path = sys.argv.pop(1)\n"
+         "def peak():\n"
+         "    with open('/proc/self/status') as f:\n"
+         "        kb = next(line.split()[1] for line in f if line.startswith('VmHWM:'))\n"
+         "    with open(path, 'w') as f:\n"
+         "        f.write(kb)\n"
+         "atexit.register(peak)\n"
+         "sys.argv[0] = 'scara-drake'\n"
+         "runpy.run_module('scara_drake', run_name='__main__', alter_sys=True)\n")
+
+
 def bench_memory() -> dict:
-    """Peak resident memory of ``scara-drake simulate --scenario setpoint3 --duration 120``
-    with its figures, in a fresh process (the kernels as that process finds them)."""
+    """Peak resident memory (VmHWM) of ``scara-drake simulate --scenario setpoint3 --duration
+    120`` with its figures, in a fresh process (the kernels as that process finds them)."""
     import tempfile
 
     with tempfile.TemporaryDirectory() as out:
+        peak = Path(out) / "peak_kb"
         t0 = time.perf_counter()
-        proc = subprocess.Popen(_cli(*MEMORY_RUN, "--out", out), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-        _, status, usage = os.wait4(proc.pid, 0)
+        proc = subprocess.run([sys.executable, "-c", _PEAK, str(peak), *MEMORY_RUN, "--out", out],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         wall = time.perf_counter() - t0
-        proc.returncode = os.waitstatus_to_exitcode(status)
-        if proc.returncode != 0:
-            raise RuntimeError(f"{' '.join(MEMORY_RUN)} failed ({proc.returncode}): {proc.stderr.read().decode()}")
+        if proc.returncode != 0 or not peak.is_file():
+            raise RuntimeError(f"{' '.join(MEMORY_RUN)} failed ({proc.returncode}): {proc.stderr}")
         figures = len(list(Path(out).glob("*.png")))
-    return {"command": "scara-drake " + " ".join(MEMORY_RUN), "peak_mib": usage.ru_maxrss / 1024.0,
-            "wall_s": wall, "figures": figures}
+        peak_mib = int(peak.read_text()) / 1024.0
+    return {"command": "scara-drake " + " ".join(MEMORY_RUN), "peak_mib": peak_mib, "wall_s": wall,
+            "figures": figures}
 
 
 def run(quick: bool = False, progress=None) -> dict:

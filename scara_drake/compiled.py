@@ -105,9 +105,11 @@ def hot_path(option: str | None = None):
     module's when it is built for these sources, else numba's JIT dispatchers. ``option`` (or
     ``$SCARA_DRAKE_KERNELS``) ``"jit"`` insists on numba's, ``"compiled"`` on the module."""
     if option is None:
+        # on/off values select between the kernels and numpy (fastpath.py); here they mean either
         option = os.environ.get("SCARA_DRAKE_KERNELS", "").strip().lower()
-    if option not in ("", "jit", "compiled", "1", "true", "yes", "on"):
-        raise ConfigError(f"kernels {option!r}: one of 'jit', 'compiled' (or unset: compiled when built)")
+    if option not in ("", "jit", "compiled", "1", "true", "yes", "on", "0", "false", "no", "off"):
+        raise ConfigError(f"SCARA_DRAKE_KERNELS={option!r}: one of 0, 1, 'jit', 'compiled' (unset: compiled "
+                          "when built, else jit)")
     module = None if option == "jit" else load()
     if module is None and option == "compiled":
         raise ConfigError(f"kernels 'compiled': no module {module_path()} (run `scara-drake build-kernels`)")
