@@ -56,11 +56,6 @@ def njit(**options):
     return decorate
 
 
-def is_active(module_globals: dict) -> bool:
-    """Whether the kernels of the module with these globals are numba dispatchers yet."""
-    return not any(isinstance(v, LazyKernel) for v in module_globals.values())
-
-
 def activate(module_globals: dict):
     """Import numba, make every LazyKernel in ``module_globals`` a numba dispatcher (compiled,
     or loaded from numba's cache, on its first call as usual) and rebind the module's names to

@@ -44,8 +44,9 @@ and the results written into the caller's arrays. Importing this module compiles
 each kernel is compiled, or loaded from the on-disk cache, on its first call (``warm_up()``
 does all the hot-path ones), and numba itself is imported then (:mod:`scara_drake.jit`), so
 a process that runs the ahead-of-time compiled hot path (:mod:`scara_drake.compiled`) uses
-the layouts and helpers here without numba. Numba's cache is per source file and does not notice a change
-in another file, so every kernel and everything it calls lives in this one file.
+the layouts and helpers here without numba. Numba's cache is per source file and does not
+notice a change in another file, so every kernel and everything it calls lives in this one
+file.
 """
 
 from __future__ import annotations

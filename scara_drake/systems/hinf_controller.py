@@ -98,11 +98,12 @@ class NonlinearHinfController(HeldTorqueController):
 
     The law's state (:meth:`gain_and_solution`) holds K and P; V = 1/2 e^T P e (eq. 85).
 
-    ``kernels`` (default: when numba imports, :func:`scara_drake.fastpath.use_kernels`): with
+    ``kernels`` (default: when available, :func:`scara_drake.fastpath.use_kernels`): with
     every state tracked and every input actuated, the update is computed by
-    :class:`scara_drake.kernels.ControllerKernel` in place on the discrete state (equal to the
-    numpy path to ~1e-14, tests/test_kernels.py; the scipy solver, the validation and the rho
-    back-off stay in Python); ``False`` selects the numpy path, the reference.
+    :class:`scara_drake.kernels.ControllerKernel` in place on the discrete state (its kernels
+    compiled ahead of time when built, :mod:`scara_drake.compiled`; equal to the numpy path to
+    ~1e-14, tests/test_kernels.py; the scipy solver, the validation and the rho back-off stay
+    in Python); ``False`` selects the numpy path, the reference.
     """
 
     COUNTERS = HeldTorqueController.COUNTERS + ("riccati_failures", "rho_backoffs")

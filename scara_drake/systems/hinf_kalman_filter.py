@@ -118,9 +118,10 @@ class HinfKalmanFilter(LeafSystem):
     whose head is x_hat, then theta_hat and d_hat), which the closed loop splits with a C++
     Demultiplexer: one Python call per sample for the three estimates and the update.
 
-    ``kernels`` (default: when numba imports, :func:`scara_drake.fastpath.use_kernels`): the
-    sample is computed by :func:`scara_drake.kernels.kf_step_into` (equal to :meth:`step` to
-    ~1e-14, tests/test_kernels.py); ``False`` selects :meth:`step` (numpy), the reference.
+    ``kernels`` (default: when available, :func:`scara_drake.fastpath.use_kernels`): the
+    sample is computed by :func:`scara_drake.kernels.kf_step_into` (its ahead-of-time compiled
+    copy when built, :mod:`scara_drake.compiled`; equal to :meth:`step` to ~1e-14,
+    tests/test_kernels.py); ``False`` selects :meth:`step` (numpy), the reference.
     """
 
     def __init__(self, model, *, Ts: float = 1e-3, theta: float = 0.01, W=None, Q=None, R=None, x0=None,
