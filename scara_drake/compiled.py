@@ -7,8 +7,9 @@ LLVM, which is ~120 MiB less memory (a 120 s ``simulate`` with figures: measured
 docs/DEVELOPERS.md "Speed and memory"), and the calls skip numba's dispatch. The machine code
 is numba's, so the results are bit-identical to the JIT kernels (tests/test_compiled.py).
 
-The module's name carries a hash of the kernels' source, this file and the numpy and Python
-versions (:func:`module_name`): a module built from other sources is never loaded, and a
+The module's name carries a hash of the kernels' source, this file, the numba, numpy and
+Python versions and the CPU (:func:`module_name`; the code is built for the host CPU): a
+module built from other sources, by another numba or for another CPU is never loaded, and a
 stale one is simply not found; the JIT kernels are used then. ``SCARA_DRAKE_KERNELS=jit``
 insists on the JIT kernels.
 
@@ -19,10 +20,13 @@ signatures below declare (tests/test_compiled.py runs the loops with checking wr
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import importlib.machinery
+import importlib.metadata
 import importlib.util
 import os
+import platform
 import sys
 import sysconfig
 import tempfile
@@ -48,33 +52,75 @@ _PREFIX = "scara_kernels_"
 _SOURCES = ("kernels.py", "jit.py", "compiled.py")
 
 
-def module_name() -> str:
-    """``scara_kernels_<hash>``: sha256 of the sources the module is built from, numpy's and
-    Python's versions."""
+def _cpu() -> str:
+    """The CPU the code is built for: the machine and its feature flags (Linux), no llvmlite."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = next((line for line in f if line.startswith("flags")), "")
+    except OSError:
+        flags = ""
+    return f"{platform.machine()} {platform.processor()} {flags.strip()}"
+
+
+def source_hash() -> str:
+    """sha256 (16 hex digits) of the sources the module is built from, the numba, numpy and
+    Python versions and the CPU, read now."""
     import numpy
 
+    try:
+        numba_version = importlib.metadata.version("numba")
+    except importlib.metadata.PackageNotFoundError:
+        numba_version = "none"
     h = hashlib.sha256()
     here = Path(__file__).parent
     for name in _SOURCES:
         h.update((here / name).read_bytes())
-    h.update(f"numpy {numpy.__version__} python {sys.version}".encode())
-    return _PREFIX + h.hexdigest()[:16]
+    h.update(f"numba {numba_version} numpy {numpy.__version__} python {sys.version} cpu {_cpu()}".encode())
+    return h.hexdigest()[:16]
+
+
+@functools.lru_cache(maxsize=None)
+def module_name() -> str:
+    """``scara_kernels_<source_hash()>``, computed once per process (the sources this process
+    imported)."""
+    return _PREFIX + source_hash()
+
+
+def _user_cache() -> Path:
+    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "scara_drake"
 
 
 def directory() -> Path:
-    """Where the module is built and looked for: ``$SCARA_DRAKE_COMPILED_DIR``, else the
-    package's ``__pycache__`` when writable (numba keeps its cache there too), else
+    """Where the module is built: ``$SCARA_DRAKE_COMPILED_DIR``, else the package's
+    ``__pycache__`` when writable (numba keeps its cache there too), else
     ``~/.cache/scara_drake``."""
     if os.environ.get(DIR_ENV):
         return Path(os.environ[DIR_ENV]).expanduser()
     cache = Path(__file__).parent / "__pycache__"
     if os.access(cache if cache.exists() else cache.parent, os.W_OK):
         return cache
-    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "scara_drake"
+    return _user_cache()
+
+
+def search_path() -> list:
+    """Where the module is looked for: ``$SCARA_DRAKE_COMPILED_DIR`` alone when set, else the
+    package's ``__pycache__`` (built there by whoever could write it, e.g. root in an image)
+    and ``~/.cache/scara_drake``."""
+    if os.environ.get(DIR_ENV):
+        return [Path(os.environ[DIR_ENV]).expanduser()]
+    return [Path(__file__).parent / "__pycache__", _user_cache()]
 
 
 def module_path(folder=None) -> Path:
-    return Path(folder or directory()) / (module_name() + sysconfig.get_config_var("EXT_SUFFIX"))
+    """The module's file in ``folder``; without one, the first of :func:`search_path` that has
+    it, else where :func:`build` writes it."""
+    name = module_name() + sysconfig.get_config_var("EXT_SUFFIX")
+    if folder is not None:
+        return Path(folder) / name
+    for candidate in search_path():
+        if (candidate / name).is_file():
+            return candidate / name
+    return directory() / name
 
 
 _loaded: dict = {}
@@ -132,6 +178,8 @@ def build(folder=None, force: bool = False) -> tuple[Path, float]:
     path = module_path(folder)
     if path.is_file() and not force:
         return path, 0.0
+    if load() is not None and not force and folder == directory():
+        return module_path(), 0.0  # up to date where it is looked for
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -144,7 +192,10 @@ def build(folder=None, force: bool = False) -> tuple[Path, float]:
     t0 = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # numba.pycc's pending-deprecation notice
-        from numba.pycc import CC
+        try:
+            from numba.pycc import CC
+        except ImportError as exc:  # numba, or setuptools (which pycc needs), missing
+            raise ConfigError(f"build-kernels: {exc} (pip install numba setuptools)") from None
 
         from scara_drake import kernels
         from scara_drake.jit import activate
@@ -153,18 +204,45 @@ def build(folder=None, force: bool = False) -> tuple[Path, float]:
         with tempfile.TemporaryDirectory(dir=folder, prefix=".build-") as tmp:
             cc = CC(module_name())
             cc.output_dir = tmp
-            cc.target_cpu = "host"  # the machine that builds is the machine that runs
+            cc.target_cpu = "host"  # built where it runs (the CPU is in the module's name)
             cc.verbose = False
             for name, signature in HOT_PATH.items():
-                cc.export(name, signature)(getattr(kernels, name).py_func)
+                cc.export(name, signature)(_entry_point(name, getattr(kernels, name)))
             try:
                 cc.compile()
-            except Exception as exc:  # distutils' CompileError/LinkError: no compiler, ...
+            except Exception as exc:
+                if not (isinstance(exc, OSError) or "distutils" in type(exc).__module__):
+                    raise  # numba's typing or lowering: a bug in the kernels, with its traceback
                 raise ConfigError(f"build-kernels: compiling failed ({type(exc).__name__}: {exc}); it needs a "
                                   "C compiler (Debian: gcc) and the Python headers (python3-dev)") from None
             os.replace(Path(tmp) / path.name, path)
-    for old in folder.glob(_PREFIX + "*" + sysconfig.get_config_var("EXT_SUFFIX")):
-        if old != path:
-            old.unlink(missing_ok=True)
+    _remove_old_builds(folder, path)
     _loaded.pop(path, None)
     return path, time.perf_counter() - t0
+
+
+def _entry_point(name: str, dispatcher):
+    """A function that calls ``dispatcher``, for pycc to export: pycc compiles what it exports
+    with numba's default ("python") error model, the kernel itself is then compiled as a
+    callee with its own options (kernels._JIT: ``error_model="numpy"``, as the JIT path)."""
+    import inspect
+
+    args = ", ".join(inspect.signature(dispatcher.py_func).parameters)
+    namespace = {"_kernel": dispatcher}
+    exec(f"def {name}({args}):\n    return _kernel({args})\n", namespace)  # noqa: S102 - our own names
+    return namespace[name]
+
+
+#: builds of other sources older than this are removed after a build (a folder shared by
+#: several checkouts keeps each one's current module)
+OLD_BUILD_S = 7 * 24 * 3600.0
+
+
+def _remove_old_builds(folder: Path, keep: Path) -> None:
+    now = time.time()
+    for old in folder.glob(_PREFIX + "*" + sysconfig.get_config_var("EXT_SUFFIX")):
+        try:
+            if old != keep and now - old.stat().st_mtime > OLD_BUILD_S:
+                old.unlink()
+        except OSError:
+            continue

@@ -66,7 +66,10 @@ def activate(module_globals: dict):
             return
         import numba
 
+        # all dispatchers first, then the globals, then the LazyKernels' own references (which
+        # a caller outside the lock reads): a kernel is never compiled against a LazyKernel
+        made = {name: kernel.dispatcher or numba.njit(**kernel.options)(kernel.py_func)
+                for name, kernel in lazy.items()}
+        module_globals.update(made)
         for name, kernel in lazy.items():
-            if kernel.dispatcher is None:
-                kernel.dispatcher = numba.njit(**kernel.options)(kernel.py_func)
-            module_globals[name] = kernel.dispatcher
+            kernel.dispatcher = made[name]

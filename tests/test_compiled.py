@@ -12,6 +12,7 @@ import os
 import shutil
 import subprocess
 import sys
+import sysconfig
 import types
 
 import numpy as np
@@ -117,7 +118,7 @@ def test_the_jit_option_and_a_missing_module_fall_back_to_numba(module, tmp_path
     other sources (an older build) gives numba's too, and ``compiled`` then says what to run."""
     assert compiled.hot_path("jit").origin == "jit (numba)"
     assert compiled.hot_path().origin.startswith("compiled")
-    stale = tmp_path / (compiled._PREFIX + "0123456789abcdef" + module.__file__[module.__file__.index("."):])
+    stale = tmp_path / (compiled._PREFIX + "0123456789abcdef" + sysconfig.get_config_var("EXT_SUFFIX"))
     shutil.copy(module.__file__, stale)
     monkeypatch.setenv(compiled.DIR_ENV, str(tmp_path))
     assert compiled.load() is None
@@ -128,15 +129,23 @@ def test_the_jit_option_and_a_missing_module_fall_back_to_numba(module, tmp_path
         compiled.hot_path("fast")
 
 
-def test_the_module_name_follows_the_sources(monkeypatch):
-    """A change to any source the module is built from names another module (so a stale build
-    is never loaded)."""
+def test_the_module_name_follows_the_sources_numba_and_the_cpu(monkeypatch):
+    """A change to any source the module is built from, to numba's version or to the CPU
+    names another module (so a stale build, or one for another machine, is never loaded)."""
     name = compiled.module_name()
-    assert name.startswith(compiled._PREFIX) and len(name) == len(compiled._PREFIX) + 16
+    assert name == compiled._PREFIX + compiled.source_hash() and len(name) == len(compiled._PREFIX) + 16
+    digest = compiled.source_hash()
     real = compiled.Path.read_bytes
-    monkeypatch.setattr(compiled.Path, "read_bytes",
-                        lambda self: real(self) + (b"#" if self.name == "kernels.py" else b""))
-    assert compiled.module_name() != name
+    with monkeypatch.context() as m:
+        m.setattr(compiled.Path, "read_bytes", lambda self: real(self) + (b"#" if self.name == "kernels.py" else b""))
+        assert compiled.source_hash() != digest
+    with monkeypatch.context() as m:
+        m.setattr(compiled, "_cpu", lambda: "x86_64 flags : sse2")
+        assert compiled.source_hash() != digest
+    with monkeypatch.context() as m:
+        m.setattr(compiled.importlib.metadata, "version", lambda name: "0.0.1")
+        assert compiled.source_hash() != digest
+    assert compiled.source_hash() == digest
 
 
 def test_build_kernels_cli(module, tmp_path):
