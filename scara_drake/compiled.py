@@ -35,6 +35,7 @@ import types
 import warnings
 from pathlib import Path
 
+from scara_drake import fastpath
 from scara_drake.errors import ConfigError
 
 _A = "f8[::1]"
@@ -152,9 +153,9 @@ def hot_path(option: str | None = None):
     ``$SCARA_DRAKE_KERNELS``) ``"jit"`` insists on numba's, ``"compiled"`` on the module."""
     if option is None:
         # on/off values select between the kernels and numpy (fastpath.py); here they mean either
-        option = os.environ.get("SCARA_DRAKE_KERNELS", "").strip().lower()
-    if option not in ("", "jit", "compiled", "1", "true", "yes", "on", "0", "false", "no", "off"):
-        raise ConfigError(f"SCARA_DRAKE_KERNELS={option!r}: one of 0, 1, 'jit', 'compiled' (unset: compiled "
+        option = fastpath.env_option()
+    if option not in ("", "jit", "compiled", *fastpath.ON, *fastpath.OFF):
+        raise ConfigError(f"{fastpath.ENV}={option!r}: one of 0, 1, 'jit', 'compiled' (unset: compiled "
                           "when built, else jit)")
     module = None if option == "jit" else load()
     if module is None and option == "compiled":

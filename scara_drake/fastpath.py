@@ -16,9 +16,16 @@ import os
 
 from scara_drake.errors import ConfigError
 
-#: the environment variable: 0/false/no/off selects the numpy path
+#: the environment variable: 0/false/no/off selects the numpy path, 1/true/yes/on or unset the
+#: kernels; ``jit`` or ``compiled`` also say which kernels (:func:`scara_drake.compiled.hot_path`)
 ENV = "SCARA_DRAKE_KERNELS"
-_OFF = ("0", "false", "no", "off")
+OFF = ("0", "false", "no", "off")
+ON = ("1", "true", "yes", "on")
+
+
+def env_option() -> str:
+    """The value of :data:`ENV`, stripped and lower-cased ("" when unset)."""
+    return os.environ.get(ENV, "").strip().lower()
 
 
 def numba_available() -> bool:
@@ -43,6 +50,6 @@ def use_kernels(option=None) -> bool:
             raise ConfigError("kernels=True: numba is not installed (pip install numba) and the kernels "
                               "are not compiled")
         return bool(option)
-    if os.environ.get(ENV, "").strip().lower() in _OFF:
+    if env_option() in OFF:
         return False
     return kernels_available()

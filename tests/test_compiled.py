@@ -148,17 +148,14 @@ def test_the_module_name_follows_the_sources_numba_and_the_cpu(monkeypatch):
     assert compiled.source_hash() == digest
 
 
-def test_build_kernels_cli(module, tmp_path):
+def test_build_kernels_cli(module, tmp_path, cli_process):
     """``--check`` answers 0 for the built module and 1 for a folder without it; a folder that
     cannot be created is a one-line error with exit code 2."""
-    exe = [sys.executable, "-m", "scara_drake"]
-    ok = subprocess.run([*exe, "build-kernels", "--check"], capture_output=True, text=True, env=_env())
-    assert ok.returncode == 0 and "up to date" in ok.stdout
-    missing = subprocess.run([*exe, "build-kernels", "--check", "--dir", str(tmp_path)], capture_output=True,
-                             text=True, env=_env())
-    assert missing.returncode == 1 and "missing" in missing.stdout
+    ok = cli_process("build-kernels", "--check")
+    assert ok.code == 0 and "up to date" in ok.out
+    missing = cli_process("build-kernels", "--check", "--dir", tmp_path)
+    assert missing.code == 1 and "missing" in missing.out
     (tmp_path / "file").write_text("")
-    bad = subprocess.run([*exe, "build-kernels", "--dir", str(tmp_path / "file" / "sub")], capture_output=True,
-                         text=True, env=_env())
-    assert bad.returncode == 2 and "Traceback" not in bad.stderr
-    assert "cannot create" in bad.stderr and "file/sub" in bad.stderr
+    bad = cli_process("build-kernels", "--dir", tmp_path / "file" / "sub")
+    assert bad.code == 2 and "Traceback" not in bad.err
+    assert "cannot create" in bad.err and "file/sub" in bad.err
