@@ -20,7 +20,6 @@ from scara_drake.health import assess
 from scara_drake.io import atomic_savez, atomic_write_json, atomic_write_text, ensure_writable_dir
 from scara_drake.metrics import compute_metrics
 from scara_drake.model import ScaraModel
-from scara_drake.plots import plot_result
 from scara_drake.systems.joint_limits import limit_counts
 
 
@@ -79,6 +78,8 @@ class SimulationResult:
         if self.scenario_yaml:
             paths["scenario"] = atomic_write_text(out_dir / "scenario.yaml", self.scenario_yaml)
         if figures:
+            from scara_drake.plots import plot_result  # matplotlib only for runs that draw (~12 MiB)
+
             paths["figures"] = plot_result(self, out_dir)
         return paths
 

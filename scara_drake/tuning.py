@@ -32,7 +32,6 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-import scipy.optimize as so
 
 from scara_drake.errors import ConfigError, RiccatiError
 from scara_drake.io import atomic_write_text
@@ -166,6 +165,8 @@ def rho_min_at(model, Q, x, u, rtol: float = 2e-3) -> float:
 def fit_hinf_weights(model, rho: float, wn: float = WN, zeta: float = ZETA, z0=None):
     """Q = diag(q_p, q_v) per joint such that A - B K at mid-range has (wn, zeta) per joint
     (:func:`joint_modes`) at this rho; returns (Q diagonal, worst residual)."""
+    import scipy.optimize as so  # here, not at import: every controller imports this module, and
+    # scipy.optimize is ~25 MiB and ~0.4 s that only a re-tuning needs
 
     def build(z):
         Q = np.diag(np.ravel(np.column_stack([np.exp(z[:4]), np.exp(z[4:])])))
