@@ -1,6 +1,7 @@
 """Benchmarks (issue #6): every figure and every ratio is measured in the same run.
 
-``scara-drake bench [--json FILE] [--quick]`` prints four tables (issue #13's targets beside):
+``scara-drake bench [--json FILE] [--quick]`` prints, after the machine (CPU, cores: the speed
+figures are absolute, so compare runs on the same CPU), these tables, issue #13's targets beside:
 
 1. the controller update (Jacobian + Riccati + gain) along a recorded closed-loop
    trajectory, numpy paths: the project's fast path against the reference path (same
@@ -9,7 +10,9 @@
    for the Jacobian alone, and python-control/slycot ``care`` when installed;
 2. per sample, the numba kernels the LeafSystems call: the filter, the controller, both;
 3. closed-loop speed: simulated seconds per wall second of 10 s runs at 1 kHz, beside the
-   plant alone (the station driven by recorded torques) measured in the same run;
+   plant alone (the station driven by recorded torques) measured in the same run, and where a
+   sample of each loop goes (:mod:`scara_drake.loop_profile`: each Python callback, the kernels,
+   Drake's rest) with what one idle leaf system costs per sample;
 4. sweep scaling: wall time of ``reproduce --quick`` with 1 and 2 workers;
 5. start-up and memory: ``--help`` of the CLI and of every subcommand (fresh processes), and
    the peak memory of a 120 s ``simulate`` with figures.
@@ -21,6 +24,7 @@ records the variables as the run saw them.
 from __future__ import annotations
 
 import json
+import os
 import platform
 import subprocess
 import sys
@@ -188,17 +192,19 @@ def bench_per_sample(duration: float = 2.5, reference: str = "setpoint5") -> dic
     return rows
 
 
-def bench_plant_alone(recorded, duration: float, reference: str = "setpoint3") -> dict:
+def bench_plant_alone(recorded, duration: float, reference: str = "setpoint3", idle_systems: int = 0) -> dict:
     """The limit of any closed loop here: the station (plant, joint stops, sensor) with the
     scenario's integrator, driven for ``duration`` s by the torques of ``recorded`` (a
     closed-loop SimulationResult on ``reference``) through a C++ TrajectorySource sampled by a
     ZeroOrderHold at Ts instead of the filter and the controller: the same sampling events,
-    so the error-controlled integrator takes the closed loop's steps."""
+    so the error-controlled integrator takes the closed loop's steps. ``idle_systems``
+    unconnected C++ sources added beside it measure what a leaf system costs by being there."""
     from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
     from pydrake.systems.framework import DiagramBuilder
-    from pydrake.systems.primitives import TrajectorySource, ZeroOrderHold
+    from pydrake.systems.primitives import ConstantVectorSource, TrajectorySource, ZeroOrderHold
     from pydrake.trajectories import PiecewisePolynomial
 
+    from scara_drake.loop_profile import leaf_systems
     from scara_drake.scenario import resolve_scenario
     from scara_drake.station import add_scara_station
 
@@ -210,6 +216,8 @@ def bench_plant_alone(recorded, duration: float, reference: str = "setpoint3") -
     hold = builder.AddSystem(ZeroOrderHold(scenario.Ts, 4))
     builder.Connect(torque.get_output_port(), hold.get_input_port())
     builder.Connect(hold.get_output_port(), station.GetInputPort("u"))
+    for _ in range(idle_systems):
+        builder.AddSystem(ConstantVectorSource(np.zeros(4)))
     diagram = builder.Build()
     simulator = Simulator(diagram)
     ApplySimulatorConfig(scenario.simulator_config, simulator)
@@ -217,9 +225,12 @@ def bench_plant_alone(recorded, duration: float, reference: str = "setpoint3") -
     t0 = time.perf_counter()
     simulator.AdvanceTo(duration)
     wall = time.perf_counter() - t0
-    return {"simulated_s": duration, "wall_s": wall, "realtime_factor": duration / wall}
+    return {"simulated_s": duration, "wall_s": wall, "realtime_factor": duration / wall,
+            "leaf_systems": leaf_systems(diagram)}
 
 
+#: the closed loops benchmarked: row name, registry name
+LOOPS = (("H-inf + KF", "hinf"), ("flatness + KF", "flatness"), ("computed torque + KF", "computed-torque"))
 #: closed-loop runs per row; the row is the fastest (as timeit: noise only ever adds time)
 LOOP_REPEATS = 3
 
@@ -230,8 +241,7 @@ def bench_closed_loop(duration: float = 10.0, repeats: int = LOOP_REPEATS):
     from scara_drake.simulate import simulate
 
     rows, recorded = {}, None
-    for name, controller in (("H-inf + KF", "hinf"), ("flatness + KF", "flatness"),
-                             ("computed torque + KF", "computed-torque")):
+    for name, controller in LOOPS:
         walls = []
         for _ in range(repeats):
             r = simulate("setpoint3", controller=controller, duration_s=duration, noise_std=1e-5, figures=False)
@@ -243,6 +253,33 @@ def bench_closed_loop(duration: float = 10.0, repeats: int = LOOP_REPEATS):
     plant = [bench_plant_alone(recorded, duration) for _ in range(repeats)]
     best = min(plant, key=lambda row: row["wall_s"])
     return {"plant alone (recorded torques)": best | {"walls_s": [row["wall_s"] for row in plant]}, **rows}
+
+
+#: unconnected C++ sources added to the plant alone to measure what a leaf system costs
+IDLE_SYSTEMS = 20
+
+
+def bench_loop_breakdown(duration: float = 3.0, repeats: int = 2) -> dict:
+    """Where a sample of each loop goes (:func:`scara_drake.loop_profile.profile_loop`: one
+    instrumented run of ``duration`` s of setpoint3), and what a leaf system costs per sample
+    by being in the diagram: the plant alone with and without IDLE_SYSTEMS unconnected
+    sources, alternated, the fastest of ``repeats`` runs each."""
+    from scara_drake.loop_profile import profile_loop
+    from scara_drake.scenario import resolve_scenario
+    from scara_drake.simulate import simulate
+
+    samples = round(duration / resolve_scenario("setpoint3").Ts)
+    loops = {name: profile_loop("setpoint3", controller, duration, noise_std=1e-5) for name, controller in LOOPS}
+    recorded = simulate("setpoint3", controller="hinf", duration_s=duration, noise_std=1e-5, figures=False)
+    runs = {0: [], IDLE_SYSTEMS: []}
+    for _ in range(repeats):
+        for idle, rows in runs.items():
+            rows.append(bench_plant_alone(recorded, duration, idle_systems=idle))
+    best = {idle: min(rows, key=lambda row: row["wall_s"]) for idle, rows in runs.items()}
+    plant_us = {idle: row["wall_s"] / samples * 1e6 for idle, row in best.items()}
+    return {"loops": loops, "plant_alone_us_per_sample": plant_us[0],
+            "plant_alone_leaf_systems": best[0]["leaf_systems"], "idle_systems": IDLE_SYSTEMS,
+            "idle_system_us_per_sample": (plant_us[IDLE_SYSTEMS] - plant_us[0]) / IDLE_SYSTEMS}
 
 
 SWEEP_VARIANTS = ("hinf", "computed-torque")
@@ -322,15 +359,36 @@ def bench_memory() -> dict:
             "figures": figures}
 
 
+def cpu_model() -> str:
+    """The CPU's model name (Linux: /proc/cpuinfo), else what ``platform`` knows."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def machine_info() -> dict:
+    """What the figures depend on: the CPU, its cores, Python, the BLAS threads, the kernels.
+    Speed targets are absolute (x real time): compare runs of the same CPU."""
+    from scara_drake.compiled import hot_path
+
+    return {"cpu": cpu_model(), "cores": os.cpu_count(), "python": platform.python_version(),
+            "processor": platform.processor() or platform.machine(), "blas_threads": blas_threads(),
+            "kernels": hot_path().origin}
+
+
 def run(quick: bool = False, progress=None) -> dict:
     """All the measurements. ``progress`` receives a line as each stage starts (with the
     elapsed time and the ETA); on a terminal a tqdm bar shows the stages too."""
     from scara_drake.progress import Progress
 
-    stages = ["controller update", "per-sample kernels", "closed loop"] + (
+    stages = ["controller update", "per-sample kernels", "closed loop", "loop breakdown"] + (
         [] if quick else ["sweep scaling (reproduce --quick)"]) + ["start-up", "memory"]
     # rough shares of the wall time, measured on the 2-core machine: the ETA's weights
-    weights = {"controller update": 1.0, "per-sample kernels": 0.5, "closed loop": 2.0,
+    weights = {"controller update": 1.0, "per-sample kernels": 0.5, "closed loop": 2.0, "loop breakdown": 0.5,
                "sweep scaling (reproduce --quick)": 6.0, "start-up": 0.3, "memory": 1.5}
     meter = Progress(sum(weights[s] for s in stages), desc="bench", unit="stage", lines=progress)
 
@@ -350,6 +408,9 @@ def run(quick: bool = False, progress=None) -> dict:
         stage("closed loop")
         loop = bench_closed_loop(duration=2.0 if quick else 10.0, repeats=1 if quick else LOOP_REPEATS)
         meter.advance(weights["closed loop"])
+        stage("loop breakdown")
+        breakdown = bench_loop_breakdown(duration=1.0 if quick else 3.0, repeats=1 if quick else 2)
+        meter.advance(weights["loop breakdown"])
         if quick:
             sweep = {"skipped": "not run with --quick"}
         else:
@@ -369,15 +430,13 @@ def run(quick: bool = False, progress=None) -> dict:
     ctrl = per_sample.get("controller: ControllerKernel.step (kernel)", {})
     both = per_sample.get("filter + controller (kernels; sum)", {})
     others = [loop[k]["realtime_factor"] for k in ("flatness + KF", "computed torque + KF")]
-    from scara_drake.compiled import hot_path
-
     results = {
-        "machine": {"python": platform.python_version(), "processor": platform.processor() or platform.machine(),
-                    "blas_threads": blas_threads(), "kernels": hot_path().origin},
+        "machine": machine_info(),
         "controller_update": update,
         "per_sample": per_sample,
         "fast_path_max_relative_gain_error": worst,
         "closed_loop": loop,
+        "loop_breakdown": breakdown,
         "sweep": sweep,
         "startup": startup,
         "memory": memory,
@@ -405,8 +464,32 @@ def run(quick: bool = False, progress=None) -> dict:
     return results
 
 
+def format_breakdown(breakdown: dict) -> list[str]:
+    """The loop breakdown's table: a row per part, a column per loop."""
+    from scara_drake.loop_profile import ROWS
+
+    runs = breakdown["loops"]
+    lines = ["where a 1 ms sample goes, us (one instrumented run per loop; a timer adds ~0.2 us per call)",
+             f"{'part':<72}" + "".join(f"{name:>22}" for name in runs)]
+    for part in ROWS:
+        cells = [f"{row['us_per_sample'][part]:>22.1f}" if part in row["us_per_sample"] else f"{'-':>22}"
+                 for row in runs.values()]
+        lines.append(f"{part:<72}" + "".join(cells))
+    lines.append(f"{'total (instrumented)':<72}"
+                 + "".join(f"{row['total_us_per_sample']:>22.1f}" for row in runs.values()))
+    lines.append(f"{'leaf systems in the diagram':<72}"
+                 + "".join(f"{row['leaf_systems']:>22d}" for row in runs.values()))
+    lines.append(f"plant alone: {breakdown['plant_alone_us_per_sample']:.1f} us per sample with "
+                 f"{breakdown['plant_alone_leaf_systems']} leaf systems; each idle leaf system adds "
+                 f"{breakdown['idle_system_us_per_sample']:.2f} us per sample ({breakdown['idle_systems']} "
+                 "unconnected sources added)")
+    return lines
+
+
 def format_table(results: dict) -> str:
-    lines = ["controller update (Jacobian + Riccati + gain), along a recorded setpoint5 run",
+    m = results["machine"]
+    lines = [f"machine: {m['cpu']}, {m['cores']} cores, Python {m['python']} (speed figures are this CPU's)", "",
+             "controller update (Jacobian + Riccati + gain), along a recorded setpoint5 run",
              f"{'path':<64}{'median us':>11}{'p99 us':>10}{'n':>7}{'x fast':>9}"]
     fast = results["controller_update"]["fast: analytic Jacobian + warm Newton-Kleinman + certificate"]
     for name, row in results["controller_update"].items():
@@ -436,6 +519,8 @@ def format_table(results: dict) -> str:
             walls = " ".join(f"{w:.2f}" for w in row.get("walls_s", []))
             lines.append(f"{name:<30}{row['simulated_s']:>12.1f}{row['wall_s']:>10.2f}{row['realtime_factor']:>12.1f}x"
                          f"  {walls}")
+    lines.append("")
+    lines.extend(format_breakdown(results["loop_breakdown"]))
     lines.append("")
     sweep = results["sweep"]
     if "skipped" in sweep:

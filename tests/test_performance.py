@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from scara_drake import ScaraModel
-from scara_drake.bench import format_table, recorded_trajectory
+from scara_drake.bench import LOOPS, format_table, recorded_trajectory
 from scara_drake.cli import COMMANDS
 from scara_drake.compiled import hot_path
 from scara_drake.riccati import HinfRiccatiSolver, hinf_gain, lyapunov, solve_hinf_riccati
@@ -86,6 +86,16 @@ def test_bench_quick_reports_figures_and_ratios_of_the_same_run(tmp_path, cli_pr
     assert met == (memory["peak_mib"] <= target)
     assert len(startup) == len(COMMANDS) + 1 and all(row["wall_s"] > 0 for row in startup.values())
     assert results["machine"]["kernels"] == hot_path().origin
+    assert results["machine"]["cpu"] and results["machine"]["cores"] >= 1
+    breakdown = results["loop_breakdown"]
+    assert set(breakdown["loops"]) == {name for name, _ in LOOPS}
+    for row in breakdown["loops"].values():  # the parts of one run add up to its total
+        assert sum(row["us_per_sample"].values()) == pytest.approx(row["total_us_per_sample"])
+        assert row["leaf_systems"] == 18
+    # the plant alone: plant, SceneGraph, sensor, paper order, command, 5 stops; torque source, hold
+    assert breakdown["plant_alone_leaf_systems"] == 12
+    assert proc.out.startswith(f"machine: {results['machine']['cpu']}, ")
+    assert "where a 1 ms sample goes" in proc.out and "each idle leaf system adds" in proc.out
     assert "targets:" in proc.out and "x fast" in proc.out
     assert format_table(results).splitlines()[0] == proc.out.splitlines()[0]
 
