@@ -5,6 +5,8 @@ that the fast path computes the same thing, and that the bench produces its figu
 """
 
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -98,6 +100,23 @@ def test_bench_quick_reports_figures_and_ratios_of_the_same_run(tmp_path, cli_pr
     assert "where a 1 ms sample goes" in proc.out and "each idle leaf system adds" in proc.out
     assert "targets:" in proc.out and "x fast" in proc.out
     assert format_table(results).splitlines()[0] == proc.out.splitlines()[0]
+
+
+def test_a_simulation_without_figures_imports_no_optimizer_and_no_matplotlib(tmp_path):
+    """Memory (issue #13): scipy.optimize (~25 MiB, only a re-tuning needs it) and matplotlib
+    (~12 MiB, only figures) stay out of a run that draws nothing, and come when they are used."""
+    code = (
+        "import sys\n"
+        "from scara_drake.simulate import simulate\n"
+        "r = simulate('setpoint3', duration_s=0.01, figures=False)\n"
+        "print(sorted(m for m in ('scipy.optimize', 'matplotlib') if m in sys.modules))\n"
+        "r.save(sys.argv[1], figures=True)\n"
+        "print('matplotlib' in sys.modules)\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code, tmp_path], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split("\n")[:2] == ["[]", "True"]
+    assert list(tmp_path.glob("*.png"))
 
 
 def test_blas_is_pinned_to_one_thread_unless_the_user_chose(monkeypatch):
