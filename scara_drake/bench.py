@@ -65,7 +65,25 @@ def recorded_trajectory(duration: float = 2.5, reference: str = "setpoint5"):
     return r.x_hat, ScaraModel().inverse_dynamics(q_d, v_d, a_d)
 
 
-def bench_controller_update(n_updates: int = 2000, naive_updates: int = 300):
+def best_of_rounds(rounds: list[dict]) -> dict:
+    """Per row, the round with the lowest median (as timeit: this VM's slow phases only ever add
+    time, and one can double a row measured while it lasts), with every round's median beside."""
+    best = {}
+    for name in rounds[0]:
+        timed = [r[name] for r in rounds if "median_us" in r[name]]
+        if not timed:
+            best[name] = rounds[0][name]
+            continue
+        best[name] = dict(min(timed, key=lambda row: row["median_us"]),
+                          round_medians_us=[row["median_us"] for row in timed])
+    return best
+
+
+def bench_controller_update(n_updates: int = 2000, naive_updates: int = 300, rounds: int = 3):
+    """The update's paths along a recorded run, each timed ``rounds`` times in turn (the
+    round with the lowest median is kept: :func:`best_of_rounds`); returns (rows, the fast
+    path's worst relative gain error against the reference path)."""
+    import scipy.linalg as sla
     from pydrake.systems.framework import OutputPortSelection
     from pydrake.systems.primitives import FirstOrderTaylorApproximation
 
@@ -80,59 +98,64 @@ def bench_controller_update(n_updates: int = 2000, naive_updates: int = 300):
     Q = as_weight_matrix(Q, 8, "Q", allow_semidefinite=True)
     x_hat, u_prev = recorded_trajectory(duration=max(n_updates, naive_updates) / 1000.0 + 0.01)
     items = list(zip(x_hat[:n_updates], u_prev[:n_updates]))
-    rows = {}
-
-    solver = HinfRiccatiSolver(Q, R, rho)
-    state = {"P": None}
-
-    def fast(x, u):
-        A, B = model.jacobians(x, u)
-        state["P"] = solver.solve(A, B, state["P"])
-        return solver.gain(B, state["P"])
-
-    fast(*items[0])  # the very first solve has no warm start: not a per-step cost
-    rows["fast: analytic Jacobian + warm Newton-Kleinman + certificate"], _ = _timed(fast, items)
-    rows["fast: analytic Jacobian + warm Newton-Kleinman + certificate"]["newton_share"] = (
-        solver.stats["newton"] / max(1, solver.stats["newton"] + solver.stats["fallback"]))
-
-    def reference(x, u):
-        A, B = model.jacobians(x, u)
-        return hinf_gain(B, R, solve_hinf_riccati(A, B, Q, R, rho))
-
-    rows["reference: analytic Jacobian + scipy CARE (validated)"], _ = _timed(reference, items[:naive_updates])
-
     ref = DrakeReference()
     port = ref.plant.get_actuation_input_port()
-    import scipy.linalg as sla
+    solver_stats = []
 
-    def naive(x, u):
-        ref.plant.SetPositionsAndVelocities(ref.context, drake_from_paper(x))
-        port.FixValue(ref.context, u)
-        lin = FirstOrderTaylorApproximation(ref.plant, ref.context, input_port_index=port.get_index(),
-                                            output_port_index=OutputPortSelection.kNoOutput)
-        A = paper_matrix_from_drake(lin.A())
-        B = paper_matrix_from_drake(lin.B(), columns=False)
-        P = sla.solve_continuous_are(A, np.hstack([B, np.eye(8)]), Q,
-                                     sla.block_diag(R / 2, -(rho**2) * np.eye(8)))
-        return np.linalg.solve(R, B.T @ P)
+    def measure_once() -> dict:
+        rows = {}
+        solver = HinfRiccatiSolver(Q, R, rho)
+        state = {"P": None}
 
-    rows["naive Drake: FirstOrderTaylorApproximation + scipy CARE"], _ = _timed(naive, items[:naive_updates])
-    rows["Jacobian only: analytic"], _ = _timed(lambda x, u: model.jacobians(x, u), items)
-    rows["Jacobian only: Drake autodiff"], _ = _timed(ref.autodiff, items[:naive_updates])
-    try:
-        import control
-
-        def slycot_care(x, u):
+        def fast(x, u):
             A, B = model.jacobians(x, u)
-            P, _, _ = control.care(A, np.hstack([B, np.eye(8)]), Q,
-                                   sla.block_diag(R / 2, -(rho**2) * np.eye(8)))
+            state["P"] = solver.solve(A, B, state["P"])
+            return solver.gain(B, state["P"])
+
+        fast(*items[0])  # the very first solve has no warm start: not a per-step cost
+        rows["fast: analytic Jacobian + warm Newton-Kleinman + certificate"], _ = _timed(fast, items)
+        solver_stats.append(dict(solver.stats))
+
+        def reference(x, u):
+            A, B = model.jacobians(x, u)
+            return hinf_gain(B, R, solve_hinf_riccati(A, B, Q, R, rho))
+
+        rows["reference: analytic Jacobian + scipy CARE (validated)"], _ = _timed(reference, items[:naive_updates])
+
+        def naive(x, u):
+            ref.plant.SetPositionsAndVelocities(ref.context, drake_from_paper(x))
+            port.FixValue(ref.context, u)
+            lin = FirstOrderTaylorApproximation(ref.plant, ref.context, input_port_index=port.get_index(),
+                                                output_port_index=OutputPortSelection.kNoOutput)
+            A = paper_matrix_from_drake(lin.A())
+            B = paper_matrix_from_drake(lin.B(), columns=False)
+            P = sla.solve_continuous_are(A, np.hstack([B, np.eye(8)]), Q,
+                                         sla.block_diag(R / 2, -(rho**2) * np.eye(8)))
             return np.linalg.solve(R, B.T @ P)
 
-        rows["python-control/slycot care + analytic Jacobian"], _ = _timed(slycot_care, items[:naive_updates])
-    except ImportError:
-        rows["python-control/slycot care + analytic Jacobian"] = {"skipped": "python-control/slycot not installed"}
-    except Exception as err:  # slycot refuses the indefinite weight on some versions
-        rows["python-control/slycot care + analytic Jacobian"] = {"skipped": f"failed: {err}"}
+        rows["naive Drake: FirstOrderTaylorApproximation + scipy CARE"], _ = _timed(naive, items[:naive_updates])
+        rows["Jacobian only: analytic"], _ = _timed(lambda x, u: model.jacobians(x, u), items)
+        rows["Jacobian only: Drake autodiff"], _ = _timed(ref.autodiff, items[:naive_updates])
+        try:
+            import control
+
+            def slycot_care(x, u):
+                A, B = model.jacobians(x, u)
+                P, _, _ = control.care(A, np.hstack([B, np.eye(8)]), Q,
+                                       sla.block_diag(R / 2, -(rho**2) * np.eye(8)))
+                return np.linalg.solve(R, B.T @ P)
+
+            rows["python-control/slycot care + analytic Jacobian"], _ = _timed(slycot_care, items[:naive_updates])
+        except ImportError:
+            rows["python-control/slycot care + analytic Jacobian"] = {"skipped": "python-control/slycot not installed"}
+        except Exception as err:  # slycot refuses the indefinite weight on some versions
+            rows["python-control/slycot care + analytic Jacobian"] = {"skipped": f"failed: {err}"}
+        return rows
+
+    rows = best_of_rounds([measure_once() for _ in range(rounds)])
+    stats = solver_stats[-1]
+    rows["fast: analytic Jacobian + warm Newton-Kleinman + certificate"]["newton_share"] = (
+        stats["newton"] / max(1, stats["newton"] + stats["fallback"]))
 
     # accuracy of the fast path in this run
     solver2 = HinfRiccatiSolver(Q, R, rho)
@@ -147,11 +170,12 @@ def bench_controller_update(n_updates: int = 2000, naive_updates: int = 300):
     return rows, worst
 
 
-def bench_per_sample(duration: float = 2.5, reference: str = "setpoint5") -> dict:
+def bench_per_sample(duration: float = 2.5, reference: str = "setpoint5", rounds: int = 3) -> dict:
     """What the closed loop computes per 1 ms sample, timed outside Drake along a recorded run
     of the default controller: the filter's kernel (:func:`scara_drake.kernels.kf_step_into`),
     the controller's kernel (:class:`scara_drake.kernels.ControllerKernel`: Jacobian, warm
-    Riccati, gain, feedforward) and both."""
+    Riccati, gain, feedforward) and both; ``rounds`` rounds, the best kept
+    (:func:`best_of_rounds`)."""
     from scara_drake.closed_loop import build_closed_loop
     from scara_drake.kernels import kf_out_size
     from scara_drake.reference import resolve
@@ -166,7 +190,8 @@ def bench_per_sample(duration: float = 2.5, reference: str = "setpoint5") -> dic
     if not (kf.kernels and ctrl.kernels):
         return {"skipped": {"skipped": "numba kernels not in use"}}
     msize = kf._msize
-    mem = kf.CreateDefaultContext().get_discrete_state_vector().CopyToVector()
+    mem0 = kf.CreateDefaultContext().get_discrete_state_vector().CopyToVector()
+    mem = mem0.copy()
     out = np.zeros(kf_out_size(kf.n))  # the new memory, theta_c (9), d_hat (4)
     estimates = []
 
@@ -175,20 +200,28 @@ def bench_per_sample(duration: float = 2.5, reference: str = "setpoint5") -> dic
         mem[:] = out[:msize]
         estimates.append(out[:msize + 13].copy())
 
-    kf_row, _ = _timed(kf_step, [(k,) for k in range(len(r.t))])
     cctx = ctrl.CreateDefaultContext()
-    u, V, cmem = (cctx.get_discrete_state(i).get_value().copy() for i in range(3))
+    state0 = [cctx.get_discrete_state(i).get_value().copy() for i in range(3)]
+    u, V, cmem = (value.copy() for value in state0)
     kernel = ctrl._kernel
 
     def ctrl_step(k):
         est = estimates[k]
         kernel.step(est[:8], r.x_ref[k], a_ref[k], est[msize:msize + 9], est[msize + 9:msize + 13], u, V, cmem)
 
-    ctrl_row, _ = _timed(ctrl_step, [(k,) for k in range(len(r.t))])
-    rows = {"filter: kf_step_into (kernel)": kf_row, "controller: ControllerKernel.step (kernel)": ctrl_row,
-            "filter + controller (kernels; sum)": {k: kf_row[k] + ctrl_row[k]
-                                                   for k in ("median_us", "p99_us", "mean_us")}
-            | {"n": kf_row["n"]}}
+    def measure_once() -> dict:  # each round from the run's start: the same states, the same work
+        mem[:] = mem0
+        estimates.clear()
+        kf_row, _ = _timed(kf_step, [(k,) for k in range(len(r.t))])
+        for value, start in zip((u, V, cmem), state0):
+            value[:] = start
+        ctrl_row, _ = _timed(ctrl_step, [(k,) for k in range(len(r.t))])
+        return {"filter: kf_step_into (kernel)": kf_row, "controller: ControllerKernel.step (kernel)": ctrl_row}
+
+    rows = best_of_rounds([measure_once() for _ in range(rounds)])
+    kf_row, ctrl_row = rows["filter: kf_step_into (kernel)"], rows["controller: ControllerKernel.step (kernel)"]
+    both = {k: kf_row[k] + ctrl_row[k] for k in ("median_us", "p99_us", "mean_us")}
+    rows["filter + controller (kernels; sum)"] = both | {"n": kf_row["n"]}
     return rows
 
 
@@ -398,12 +431,13 @@ def run(quick: bool = False, progress=None) -> dict:
     try:
         n = 400 if quick else 2000
         stage("controller update")
-        update, worst = bench_controller_update(n_updates=n, naive_updates=100 if quick else 300)
+        update, worst = bench_controller_update(n_updates=n, naive_updates=100 if quick else 300,
+                                                rounds=1 if quick else 3)
         meter.advance(weights["controller update"])
         fast = update["fast: analytic Jacobian + warm Newton-Kleinman + certificate"]
         naive = update["naive Drake: FirstOrderTaylorApproximation + scipy CARE"]
         stage("per-sample kernels")
-        per_sample = bench_per_sample(duration=1.0 if quick else 2.5)
+        per_sample = bench_per_sample(duration=1.0 if quick else 2.5, rounds=1 if quick else 3)
         meter.advance(weights["per-sample kernels"])
         stage("closed loop")
         loop = bench_closed_loop(duration=2.0 if quick else 10.0, repeats=1 if quick else LOOP_REPEATS)
@@ -464,6 +498,10 @@ def run(quick: bool = False, progress=None) -> dict:
     return results
 
 
+def _rounds(row: dict) -> str:
+    return " ".join(f"{m:.1f}" for m in row.get("round_medians_us", []))
+
+
 def format_breakdown(breakdown: dict) -> list[str]:
     """The loop breakdown's table: a row per part, a column per loop."""
     from scara_drake.loop_profile import ROWS
@@ -490,25 +528,26 @@ def format_table(results: dict) -> str:
     m = results["machine"]
     lines = [f"machine: {m['cpu']}, {m['cores']} cores, Python {m['python']} (speed figures are this CPU's)", "",
              "controller update (Jacobian + Riccati + gain), along a recorded setpoint5 run",
-             f"{'path':<64}{'median us':>11}{'p99 us':>10}{'n':>7}{'x fast':>9}"]
+             f"{'path':<64}{'median us':>11}{'p99 us':>10}{'n':>7}{'x fast':>9}  rounds' medians"]
     fast = results["controller_update"]["fast: analytic Jacobian + warm Newton-Kleinman + certificate"]
     for name, row in results["controller_update"].items():
         if "skipped" in row:
             lines.append(f"{name:<64}  ({row['skipped']})")
             continue
         ratio = row["median_us"] / fast["median_us"]
-        lines.append(f"{name:<64}{row['median_us']:>11.1f}{row['p99_us']:>10.1f}{row['n']:>7}{ratio:>8.1f}x")
+        lines.append(f"{name:<64}{row['median_us']:>11.1f}{row['p99_us']:>10.1f}{row['n']:>7}{ratio:>8.1f}x"
+                     f"  {_rounds(row)}")
     worst = results["fast_path_max_relative_gain_error"]
     lines.append(f"fast path: max relative gain error vs the reference path {worst:.1e}")
     lines.append("")
     lines.append("per 1 ms sample, timed outside Drake along a recorded setpoint5 run (kernels: "
                  f"{results['machine']['kernels']})")
-    lines.append(f"{'step':<64}{'median us':>11}{'p99 us':>10}{'n':>7}")
+    lines.append(f"{'step':<64}{'median us':>11}{'p99 us':>10}{'n':>7}  rounds' medians")
     for name, row in results["per_sample"].items():
         if "skipped" in row:
             lines.append(f"{name:<64}  ({row['skipped']})")
         else:
-            lines.append(f"{name:<64}{row['median_us']:>11.1f}{row['p99_us']:>10.1f}{row['n']:>7}")
+            lines.append(f"{name:<64}{row['median_us']:>11.1f}{row['p99_us']:>10.1f}{row['n']:>7}  {_rounds(row)}")
     lines.append("")
     lines.append("closed loop, setpoint3 at 1 kHz, noise 1e-5 (the fastest of the runs; every run's wall beside)")
     lines.append(f"{'loop':<30}{'simulated s':>12}{'wall s':>10}{'x real time':>13}  runs' wall s")

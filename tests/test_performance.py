@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from scara_drake import ScaraModel
-from scara_drake.bench import LOOPS, format_table, recorded_trajectory
+from scara_drake.bench import LOOPS, best_of_rounds, format_table, recorded_trajectory
 from scara_drake.cli import COMMANDS
 from scara_drake.compiled import hot_path
 from scara_drake.riccati import HinfRiccatiSolver, hinf_gain, lyapunov, solve_hinf_riccati
@@ -100,6 +100,18 @@ def test_bench_quick_reports_figures_and_ratios_of_the_same_run(tmp_path, cli_pr
     assert "where a 1 ms sample goes" in proc.out and "each idle leaf system adds" in proc.out
     assert "targets:" in proc.out and "x fast" in proc.out
     assert format_table(results).splitlines()[0] == proc.out.splitlines()[0]
+
+
+def test_best_of_rounds_keeps_each_rows_fastest_round_and_lists_every_round():
+    slow = {"a": {"median_us": 2.0, "p99_us": 9.0, "n": 5}, "b": {"median_us": 1.0, "p99_us": 1.5, "n": 5},
+            "c": {"skipped": "not installed"}}
+    fast = {"a": {"median_us": 1.0, "p99_us": 3.0, "n": 5}, "b": {"median_us": 4.0, "p99_us": 5.0, "n": 5},
+            "c": {"skipped": "not installed"}}
+    best = best_of_rounds([slow, fast])
+    assert best["a"] == {"median_us": 1.0, "p99_us": 3.0, "n": 5, "round_medians_us": [2.0, 1.0]}
+    assert best["b"] == {"median_us": 1.0, "p99_us": 1.5, "n": 5, "round_medians_us": [1.0, 4.0]}
+    assert best["c"] == {"skipped": "not installed"}
+    assert "round_medians_us" not in slow["a"]  # the rounds' rows are not modified
 
 
 def test_a_simulation_without_figures_imports_no_optimizer_and_no_matplotlib(tmp_path):
