@@ -293,16 +293,18 @@ IDLE_SYSTEMS = 20
 
 
 def bench_loop_breakdown(duration: float = 3.0, repeats: int = 2) -> dict:
-    """Where a sample of each loop goes (:func:`scara_drake.loop_profile.profile_loop`: one
-    instrumented run of ``duration`` s of setpoint3), and what a leaf system costs per sample
-    by being in the diagram: the plant alone with and without IDLE_SYSTEMS unconnected
-    sources, alternated, the fastest of ``repeats`` runs each."""
+    """Where a sample of each loop goes (:func:`scara_drake.loop_profile.profile_loop`:
+    instrumented runs of ``duration`` s of setpoint3, the fastest of ``repeats``), and what a
+    leaf system costs per sample by being in the diagram: the plant alone with and without
+    IDLE_SYSTEMS unconnected sources, alternated, the fastest of ``repeats`` runs each."""
     from scara_drake.loop_profile import profile_loop
     from scara_drake.scenario import resolve_scenario
     from scara_drake.simulate import simulate
 
     samples = round(duration / resolve_scenario("setpoint3").Ts)
-    loops = {name: profile_loop("setpoint3", controller, duration, noise_std=1e-5) for name, controller in LOOPS}
+    profiles = [{name: profile_loop("setpoint3", controller, duration, noise_std=1e-5) for name, controller in LOOPS}
+                for _ in range(repeats)]  # alternated, each loop's fastest run kept: a slow phase only adds
+    loops = {name: min((p[name] for p in profiles), key=lambda row: row["total_us_per_sample"]) for name, _ in LOOPS}
     recorded = simulate("setpoint3", controller="hinf", duration_s=duration, noise_std=1e-5, figures=False)
     runs = {0: [], IDLE_SYSTEMS: []}
     for _ in range(repeats):
@@ -507,7 +509,7 @@ def format_breakdown(breakdown: dict) -> list[str]:
     from scara_drake.loop_profile import ROWS
 
     runs = breakdown["loops"]
-    lines = ["where a 1 ms sample goes, us (one instrumented run per loop; a timer adds ~0.2 us per call)",
+    lines = ["where a 1 ms sample goes, us (the fastest instrumented run of each loop; a timer adds ~0.2 us per call)",
              f"{'part':<72}" + "".join(f"{name:>22}" for name in runs)]
     for part in ROWS:
         cells = [f"{row['us_per_sample'][part]:>22.1f}" if part in row["us_per_sample"] else f"{'-':>22}"
