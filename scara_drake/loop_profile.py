@@ -9,8 +9,9 @@ the remainder: integration, the events, the C++ primitives and Drake's cache inv
 A timer adds ~0.2 us per call (two ``perf_counter_ns`` and a list append).
 
 This answers what a speed target needs (issue #13): the Python side is a few callbacks per
-sample whose cost is mostly the call and its port accessors, and Drake charges about 1 us per
-sample for every leaf system in the diagram, idle or not (``scara-drake bench`` measures both).
+sample whose cost is mostly the call and its port accessors, and Drake charges every leaf
+system in the diagram per sample, idle or not (~1 us on a 2-core AMD EPYC; ``scara-drake
+bench`` measures both on the machine it runs on).
 """
 
 from __future__ import annotations
