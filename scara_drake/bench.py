@@ -100,7 +100,6 @@ def bench_controller_update(n_updates: int = 2000, naive_updates: int = 300, rou
     items = list(zip(x_hat[:n_updates], u_prev[:n_updates]))
     ref = DrakeReference()
     port = ref.plant.get_actuation_input_port()
-    solver_stats = []
 
     def measure_once() -> dict:
         rows = {}
@@ -113,8 +112,9 @@ def bench_controller_update(n_updates: int = 2000, naive_updates: int = 300, rou
             return solver.gain(B, state["P"])
 
         fast(*items[0])  # the very first solve has no warm start: not a per-step cost
-        rows["fast: analytic Jacobian + warm Newton-Kleinman + certificate"], _ = _timed(fast, items)
-        solver_stats.append(dict(solver.stats))
+        row, _ = _timed(fast, items)
+        row["newton_share"] = solver.stats["newton"] / max(1, solver.stats["newton"] + solver.stats["fallback"])
+        rows["fast: analytic Jacobian + warm Newton-Kleinman + certificate"] = row
 
         def reference(x, u):
             A, B = model.jacobians(x, u)
@@ -153,9 +153,6 @@ def bench_controller_update(n_updates: int = 2000, naive_updates: int = 300, rou
         return rows
 
     rows = best_of_rounds([measure_once() for _ in range(rounds)])
-    stats = solver_stats[-1]
-    rows["fast: analytic Jacobian + warm Newton-Kleinman + certificate"]["newton_share"] = (
-        stats["newton"] / max(1, stats["newton"] + stats["fallback"]))
 
     # accuracy of the fast path in this run
     solver2 = HinfRiccatiSolver(Q, R, rho)
