@@ -23,6 +23,7 @@ from scara_drake.lcm_interface import (
     RELEASE,
     STOPPING,
     TWO_DRIVERS,
+    WAITING,
     H,
     describe_state,
     encode_command,
@@ -49,6 +50,7 @@ class Timing:
     first: np.ndarray | None = None  # the first and last status of the run
     last: np.ndarray | None = None
     hold_periods: int = 0  # statuses of the run that reported a hold
+    start_reanswers: int = 0  # statuses of the waiting robot answered again with instant 0's command
     stop_reason: str = "completed"
     wall_s: float = 0.0
 
@@ -76,6 +78,7 @@ class Timing:
             "status_gaps": self.status_gaps,
             "driver_hold_events": delta["hold_events"],
             "hold_periods": self.hold_periods,
+            "start_reanswers": self.start_reanswers,
             "commands_refused": delta["commands_refused"],
             "commands_received": delta["commands_received"],
             "final_driver_state": describe_state(self.last[H["state"]]) if self.last is not None else None,
@@ -144,6 +147,7 @@ class LcmRun:
         self.periods = 0
         self.status = None
         self._u0 = None
+        self._robot_started = True
         self._seen_answer = -math.inf
 
     def _say(self, text: str) -> None:
@@ -156,6 +160,7 @@ class LcmRun:
         if self.status[H["utime"]] < 0:
             raise DriverLost("no status received yet")
         self._u0 = self.status[H["utime"]]
+        self._robot_started = not int(self.status[H["state"]]) & WAITING
         self._seen_answer = self._u0 - 1
         self.timing.first = self.timing.last = self.status
         self.simulator.Initialize()  # the logger's sample 0; the updates at 0 follow
@@ -167,6 +172,20 @@ class LcmRun:
         False when the run is over: its duration reached, or the driver stopping."""
         if status is None:
             status = self.iface.take_status(self.context)
+        if not self._robot_started:
+            if int(status[H["state"]]) & WAITING:
+                # the robot has not started: its clock stands at 0 and this status shows the
+                # state of instant 0 again. Answer it with instant 0's command, as a re-based
+                # instant 0, and do not step: the driver starts on an answer at most half its
+                # watchdog old, and a controller whose first answer came late (its first
+                # computation is its slowest) would otherwise run periods ahead of the robot
+                self._u0 = status[H["utime"]]
+                self._reanswer()
+                return True
+            # the first status of the running robot is its instant 1 (one step after the
+            # status its start answered): that fixes this run's grid to the robot's clock
+            self._robot_started = True
+            self._u0 = status[H["utime"]] - self.period_us
         steps = (status[H["utime"]] - self._u0) / self.period_us
         k = int(round(steps))
         if abs(steps - k) > 1e-6 or k <= self.periods:
@@ -198,6 +217,13 @@ class LcmRun:
             self._say(f"the driver stopped at t = {k * self.Ts:.3f} s")
             return False
         return k < self.n_total
+
+    def _reanswer(self) -> None:
+        """Publish instant 0's command again, answering the status the subscriber holds now
+        (the publisher's forced publish: the encoder reads the held torque and that status)."""
+        publisher = self.iface.publisher
+        publisher.ForcedPublish(publisher.GetMyContextFromRoot(self.context))
+        self.timing.start_reanswers += 1
 
     def next_status(self, after: float, timeout_s: float):
         """Pump the LCM until the subscriber holds a status later than ``after`` (its vector,

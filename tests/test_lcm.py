@@ -213,6 +213,39 @@ def test_over_memq_the_loop_is_the_simulation():
     assert summary["missed_periods"] == 0 and summary["commands_refused"] == 0 and summary["hold_periods"] == 0
 
 
+@pytest.mark.parametrize("late", [1, 3, 8])
+def test_a_late_first_answer_still_runs_the_simulation(late):
+    """The controller's first computation is its slowest: over two processes its first answer
+    came 1 to 24 periods after the status it answers, while the driver, still waiting, went on
+    publishing. The robot starts on the late answer (at most half the watchdog old: late 1, 3)
+    or, when it is older (late 8), on instant 0's command sent again for a newer status; either
+    way the controller's instants are the robot's, and the run is the simulation bit for bit
+    (before, a late first answer put the controller a period ahead of the robot for the whole
+    run: 3.1x one process's second-half RMSE on setpoint3 over two processes)."""
+    from scara_drake.simulate import simulate
+
+    base = resolve_scenario("setpoint3")
+    scenario = base.replace(duration_s=0.2, initial_q=[0.1, -0.2, 0.12, 0.2])
+    lcm, driver, loop, run = _pair(scenario)
+    b = 1
+    driver.publish_status(b * driver.period_us)
+    lcm.HandleSubscriptions(0)
+    run.begin()  # its command answers status 1 but reaches the driver only after these:
+    for _ in range(late):
+        b += 1
+        driver.publish_status(b * driver.period_us)
+    lcm.HandleSubscriptions(0)
+    if driver.can_start():
+        driver.step()
+    _turns(lcm, driver, run, 204, b=b)
+    assert run.periods == 200 and run.timing.stop_reason == "completed"
+    kept = run.logs.result(run.periods)
+    reference = simulate(scenario)
+    for name in ("x", "x_hat", "x_ref", "u"):
+        np.testing.assert_array_equal(kept[name], getattr(reference, name)[:200], err_msg=name)
+    assert run.timing.start_reanswers == (0 if late <= 5 else 1)
+
+
 def test_the_controller_starts_from_the_measured_state():
     scenario = resolve_scenario("setpoint3").replace(duration_s=0.05)
     lcm, driver, loop, run = _pair(scenario)
