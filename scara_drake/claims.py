@@ -39,11 +39,23 @@ def _row(claim, quote, where, criterion, verdicts: dict, measured: dict):
             "measured": measured}
 
 
+#: the wrist motor removed (ERRATA E23): the actuated joints, and the error the controller
+#: tracks (x7, the wrist angle, is then uncontrollable and left out)
+WRIST_MOTOR_REMOVED = (True, True, True, False)
+TRACKED_WITHOUT_X7 = (True,) * 6 + (False, True)
+#: the computational-simplicity claim: the filter's and the controller's work per sample
+#: within this share of the period (p99, on the CPU of docs/bench.json)
+PERIOD_SHARE = 0.1
+
+
 def paper_claims(lookup, tests, m2_changes, m2_test, compare=None, rho_rows=None, noise_std=1e-5,
-                 effort_limits=None, initial=None, attenuation=None, Ts=1e-3) -> list[dict]:
+                 effort_limits=None, initial=None, attenuation=None, Ts=1e-3, underactuated=None,
+                 bench=None) -> list[dict]:
     """The paper's claims. ``lookup(variant, test, m2_change=0.0)`` returns a run's result (or
     None); ``initial``: [((variant, test, i), result)] of the random starts; ``attenuation``:
-    {variant: :func:`scara_drake.hinf_norms.check`}."""
+    {variant: :func:`scara_drake.hinf_norms.check`}; ``underactuated``: [((variant, test),
+    result)] of the runs without the wrist motor; ``bench``: the results of ``scara-drake
+    bench`` (its JSON), or None."""
     rows = []
     runs = {v: [lookup(v, t) for t in tests] for v in JUDGED}
 
@@ -188,6 +200,59 @@ def paper_claims(lookup, tests, m2_changes, m2_test, compare=None, rho_rows=None
                      "the H-infinity Kalman filter is used as a robust state estimator", "section 1; Table III",
                      f"positions <= 0.7x the noise std ({noise_std:g}: better than the measurement itself), "
                      f"velocities <= 0.1x a finite difference's sqrt(2) std / Ts ({fd:.3g})", verdicts, measured))
+
+    # 9. fewer control inputs than degrees of freedom: the wrist motor removed (ERRATA E23)
+    actuated = [k for k, on in zip(POSITIONS, WRIST_MOTOR_REMOVED) if on]
+    verdicts, measured = {}, {}
+    for v in JUDGED:
+        mine = [r for key, r in (underactuated or []) if key[0] == v]
+        if not mine or len(mine) < len(tests):
+            verdicts[v], measured[v] = "not measured", "-"
+            continue
+        worst = max(_worst(r["metrics"], names=actuated) for r in mine)
+        wrist = max(r["metrics"]["rmse_second_half"]["x7"] for r in mine)
+        u4 = max(abs(r["metrics"]["max_abs_u"]["u4"]) for r in mine)
+        failures = sum(r["metrics"]["counters"].get("controller_riccati_failures", 0) for r in mine)
+        finite = all(r["metrics"]["finite"] for r in mine)
+        ok = finite and u4 == 0.0 and failures == 0 and worst <= rmse_bound
+        verdicts[v] = "yes" if ok else "no"
+        measured[v] = (f"worst 2nd-half RMSE of {', '.join(actuated)} {worst:.2g} (of x7, not tracked: {wrist:.2g}); "
+                       f"max |u4| {u4:g}; {failures} Riccati failures")
+    rows.append(_row("applicable with fewer control inputs than degrees of freedom",
+                     "unlike the popular computed torque method for robotic manipulators, it is characterized by "
+                     "optimality and is also applicable when the number of control inputs is not equal to the "
+                     "robot's number of DOFs", "abstract (i); section 7.1 (v)",
+                     "the wrist motor removed (u4 = 0; x7 left out of the tracked error, ERRATA E23), on the "
+                     f"{len(tests)} tests: every run finite, eq. (82) solved at every period, and the actuated joints' "
+                     f"worst 2nd-half position RMSE <= {rmse_bound:.3g} (the bound of the first claim)",
+                     verdicts, measured))
+
+    # 10. computational simplicity: one Riccati equation per period, at one operating point
+    verdicts, measured = {}, {}
+    per_sample = (bench or {}).get("per_sample", {})
+    both = next((row for name, row in per_sample.items() if name.startswith("filter + controller")), None)
+    naive = (bench or {}).get("ratios", {}).get("speedup_vs_naive")
+    cpu = (bench or {}).get("machine", {}).get("cpu", "?")
+    for v, rs in runs.items():
+        if not all(rs) or both is None:
+            verdicts[v], measured[v] = "not measured", "-"
+            continue
+        failures = sum(r["metrics"]["counters"].get("controller_riccati_failures", 0)
+                       + r["metrics"]["counters"].get("controller_rho_backoffs", 0) for r in rs)
+        ok = failures == 0 and both["p99_us"] <= PERIOD_SHARE * Ts * 1e6
+        verdicts[v] = "yes" if ok else "no"
+        measured[v] = (f"{failures} Riccati failures or rho back-offs in {len(rs)} runs; filter + controller "
+                       f"{both['median_us']:.3g} / {both['p99_us']:.3g} us per sample (median / p99, the default's "
+                       f"kernels, {cpu})" + (f"; {naive:.3g}x faster than Drake's linearization + scipy's CARE"
+                                             if naive else ""))
+    rows.append(_row("computational simplicity: one Riccati equation per period",
+                     "the nonlinear optimal control scheme requires linearization around one single operating point "
+                     "and thus it avoids the computational burden for solving multiple Riccati equations or linear "
+                     "matrix inequalities", "section 7.1 (iv)",
+                     "one Riccati equation at one operating point per period (no failure, no rho back-off) in every "
+                     f"test run, and the filter's and controller's work per sample at p99 <= {PERIOD_SHARE:.0%} of Ts "
+                     f"({PERIOD_SHARE * Ts * 1e6:g} us; `scara-drake bench`, docs/bench.json, on its CPU)",
+                     verdicts, measured))
     return rows
 
 

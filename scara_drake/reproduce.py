@@ -92,6 +92,16 @@ class Plan:
                                                                   duration_s=INITIAL_DURATION)
                         out.append(("initial", (variant, test, i), Run.of(sc, label=f"{variant}/{test}/start {i}",
                                                                            decimate=50)))
+            from scara_drake.claims import TRACKED_WITHOUT_X7, WRIST_MOTOR_REMOVED
+
+            for variant in CLAIM_VARIANTS:
+                for test in self.tests:
+                    # the fewer-inputs claim: the wrist motor removed (ERRATA E23); 10 s as above
+                    options = {"actuated": list(WRIST_MOTOR_REMOVED), "tracked": list(TRACKED_WITHOUT_X7)}
+                    sc = self.scenario(variant, test).replace(duration_s=INITIAL_DURATION, controller_options={
+                        **self.base.controller_options, **options})
+                    out.append(("underactuated", (variant, test), Run.of(sc, label=f"{variant}/{test}/no wrist motor",
+                                                                          decimate=50)))
             from scara_drake import tradeoff
             from scara_drake.comparison import comparison_specs, rho_specs
             from scara_drake.model import ScaraModel
@@ -258,6 +268,75 @@ def write_tables(results, plan: Plan, out_dir: Path, reference_dir=None):
     return markdown, printed, extra
 
 
+#: ours and the paper's agree on a table when the median of ours / printed over its cells lies
+#: within this factor either way (the same order of magnitude; fixed before the runs)
+AGREE_FACTOR = 3.0
+#: an m2 table's trend agrees when our largest move (0 -> the largest change) is at most this
+#: times the printed largest move plus these points
+TREND_FACTOR, TREND_POINTS = 2.0, 0.05
+
+
+def _cells(ours: dict, paper: dict) -> list[float]:
+    """ours / printed over the cells both have (finite, the printed one non-zero)."""
+    out = []
+    for row, cols in (paper or {}).items():
+        mine = ours.get(row) or {}
+        for col, printed in cols.items():
+            v = mine.get(col)
+            if v is not None and np.isfinite(v) and printed and np.isfinite(printed):
+                out.append(v / printed)
+    return out
+
+
+def _moves(rows: dict) -> tuple[float, float] | None:
+    """The smallest and largest |cell at the largest change / cell at 0 - 1| of an m2 table."""
+    keys = sorted(rows, key=float)
+    if len(keys) < 2:
+        return None
+    first, last = rows[keys[0]], rows[keys[-1]]
+    moves = [abs(last[c] / first[c] - 1.0) for c in first if first[c] and last.get(c) is not None]
+    return (min(moves), max(moves)) if moves else None
+
+
+def agreement(results, plan: Plan, reference_dir=None) -> list[dict]:
+    """Per printed table of a reproduced controller: how ours compare with the paper's cells
+    (the median of ours / printed, the share within :data:`AGREE_FACTOR`; for RMSE tables also
+    our second-half reading), the trend of the m2 tables (how far their cells move from 0 to the
+    largest change) and the energy shares' ranges per actuator. Every number from the runs and
+    the packaged CSVs."""
+    out = []
+    for number, (fname, variant, kind, scale, caption) in PAPER_TABLES.items():
+        paper = read_paper_table(fname, reference_dir)
+        if variant not in plan.variants or not paper:
+            continue
+        readings = {"whole run" if kind.startswith("rmse") else "": table_rows(results, plan, variant, kind, scale)}
+        if kind in ("rmse", "rmse_m2"):
+            second = "rmse_second_half" if kind == "rmse" else "rmse_m2_second_half"
+            readings["second half"] = table_rows(results, plan, variant, second, scale)
+        row = {"table": ROMAN[number], "variant": variant, "kind": kind, "caption": caption, "readings": {},
+               "factor": AGREE_FACTOR, "trend_rule": (TREND_FACTOR, TREND_POINTS)}
+        for name, rows in readings.items():
+            ratios = _cells(rows, paper)
+            if ratios:
+                median = float(np.median(ratios))
+                within = sum(1.0 / AGREE_FACTOR <= r <= AGREE_FACTOR for r in ratios)
+                row["readings"][name] = {"median_ratio": median, "cells": len(ratios), "within": within,
+                                         "agree": 1.0 / AGREE_FACTOR <= median <= AGREE_FACTOR}
+        if kind == "rmse_m2":
+            row["moves_paper"] = _moves(paper)
+            row["moves_ours"] = _moves(readings["second half"])
+            row["top_change"] = max(float(k) for k in paper)
+            pm, om = row["moves_paper"], row["moves_ours"]
+            row["trend_agrees"] = pm is not None and om is not None and om[1] <= TREND_FACTOR * pm[1] + TREND_POINTS
+        if kind == "energy_share_percent":
+            ours = readings[""]
+            row["shares"] = {c: ((min(r[c] for r in paper.values()), max(r[c] for r in paper.values())),
+                                 (min(r[c] for r in ours.values()), max(r[c] for r in ours.values())) if ours else None)
+                             for c in next(iter(paper.values()))}
+        out.append(row)
+    return out
+
+
 def _max_or_unsettled(rows):
     values = [v for row in rows for v in row.values()]
     return "unsettled" if any(v is None for v in values) else float(max(values))
@@ -393,15 +472,36 @@ def _check_outputs(out, doc, plan: Plan, figures: bool, figure_format: str) -> N
         check_output_file(Path(doc) if doc else Path(out) / "REPRODUCTION.md", "--doc file")
 
 
+def read_bench(path=None, doc=None) -> dict | None:
+    """The results of ``scara-drake bench`` (its JSON) at ``path``, else bench.json beside
+    ``doc`` when it exists, else None (the computational claim is then not measured)."""
+    import json
+
+    from scara_drake.errors import ConfigError
+
+    if path is None:
+        if doc is None or not (Path(doc).parent / "bench.json").is_file():
+            return None
+        path = Path(doc).parent / "bench.json"
+    try:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError) as err:
+        raise ConfigError(f"--bench {str(path)!r}: not a readable JSON file of scara-drake bench ({err})") from None
+    if not isinstance(data, dict) or not isinstance(data.get("per_sample"), dict):
+        raise ConfigError(f"--bench {str(path)!r}: not the JSON of scara-drake bench (no 'per_sample' section)")
+    return data
+
+
 def run_reproduce(out, quick: bool = False, jobs: int = 1, scheduler=None, variants=None, use_cache=True,
                   reference_dir=None, doc=None, progress=print, figures: bool = True, base: Scenario | None = None,
-                  bar: bool | None = None, figure_format: str = "png", studies: bool | None = None):
+                  bar: bool | None = None, figure_format: str = "png", studies: bool | None = None, bench=None):
     """Everything ``scara-drake reproduce`` does; returns a summary dictionary.
 
     ``out=None`` writes into a temporary folder (the benchmark's use); ``progress=None``
     prints nothing; ``bar`` as in :func:`~scara_drake.executor.run_all`; ``studies`` as in
-    :func:`make_plan`. The output paths and one scenario per controller (built in this process)
-    are checked before any run."""
+    :func:`make_plan`; ``bench``: the JSON of ``scara-drake bench`` for the computational claim
+    (default: bench.json beside the document, when there is one). The output paths and one
+    scenario per controller (built in this process) are checked before any run."""
     from scara_drake.claims import paper_claims, project_claims
     from scara_drake.comparison import comparison_table, plot_rho_sweep, rho_sweep
     from scara_drake.experiments import preflight
@@ -422,18 +522,20 @@ def run_reproduce(out, quick: bool = False, jobs: int = 1, scheduler=None, varia
     if out is None:
         out = tempfile.mkdtemp(prefix="scara_reproduce_")
     out = ensure_writable_dir(out)
+    bench_results = read_bench(bench, doc)
     cache = ResultCache(out / "cache") if use_cache else None
     keyed = plan.keyed()
     start = time.perf_counter()
     results = run_all([run for _, _, run in keyed], cache=cache, jobs=jobs, scheduler=scheduler, progress=progress,
                       bar=bar)
     wall = time.perf_counter() - start
-    sections = {"tables": [], "compare": [], "rho": [], "initial": [], "tradeoff": []}
+    sections = {"tables": [], "compare": [], "rho": [], "initial": [], "tradeoff": [], "underactuated": []}
     for (section, key, _), result in zip(keyed, results):
         sections[section].append(result if key is None else (key, result))
     tables = sections["tables"]
     with results_folder(out, REPRODUCE_OUTPUTS):  # tables, figures and the document replace the old ones whole
         markdown, printed, extra = write_tables(tables, plan, out, reference_dir)
+        agreed = agreement(tables, plan, reference_dir)
         paths = write_figures(tables, plan, out, figure_format=figure_format) if figures else []
         comparison = comparison_rows(tables, plan)
         model = ScaraModel()
@@ -460,14 +562,15 @@ def run_reproduce(out, quick: bool = False, jobs: int = 1, scheduler=None, varia
         claims = paper_claims(lambda v, t, m2=0.0: _lookup(tables, v, t, m2), plan.tests, plan.m2_changes, M2_TEST,
                               compare=studies_out.get("compare"), rho_rows=studies_out.get("rho"),
                               noise_std=plan.noise_std, effort_limits=model.params.effort_limit,
-                              initial=sections["initial"], attenuation=attenuation, Ts=plan.base.Ts)
+                              initial=sections["initial"], attenuation=attenuation, Ts=plan.base.Ts,
+                              underactuated=sections["underactuated"], bench=bench_results)
         project = project_claims(lambda v, t, m2=0.0: _lookup(tables, v, t, m2), plan.tests, plan.m2_changes, M2_TEST,
                                  compare=studies_out.get("compare"), rho_rows=studies_out.get("rho"),
                                  tradeoff=studies_out.get("tradeoff_verdict"))
         doc_path = Path(doc) if doc else out / "REPRODUCTION.md"
         atomic_write_text(doc_path, render(plan, markdown, printed, extra, comparison, out, doc_path.parent, wall,
                                            quick, reference_dir.is_dir(), figure_format=figure_format,
-                                           claims=(claims, project),
+                                           claims=(claims, project), agreement=agreed,
                                            studies=studies_out, model=model))
     return {"out": out, "doc": doc_path, "runs": len(results), "wall_s": wall, "figures": len(paths),
             "tables": sorted(markdown), "comparison": comparison, "claims": claims, "project_claims": project,

@@ -105,8 +105,64 @@ def _study_lines(studies, out, doc_dir, figure_format):
     return lines
 
 
+def _reading(name, r, factor) -> str:
+    label = f"{name}: " if name else ""
+    return (f"{label}median ours / printed {r['median_ratio']:.2g}x ({r['within']} of {r['cells']} cells within "
+            f"{factor:g}x)")
+
+
+#: why a table's numbers differ from the printed ones, by the kind of table (the numbers in
+#: each line come from the runs and the packaged CSVs)
+WHY = {
+    "rmse": "our setpoints and robot parameters are documented assumptions (the paper prints neither); the "
+            "whole-run reading carries the transient from the offset start, the second-half reading is our noise "
+            "floor (noise std {noise:g}, which the paper does not print)",
+    "rmse_m2": "as Table I; the trend: the printed cells move {paper_moves} from 0 to {top:+g} %, ours (second "
+               "half) {our_moves}",
+    "estimation_rmse": "set by the measurement noise, which the paper does not print (ours: std {noise:g})",
+    "convergence_time_s": "the paper does not define its convergence time (ours: the Setup below)",
+    "energy_share_percent": "the shares follow the moves each setpoint asks and the robot's parameters, neither of "
+                            "them the paper's; per actuator, printed against ours: {shares}",
+}
+
+
+def _span(pair, percent=True) -> str:
+    if pair is None:
+        return "-"
+    lo, hi = pair
+    return f"{lo:.1%}-{hi:.1%}" if percent else f"{lo:.3g}-{hi:.3g} %"
+
+
+def agreement_lines(rows, noise_std: float) -> list[str]:
+    """The agreement summary: one line per printed table (``reproduce.agreement``)."""
+    if not rows:
+        return []
+    lines = ["## Agreement with the printed tables, in one line each", "",
+             f"Ours and the paper's agree on a table when the median of ours / printed over its cells is within "
+             f"{rows[0]['factor']:g}x either way, and an m2 table's trend when our largest move from 0 to the "
+             f"largest change is at most {rows[0]['trend_rule'][0]:g}x the printed one plus "
+             f"{100 * rows[0]['trend_rule'][1]:g} points (both fixed in scara_drake/reproduce.py "
+             "before the runs). Every number below comes from the runs and the packaged CSVs of the paper's "
+             "tables.", ""]
+    for r in rows:
+        readings = r["readings"]
+        verdict = "agree" if any(x["agree"] for x in readings.values()) else "disagree"
+        if r["kind"] == "rmse_m2":
+            verdict += "; the trend " + ("agrees" if r["trend_agrees"] else "does not")
+        why = WHY[r["kind"]].format(
+            noise=noise_std, top=r.get("top_change", 0.0), paper_moves=_span(r.get("moves_paper")),
+            our_moves=_span(r.get("moves_ours")),
+            shares=", ".join(f"{c} {_span(p, False)} against {_span(o, False)}" for c, (p, o) in
+                             r.get("shares", {}).items()))
+        lines.append(f"* **Table {r['table']}** ({r['variant']}, {r['caption']}): **{verdict}**; "
+                     + "; ".join(_reading(n, x, r["factor"]) for n, x in readings.items()) + f". Why: {why}.")
+    lines.append("")
+    return lines
+
+
 def render(plan, markdown: dict, printed: dict, extra: dict, comparison: dict, out, doc_dir, wall_s: float,
-           quick: bool, have_paper: bool, figure_format: str = "png", claims=None, studies=None, model=None) -> str:
+           quick: bool, have_paper: bool, figure_format: str = "png", claims=None, studies=None, model=None,
+           agreement=None) -> str:
     studies = studies or {}
     described = "\n".join(f"| `{name}` | {registry.get(name).description} |" for name in plan.variants)
     lines = [
@@ -117,6 +173,7 @@ def render(plan, markdown: dict, printed: dict, extra: dict, comparison: dict, o
         f"in {wall_s:.0f} s of wall time ({len(plan.specs())} runs; cached runs count zero). Do not edit by hand.",
         "",
     ]
+    lines += agreement_lines(agreement, plan.noise_std)
     if claims:
         paper, project = claims if isinstance(claims, tuple) else (claims, None)
         lines += ["## The paper's claims, measured", "",
@@ -188,17 +245,12 @@ def render(plan, markdown: dict, printed: dict, extra: dict, comparison: dict, o
         "figures) nor its parameters (its ref. [2]); ours are documented assumptions, so only orders of "
         "magnitude and trends compare.",
         "* **The whole-run RMSE includes the initial transient.** Every test starts off its reference so that "
-        "convergence shows; a 0.1-0.8 rad initial error alone gives whole-run RMSEs of ~1e-2 rad, i.e. ~10 in the "
-        "tables' x 1e-3 unit, while the printed values are 1e-4 to 1 (x 1e-3). The printed values cannot include "
-        "such transients (the paper's figures show them), so they compare with our second-half tables.",
-        "* **Robustness to m2.** Table II (H-infinity) moves by less than 4 % per cell up to +60 %; Table VII "
-        "(flatness) grows by 32-84 %. Without the observer a loop at 10 rad/s on the nominal model degrades by "
-        "orders of magnitude after the transient (the 2nd-half tables of `hinf-nominal`); with the parameter "
-        "estimate the default controller stays within the table above.",
-        "* **Noise and sampling** are not printed in the paper; ours (1e-5, 1 ms) set the floor of the "
-        "estimation RMSE (Tables III, VIII).",
-        "* **Energy shares** are dominated by the quill (gravity) in every controller, as in the paper's "
-        "Tables V and X.",
+        "convergence shows, so the whole-run RMSE is dominated by the transient; the printed values compare with "
+        "our second-half tables (the agreement summary at the top gives both readings per table).",
+        "* **Robustness to m2, energy shares**: the agreement summary at the top gives the printed and our "
+        "numbers (moves of the m2 tables from 0 to the largest change, the energy share of each actuator).",
+        "* **Noise and sampling** are not printed in the paper; ours "
+        f"({plan.noise_std:g}, {plan.base.Ts * 1e3:g} ms) set the floor of the estimation RMSE (Tables III, VIII).",
         "* **Convergence time** is not defined in the paper; ours is stated in the setup.",
         "",
     ]

@@ -5,6 +5,7 @@ import csv
 import re
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,7 +21,8 @@ VARIANTS = ["hinf", "hinf-nominal", "flatness", "hinf-printed", "computed-torque
 def quick(tmp_path_factory):
     out = tmp_path_factory.mktemp("reproduce")
     proc = subprocess.run([sys.executable, "-m", "scara_drake", "reproduce", "--out", str(out), "--quick",
-                           "--jobs", "2", "--variants", ",".join(VARIANTS), "--studies"],
+                           "--jobs", "2", "--variants", ",".join(VARIANTS), "--studies",
+                           "--bench", str(Path(__file__).resolve().parents[1] / "docs" / "bench.json")],
                           capture_output=True, text=True, timeout=1800)
     assert proc.returncode == 0, proc.stderr[-2000:]
     return out, proc
@@ -78,7 +80,12 @@ def test_markdown_and_document(quick):
     claims = text[text.index("## The paper's claims, measured"):text.index("## Setup")]
     paper = claims[:claims.index("This project's claims")]
     rows = [line for line in paper.splitlines() if line.startswith("| ") and '"' in line]
-    assert len(rows) == 8 and "not measured" not in claims  # the paper's eight claims, each quoted
+    assert len(rows) == 10 and "not measured" not in claims  # the paper's ten claims, each quoted
+    # it opens with the agreement summary: one line per printed table, each with a verdict
+    summary = text[text.index("## Agreement with the printed tables"):text.index("## The paper's claims, measured")]
+    lines = [line for line in summary.splitlines() if line.startswith("* **Table ")]
+    assert len(lines) == 10 and all("**agree" in line or "**disagree" in line for line in lines)
+    assert text.index("## Agreement with the printed tables") < text.index("## The paper's claims, measured")
     assert all(line.count("**yes**") + line.count("**no**") == 2 for line in rows)  # judged twice
     assert "## The printed law" in text and "### Tuning" in text and "rho = 32.34" in text
     assert "## What the H-infinity term buys: the rho sweep" in text

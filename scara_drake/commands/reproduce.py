@@ -21,6 +21,9 @@ def add_parser(sub):
     p.add_argument("--no-cache", action="store_true", help="recompute every run")
     p.add_argument("--doc", type=name_text, default=None,
                    help="where to write REPRODUCTION.md (default OUT/REPRODUCTION.md)")
+    p.add_argument("--bench", type=name_text, default=None, metavar="FILE.json",
+                   help="the JSON of scara-drake bench, for the computational-simplicity claim (default: "
+                        "bench.json beside the document, if there is one)")
     p.add_argument("--paper-tables", type=name_text, default=None,
                    help="folder of the printed tables (default: the copy shipped with the package)")
     studies = p.add_mutually_exclusive_group()
@@ -53,7 +56,7 @@ def run(args) -> int:
                             variants=variants, use_cache=not args.no_cache, reference_dir=args.paper_tables,
                             doc=args.doc, progress=lambda line: print(line, flush=True),
                             figures=not args.no_figures, base=base, figure_format=args.figure_format,
-                            studies=args.studies)
+                            studies=args.studies, bench=args.bench)
     printed = ", ".join(f"T{n}" for n in summary["tables"] if n == int(n))
     print(f"scara-drake reproduce: {summary['runs']} runs in {summary['wall_s']:.1f} s; "
           + (f"tables {printed} beside the paper's" if printed else "tables (the paper prints none for these "
