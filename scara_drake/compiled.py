@@ -77,8 +77,12 @@ AOT_ENV = "SCARA_DRAKE_AOT"
 #: the folder of the compiled module (default: see directory())
 DIR_ENV = "SCARA_DRAKE_COMPILED_DIR"
 _PREFIX = "scara_kernels_"
-#: what the first build takes, measured (AMD EPYC, 2 cores, numba 0.68): said before it starts
-BUILD_ESTIMATE_S = 110
+#: what a first build takes when this folder has none recorded (measured: `scara-drake
+#: build-kernels` from a fresh clone, AMD EPYC, 2 cores, numba 0.68: 50-60 s idle, ~110 s with
+#: the other core busy): said before it starts; each build records its own time beside the
+#: modules (:data:`BUILD_TIME_FILE`), and the next estimate is that time on the same CPU
+BUILD_ESTIMATE_S = 60
+BUILD_TIME_FILE = "last_build_s.json"
 
 
 def _cpu() -> str:
@@ -266,7 +270,7 @@ def build_in_subprocess(folder=None) -> Path:
     try:
         if verify(path) is None:  # another process built it while this one waited
             return path
-        print(f"scara_drake: compiling the per-sample kernels once, about {BUILD_ESTIMATE_S} s "
+        print(f"scara_drake: compiling the per-sample kernels once, about {build_estimate_s(folder):.0f} s "
               f"(cached in {folder}; `scara-drake build-kernels` does it beforehand)", file=sys.stderr, flush=True)
         t0 = time.perf_counter()
         child = _build_child(folder)
@@ -277,6 +281,29 @@ def build_in_subprocess(folder=None) -> Path:
         return path
     finally:
         lock.__exit__(None, None, None)
+
+
+def build_estimate_s(folder=None) -> float:
+    """What the next build should take: the last build's time in ``folder`` on this CPU, else
+    :data:`BUILD_ESTIMATE_S`."""
+    import json
+
+    try:
+        last = json.loads((Path(folder or directory()) / BUILD_TIME_FILE).read_text(encoding="utf-8"))
+        if last.get("cpu") == _cpu() and 0 < float(last["seconds"]) < 3600:
+            return float(last["seconds"])
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        pass  # none recorded, or not readable: the stated default
+    return float(BUILD_ESTIMATE_S)
+
+
+def _record_build_time(folder: Path, seconds: float) -> None:
+    import json
+
+    with contextlib.suppress(OSError):  # only an estimate: a read-only folder keeps the default
+        tmp = folder / f".{BUILD_TIME_FILE}.{os.getpid()}"
+        tmp.write_text(json.dumps({"seconds": round(seconds, 1), "cpu": _cpu()}), encoding="utf-8")
+        os.replace(tmp, folder / BUILD_TIME_FILE)
 
 
 def _build_child(folder: Path) -> subprocess.CompletedProcess:
@@ -330,7 +357,9 @@ def build(folder=None, force: bool = False) -> tuple[Path, float]:
             os.replace(note, _digest_path(path))
     _remove_old_builds(folder, path)
     _loaded.pop(path, None)
-    return path, time.perf_counter() - t0
+    seconds = time.perf_counter() - t0
+    _record_build_time(folder, seconds)
+    return path, seconds
 
 
 def _entry_point(name: str, dispatcher):

@@ -183,6 +183,20 @@ def test_a_missing_module_is_built_on_first_use_and_said(module, tmp_path):
     assert first.startswith("scara_drake: compiling the per-sample kernels once, about ") and "s (cached in" in first
 
 
+def test_the_estimate_is_the_last_build_on_this_cpu(tmp_path):
+    """The first-run line's estimate: the stated default until a build here records its time,
+    then that time; another CPU's record or an unreadable one is not used."""
+    import json
+
+    assert compiled.build_estimate_s(tmp_path) == compiled.BUILD_ESTIMATE_S
+    compiled._record_build_time(tmp_path, 52.34)
+    assert compiled.build_estimate_s(tmp_path) == pytest.approx(52.3)
+    (tmp_path / compiled.BUILD_TIME_FILE).write_text(json.dumps({"seconds": 20.0, "cpu": "another CPU"}))
+    assert compiled.build_estimate_s(tmp_path) == compiled.BUILD_ESTIMATE_S
+    (tmp_path / compiled.BUILD_TIME_FILE).write_text("{not json")
+    assert compiled.build_estimate_s(tmp_path) == compiled.BUILD_ESTIMATE_S
+
+
 def test_without_a_compiler_the_jit_kernels_run_and_it_is_said(module, tmp_path):
     code = ("from scara_drake import compiled\n"
             "from scara_drake.errors import ConfigError\n"
