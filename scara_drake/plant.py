@@ -340,7 +340,10 @@ def add_scara_plant(builder, urdf=None, time_step: float = 0.0, params=None, cla
     (:func:`scara_instance`)."""
     if not time_step >= 0:
         raise ConfigError(f"time_step = {time_step!r}: must be >= 0 (0 = continuous)")
-    plant, scene_graph = AddMultibodyPlantSceneGraph(builder, time_step)
+    # the plant is made here and handed over: pydrake 1.51's AddMultibodyPlantSceneGraph(builder,
+    # time_step) makes it in C++ with an owner that never deletes it, so every build kept a whole
+    # plant (~0.13 MB, 26 MiB over 200 simulate() calls); handed a plant, the diagram frees it
+    plant, scene_graph = AddMultibodyPlantSceneGraph(builder, MultibodyPlant(time_step))
     plant.set_name("scara_plant")
     _parse_and_finalize(plant, urdf, params, clamp_effort, directives)
     return plant, scene_graph
