@@ -1332,6 +1332,73 @@ def test_simulate_leaves_no_python_system_behind():
     assert not [o for o in gc.get_objects() if isinstance(o, LeafSystem) and id(o) not in before]
 
 
+def _kept_mib() -> float:
+    """The process's resident memory [MiB] after a collection and glibc's malloc_trim: what is
+    kept, not the freed heap malloc holds on to for reuse."""
+    import ctypes
+    import gc
+
+    gc.collect()
+    ctypes.CDLL("libc.so.6").malloc_trim(0)
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def _glibc_linux() -> bool:
+    import ctypes
+
+    try:
+        return os.path.exists("/proc/self/statm") and hasattr(ctypes.CDLL("libc.so.6"), "malloc_trim")
+    except OSError:
+        return False
+
+
+needs_statm = pytest.mark.skipif(not _glibc_linux(), reason="RSS read from /proc/self/statm, glibc's malloc_trim")
+
+
+@needs_statm
+def test_a_stations_plant_is_freed_with_its_diagram():
+    """pydrake 1.51's AddMultibodyPlantSceneGraph(builder, time_step) made a plant nothing ever
+    deleted (plant.add_scara_plant now hands it one). Measured, 200 builds after 5: +26.8 MiB
+    with that overload, +0.3 MiB now (three processes); bound 3 MiB (+2.7 margin; the leak it
+    catches is nine times that)."""
+    from pydrake.systems.framework import DiagramBuilder
+
+    from scara_drake.plant import add_scara_plant
+
+    def build():
+        builder = DiagramBuilder()
+        add_scara_plant(builder)
+        builder.Build()
+
+    for _ in range(5):
+        build()
+    before = _kept_mib()
+    for _ in range(200):
+        build()
+    grown = _kept_mib() - before
+    assert grown <= 3.0, f"200 builds of the station's plant kept {grown:.1f} MiB"
+
+
+@needs_statm
+def test_simulate_keeps_no_memory_run_after_run():
+    """Issue #27: 200 simulate() calls in one process grow RSS by <= 20 MB. Measured after 5
+    warm-up runs (the first run's imports and caches are once per process: +17 MiB), default
+    scenario, 0.05 s: 200 runs +30.5 MiB before the plant fix (0.15 MiB a run), +1.4 MiB after
+    (+1.5 at 400). Here 60 runs after 3 (0.13 s a run idle; ~24 s at load 7 on 2 cores):
+    measured +0.6 MiB (three processes), bound 2.5 MiB (+1.9 margin; the old code: +9.1 and
+    +10.0)."""
+    from scara_drake.simulate import simulate
+
+    for _ in range(3):
+        simulate(None, duration_s=0.05, figures=False)
+    before = _kept_mib()
+    for _ in range(60):
+        simulate(None, duration_s=0.05, figures=False)
+    grown = _kept_mib() - before
+    assert grown <= 2.5, f"60 simulate() calls kept {grown:.1f} MiB"
+
+
 def test_workers_are_recycled(monkeypatch):
     from scara_drake import executor
 
