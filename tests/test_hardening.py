@@ -1311,9 +1311,9 @@ def test_simulate_releases_its_diagram():
     for _ in range(3):
         simulate("setpoint3", duration_s=0.05, figures=False)
     gc.collect()
-    # was 385 objects per run (whole builders, plants and ports); what is left is the filter's
-    # callbacks, which C++ holds (release.py; the filter's own fix is the lead's)
-    assert (len(gc.get_objects()) - before) / 3 <= 15
+    # was 385 objects per run (whole builders, plants and ports), then 9 (the callbacks C++
+    # held, release.py); measured now: 0 a run (-1.7, 0, 0 over three sets of 3); bound 1 a run
+    assert (len(gc.get_objects()) - before) / 3 <= 1
 
 
 def test_simulate_leaves_no_python_system_behind():
