@@ -8,7 +8,7 @@ import pytest
 
 from scara_drake.closed_loop import build_closed_loop
 from scara_drake.hinf_filter import winsorized_moment
-from scara_drake.systems.start_shaping import StartShaping, free_response, span
+from scara_drake.systems.start_shaping import StartShaping
 
 SINE_J1 = [{"kind": "sine", "joint": 1, "amplitude": 2.0, "frequency_hz": 3.0}]
 
@@ -63,16 +63,38 @@ def test_the_force_estimate_follows_the_sine():
     assert np.sqrt(np.mean((np.asarray(d) - truth) ** 2)) < 0.2
 
 
-def test_the_free_response_starts_at_the_offset_and_solves_the_damped_pair():
+def _free_response(e0, de0, w, t):
+    """The closed form: E = (e0 + (e0' + w e0) t) exp(-w t), with E' and E''."""
+    t = np.asarray(t, float)[:, None]
+    b = de0 + w * e0
+    ex = np.exp(-w * t)
+    return (e0 + b * t) * ex, (de0 - w * b * t) * ex, (-w * b - w * de0 + w * w * b * t) * ex
+
+
+def test_the_shaping_is_the_free_response_of_the_damped_pair_at_every_period():
+    """StartShaping's discrete pair (expm of the pair's matrix over Ts) against the closed form
+    at the periods, with zero reference inputs: the offset handed over is E, E' and E''
+    (measured: 4.2e-14 over 2,000 periods, the roundoff of
+    expm and of 2,000 products; bound 1e-13)."""
+    from pydrake.systems.analysis import Simulator
+
     e0, de0, w = np.array([0.1, -0.2, 0.01, 0.3]), np.array([0.0, 0.5, 0.0, -1.0]), 8.0
-    t = np.linspace(0.0, 2.0, 2001)
-    E, dE, ddE, dddE = free_response(e0, de0, w, t)
-    np.testing.assert_allclose(E[0], e0, rtol=0, atol=1e-15)
-    np.testing.assert_allclose(dE[0], de0, rtol=0, atol=1e-15)
-    np.testing.assert_allclose(ddE + 2 * w * dE + w * w * E, 0.0, atol=1e-12)
-    np.testing.assert_allclose(dddE + 2 * w * ddE + w * w * dE, 0.0, atol=1e-11)  # its derivative
-    T = span(e0, de0, w)
-    assert np.abs(free_response(e0, de0, w, [T])[0]).max() < 1e-12 * 1.0
+    shaping = StartShaping(e0, de0, w, 1e-3)
+    context = shaping.CreateDefaultContext()
+    shaping.GetInputPort("x_ref").FixValue(context, np.zeros(8))
+    shaping.GetInputPort("a_ref").FixValue(context, np.zeros(4))
+    sim = Simulator(shaping, context)
+    times = np.arange(0, 2001) * 1e-3
+    E, dE, ddE = _free_response(e0, de0, w, times)
+    worst = 0.0
+    for k, t in enumerate(times):
+        if t > 0:
+            sim.AdvanceTo(t)
+        x = shaping.GetOutputPort("x_ref").Eval(context)
+        a = shaping.GetOutputPort("a_ref").Eval(context)
+        worst = max(worst, np.abs(x[:4] - E[k]).max(), np.abs(x[4:] - dE[k]).max(), np.abs(a - ddE[k]).max())
+    assert worst < 1e-13
+    np.testing.assert_allclose(ddE + 2 * w * dE + w * w * E, 0.0, atol=1e-12)  # the oracle is the pair's
 
 
 def test_the_shaped_reference_starts_where_the_robot_is():

@@ -16,45 +16,21 @@ The loggers keep the true reference: the shaped start is part of the error the m
 from __future__ import annotations
 
 import numpy as np
+import scipy.linalg
 from pydrake.systems.framework import Diagram, DiagramBuilder
-from pydrake.systems.primitives import Adder, Demultiplexer, TrajectorySource
-from pydrake.trajectories import PiecewisePolynomial
+from pydrake.systems.primitives import Adder, Demultiplexer, LinearSystem
 
 from scara_drake.errors import ConfigError
-
-#: E is drawn until its size falls below this fraction of the initial offset
-RESIDUAL = 1e-12
-
-
-def free_response(e0, de0, w: float, t):
-    """(E, E', E'', E''') at times t (n,) per joint (4): the critically damped pair's free
-    response from (e0, e0'); each (n, 4)."""
-    e0, de0 = np.asarray(e0, float), np.asarray(de0, float)
-    t = np.asarray(t, float)[:, None]
-    b = de0 + w * e0
-    ex = np.exp(-w * t)
-    E = (e0 + b * t) * ex
-    dE = (de0 - w * b * t) * ex
-    ddE = (-w * b - w * de0 + w * w * b * t) * ex
-    dddE = (2 * w * w * b + w * w * de0 - w**3 * b * t) * ex
-    return E, dE, ddE, dddE
-
-
-def span(e0, de0, w: float) -> float:
-    """The time after which |E| < RESIDUAL x max(|e0|, |e0'| / w) (>= 10 / w)."""
-    size = max(float(np.abs(e0).max()), float(np.abs(de0).max()) / w, 1e-300)
-    b = float(np.abs(np.asarray(de0) + w * np.asarray(e0)).max()) / size
-    t = 10.0 / w
-    while (1.0 + b * t) * np.exp(-w * t) > RESIDUAL:
-        t *= 1.25
-    return t
 
 
 class StartShaping(Diagram):
     """Inputs ``x_ref`` (8, [q; v]) and ``a_ref`` (4); outputs the same plus the free response
     E of the offset (e0 positions, e0' velocities: the robot's start minus the reference's)
-    at ``start_wn``: C++ systems only (a TrajectorySource of [E; E'; E''], a Demultiplexer and
-    two Adders), sampled every ``Ts`` as a cubic Hermite spline (exact at the knots)."""
+    at ``start_wn``: C++ systems only. The pair itself is a discrete ``LinearSystem`` of
+    period ``Ts`` (state [E; E'], the exact discretization expm(A Ts); output [E; E'; E''],
+    held over each period: the controllers sample it at the periods), a Demultiplexer and two
+    Adders. (A TrajectorySource of the response sampled as a cubic Hermite spline did the
+    same with ~30 MiB of polynomial segments per run at start_wn = 8.)"""
 
     def __init__(self, e0, de0, start_wn: float, Ts: float = 1e-3, name: str = "start_shaping"):
         super().__init__()
@@ -64,14 +40,13 @@ class StartShaping(Diagram):
         if not (np.all(np.isfinite(e0)) and np.all(np.isfinite(de0))):
             raise ConfigError(f"start offset {e0.tolist()}, {de0.tolist()}: must be finite")
         self.start_wn, self.e0, self.de0 = float(start_wn), e0, de0
-        T = span(e0, de0, self.start_wn)
-        t = np.linspace(0.0, T, int(np.ceil(T / Ts)) + 1)
-        E, dE, ddE, dddE = free_response(e0, de0, self.start_wn, t)
-        values = np.hstack([E, dE, ddE]).T
-        slopes = np.hstack([dE, ddE, dddE]).T
-        self.offset = PiecewisePolynomial.CubicHermite(t, values, slopes)
+        w, eye, zero = self.start_wn, np.eye(4), np.zeros((4, 4))
+        A = np.block([[zero, eye], [-w * w * eye, -2.0 * w * eye]])  # E'' + 2 w E' + w^2 E = 0
+        C = np.vstack([np.hstack([eye, zero]), np.hstack([zero, eye]), A[4:]])  # [E; E'; E'']
+        pair = LinearSystem(scipy.linalg.expm(A * Ts), np.zeros((8, 0)), C, np.zeros((12, 0)), Ts)
+        pair.configure_default_state(np.concatenate([e0, de0]))
         builder = DiagramBuilder()
-        source = builder.AddNamedSystem("start_offset", TrajectorySource(self.offset))
+        source = builder.AddNamedSystem("start_offset", pair)
         split = builder.AddNamedSystem("split_offset", Demultiplexer([8, 4]))
         add_x = builder.AddNamedSystem("shaped_x_ref", Adder(2, 8))
         add_a = builder.AddNamedSystem("shaped_a_ref", Adder(2, 4))
