@@ -323,10 +323,12 @@ class TeleopSession:
         return self._report(start_time, start_wall, first_test, stopped_by)
 
     def _run_test(self, name, budget_end) -> None:
-        # the teleop loop's filter design (a packaged test may name its own): the hand-back
-        # copies the filter's state from the test's loop into the teleop loop's
+        # the teleop loop's controller and filter design (a packaged test may name its own, as
+        # the cycle's hinf at 50 rad/s): the hand-back copies the filter's state from the test's
+        # loop into the teleop loop's
         scenario = self._test_scenarios[name].replace(controller=self.controller, noise_std=self.noise_std,
-                                                      Ts=self.Ts, estimator=self.loop.scenario.estimator)
+                                                      Ts=self.Ts, estimator=self.loop.scenario.estimator,
+                                                      controller_options=self.loop.scenario.controller_options)
         loop = build_closed_loop(scenario, meshcat=self.meshcat, log=False)
         duration = self.test_duration or scenario.duration_s or loop.trajectory.duration or 10.0
         self.log(f"running {name} ({loop.trajectory.description}) for {duration:g} s")

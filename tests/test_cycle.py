@@ -1,9 +1,9 @@
 """scara-drake cycle (issue #15): the standard SCARA cycle and user waypoints planned in task
 space (IK + Toppra), tracked, and reported in cycle.json and cycle.png.
 
-Measured on the nominal robot with the default controller (hinf) and noise 1e-5: cycle
-0.704 s at margin 0.8 against a time-optimal bound of 0.576 s (x1.22); tool error max
-0.049 mm, RMS 0.021 mm, 0.018 mm at the place points; peak torque 0.84 of the quill's limit.
+Measured on the nominal robot with the cycle's controller (hinf at 50 rad/s: the packaged
+``cycle`` scenario) and noise 1e-5: tool error max 0.066 mm, 0.006 mm at the place points;
+peak torque 0.83 of the quill's limit.
 """
 
 import json
@@ -40,11 +40,23 @@ def test_nominal_cycle_meets_the_targets(nominal):
     cycle time within 30 % of the time-optimal bound."""
     _, m = nominal
     assert m["finite"] and not m["saturated"]
-    assert m["max_tool_error_mm"] <= 0.1  # measured 0.049
+    assert m["max_tool_error_mm"] <= 0.1  # measured 0.066 (hinf at 50 rad/s; 0.095 at 30)
     assert max(m["peak_torque_fraction"].values()) < 1.0  # measured 0.84 (quill)
     assert m["cycle_time_s"] <= 1.3 * m["time_optimal_bound_s"]  # measured x1.22
     assert m["cycle_time_s"] > m["time_optimal_bound_s"]  # margin 0.8 is slower than the bound
     assert len(m["place_errors_mm"]) == 2 and m["max_place_error_mm"] <= 0.1
+
+
+def test_an_unknown_payload_is_learnt_within_the_first_cycle(tmp_path):
+    """Issue #22: the standard cycle carrying 2 kg the controller does not know: max tool error
+    <= 1 mm over the first cycle (the quill's sag at the start, before the estimate has the
+    payload: measured 0.67 mm), <= 0.05 mm at the place points (measured 0.004 mm), no torque
+    at its limit."""
+    from scara_drake.cycle import run_cycle
+
+    m = run_cycle(packaged_scenarios()["cycle_payload_2kg"], tmp_path)
+    assert m["true_payload_kg"] == 2.0 and m["finite"] and not m["saturated"]
+    assert m["max_tool_error_mm"] <= 1.0 and m["max_place_error_mm"] <= 0.05
 
 
 def _by_hand(duration, quill_offset, u1, payload_kg, bound_s):
@@ -118,8 +130,9 @@ def test_meshcat_replay_shows_the_path(tmp_path):
     from scara_drake.meshcat_utils import start_meshcat
 
     meshcat = start_meshcat()
-    run_cycle(packaged_scenarios()["cycle"].replace(controller="computed-torque"), tmp_path, meshcat=meshcat,
-              figures=False)
+    # the cycle's options are hinf's (bandwidth 50): computed torque starts from its own
+    run_cycle(packaged_scenarios()["cycle"].replace(controller="computed-torque", controller_options={}), tmp_path,
+              meshcat=meshcat, figures=False)
     assert meshcat.HasPath(PATH_LINE)
     assert (tmp_path / "replay.html").stat().st_size > 1_000_000
 

@@ -502,6 +502,23 @@ def test_scale_flags_set_factors_on_every_command_with_a_payload(command):
         scenario_overrides(parse([command, *out, "--m2-change", "0.6", "--scale", "m2=2"]), base)
 
 
+def test_a_scenarios_controller_options_are_its_controllers():
+    """The cycle runs hinf at 50 rad/s: another --controller starts from its own defaults
+    (computed torque has no option 'bandwidth'); the same controller keeps them, and
+    --option still applies."""
+    from scara_drake.cli import build_parser
+    from scara_drake.commands.args import scenario_overrides
+
+    parse = build_parser().parse_args
+    base = packaged_scenarios()["cycle"]
+    assert base.controller == "hinf" and base.controller_options == {"bandwidth": 50.0}
+    assert scenario_overrides(parse(["cycle", "--out", "x", "--controller", "computed-torque"]), base)[
+        "controller_options"] == {}
+    assert "controller_options" not in scenario_overrides(parse(["cycle", "--out", "x", "--controller", "hinf"]), base)
+    assert scenario_overrides(parse(["simulate", "--out", "x", "--controller", "pd", "--option", "omega=20"]), base)[
+        "controller_options"] == {"omega": 20}
+
+
 @pytest.mark.parametrize("value,message", [
     ("m9=2", "'m9=2': unknown parameter 'm9'; scale one of m, m1, m2"),
     ("m2=0", "m2: '0': must be a finite number within (0, 100]"),

@@ -157,7 +157,9 @@ def scenario_overrides(args, scenario) -> dict:
     ``--scale KEY=FACTOR`` sets ``robot.scale.KEY`` (the other factors of the scenario stay);
     ``--m2-change F`` is its shorthand ``--scale m2=1+F``; ``--fault`` appends to its faults;
     ``--rho``, ``--r`` and ``--option KEY=VALUE`` update its controller options (the
-    controller refuses options it does not have)."""
+    controller refuses options it does not have). The scenario's controller options are its
+    controller's: a ``--controller`` other than the scenario's starts from that controller's
+    defaults (the cycle's ``bandwidth: 50`` of hinf is not an option of computed torque)."""
     given = lambda name: getattr(args, name, None) is not None  # noqa: E731
     out = {}
     for flag, name in (("controller", "controller"), ("reference", "reference"), ("duration", "duration_s"),
@@ -184,7 +186,8 @@ def scenario_overrides(args, scenario) -> dict:
         robot["scale"] = scale
     if robot:
         out["robot"] = scenario.robot.replace(**robot)
-    options = dict(scenario.controller_options)
+    other = given("controller") and args.controller != scenario.controller
+    options = {} if other else dict(scenario.controller_options)
     if given("rho"):
         options["rho"] = args.rho
     if given("r"):

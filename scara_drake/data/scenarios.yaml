@@ -52,14 +52,23 @@ light_corner:
 # a pick-and-place cycle may carry a payload the controller does not know: its filter estimates
 # the payload (a prior of 2 kg along d theta / d m) beside the disturbance forces, the other
 # parameters nearly fixed (1 % prior, no garrote)
+# The cycles run hinf at 50 rad/s (a stored fit of data/hinf_tuning.json): an unknown payload
+# is first felt as the quill's sag in the first tens of ms, before the estimate has it, and the
+# sag falls with the bandwidth. Measured (noise 1e-5): max tool error at 30 / 50 rad/s, payload
+# 0 kg 0.095 / 0.066 mm, 1 kg 0.48 / 0.32, 2 kg 1.04 / 0.67, 3 kg 1.45 / 0.97; torque noise RMS
+# u1..u3 [0.20, 0.091, 1.34] / [0.23, 0.10, 1.49] N m, N m, N; no torque at its limit.
 cycle:
   description: "the standard cycle: up 25 mm, across 305 mm, down 25 mm, a 50 ms place dwell, and back (Toppra at 0.8 of the limits)"
   reference: {}
+  controller: hinf
+  controller_options: {bandwidth: 50.0}
   estimator: {disturbance: parameters+forces, payload_prior_kg: 2.0, parameter_prior: 0.01, parameter_walk: 1.0e-5, significance: 0.0}
 cycle_payload_2kg:
   description: "the standard cycle carrying a 2 kg payload, declared to the planner, unknown to the controller"
   reference: {}
   robot: {payload_kg: 2.0}
+  controller: hinf
+  controller_options: {bandwidth: 50.0}
   estimator: {disturbance: parameters+forces, payload_prior_kg: 2.0, parameter_prior: 0.01, parameter_walk: 1.0e-5, significance: 0.0}
 # The robustness cases (scara-drake robustness): what no model of the package contains.
 robust_nominal:
