@@ -67,7 +67,12 @@ def mass_matrix(q, th):
 @njit
 def mass_matrix_inverse(q, th):
     """M(q)^-1 (4, 4), eq. (4) corrected (ERRATA E6)."""
-    i11, i12, i14, i22, i24, i44 = minv_block(math.cos(q[1]), th)
+    return _minv4(math.cos(q[1]), th)
+
+
+@njit
+def _minv4(c2, th):
+    i11, i12, i14, i22, i24, i44 = minv_block(c2, th)
     Mi = np.zeros((4, 4))
     Mi[0, 0], Mi[0, 1], Mi[0, 3] = i11, i12, i14
     Mi[1, 0], Mi[1, 1], Mi[1, 3] = i12, i22, i24
@@ -99,9 +104,18 @@ def inverse_dynamics(q, v, a, th, g):
 def accelerations(x, force, th, g):
     """q'' = M^-1 (force - h) (4) at the state x (8), eq. (8); ``force`` is the generalized
     force the joints feel (the torque plus any disturbance)."""
-    q = np.array([x[0], x[2], x[4], x[6]])
-    v = np.array([x[1], x[3], x[5], x[7]])
-    return mass_matrix_inverse(q, th) @ (force - bias(q, v, th, g))
+    p2, s2 = th[1], math.sin(x[2])
+    i11, i12, i14, i22, i24, i44 = minv_block(math.cos(x[2]), th)
+    # force - h (bias), by element: no temporaries, and M^-1's zeros skipped
+    r1 = force[0] - (-p2 * s2 * (x[1] * x[3] + 0.5 * x[3] * x[3]) + th[5] * x[1])
+    r2 = force[1] - (0.5 * p2 * s2 * x[1] * x[1] + th[6] * x[3])
+    r4 = force[3] - th[8] * x[7]
+    a = np.empty(4)
+    a[0] = i11 * r1 + i12 * r2 + i14 * r4
+    a[1] = i12 * r1 + i22 * r2 + i24 * r4
+    a[2] = (1.0 / th[3]) * (force[2] - (th[3] * g + th[7] * x[5]))
+    a[3] = i14 * r1 + i24 * r2 + i44 * r4
+    return a
 
 
 @njit
@@ -138,27 +152,27 @@ def jacobians(x, force, th, g):
     d(M^-1) = -M^-1 (dM) M^-1; the element derivatives are the corrected ones (ERRATA E8-E12)."""
     q2, v1, v2 = x[2], x[1], x[3]
     p2, s2, c2 = th[1], math.sin(q2), math.cos(q2)
-    Mi = mass_matrix_inverse(np.array([x[0], q2, x[4], x[6]]), th)
+    Mi = _minv4(c2, th)
     a = accelerations(x, force, th, g)
     cv = v1 * v2 + 0.5 * v2 * v2
-    w = np.zeros(4)  # dM/dq2 q'' + dh/dq2 (rows 1, 2)
-    w[0] = -p2 * s2 * (a[0] + 0.5 * a[1]) - p2 * c2 * cv
-    w[1] = -0.5 * p2 * s2 * a[0] + 0.5 * p2 * c2 * v1 * v1
+    w0 = -p2 * s2 * (a[0] + 0.5 * a[1]) - p2 * c2 * cv  # dM/dq2 q'' + dh/dq2 (rows 1, 2; 0 below)
+    w1 = -0.5 * p2 * s2 * a[0] + 0.5 * p2 * c2 * v1 * v1
     dh_dv = np.zeros((4, 4))
     dh_dv[0, 0] = -p2 * s2 * v2
     dh_dv[0, 1] = -p2 * s2 * (v1 + v2)
     dh_dv[1, 0] = p2 * s2 * v1
     for i in range(4):
         dh_dv[i, i] += th[5 + i]
-    da_dq2 = -(Mi @ w)
-    da_dv = -(Mi @ dh_dv)
     A = np.zeros((8, 8))
     B = np.zeros((8, 4))
-    for i in range(4):
+    for i in range(4):  # d q''/d q2 = -M^-1 w, d q''/d v = -M^-1 dh/dv
         A[2 * i, 2 * i + 1] = 1.0
-        A[2 * i + 1, 2] = da_dq2[i]
+        A[2 * i + 1, 2] = -(Mi[i, 0] * w0 + Mi[i, 1] * w1)
         for j in range(4):
-            A[2 * i + 1, 2 * j + 1] = da_dv[i, j]
+            s = 0.0
+            for k in range(4):
+                s += Mi[i, k] * dh_dv[k, j]
+            A[2 * i + 1, 2 * j + 1] = -s
             B[2 * i + 1, j] = Mi[i, j]
     return A, B
 
@@ -189,9 +203,75 @@ def regressor(q, v, a, g):
 def accelerations_theta_jacobian(x, force, th, g):
     """d q''/d theta (4, 9) = -M^-1 Y(q, v, q''): M q'' + h = force differentiated at fixed
     force (the filter's parameter columns)."""
-    q = np.array([x[0], x[2], x[4], x[6]])
-    v = np.array([x[1], x[3], x[5], x[7]])
-    return -(mass_matrix_inverse(q, th) @ regressor(q, v, accelerations(x, force, th, g), g))
+    Mi = _minv4(math.cos(x[2]), th)
+    Y = regressor(x[0::2], x[1::2], accelerations(x, force, th, g), g)
+    J = np.empty((4, N_THETA))
+    for i in range(4):
+        for k in range(N_THETA):
+            J[i, k] = -(Mi[i, 0] * Y[0, k] + Mi[i, 1] * Y[1, k] + Mi[i, 2] * Y[2, k] + Mi[i, 3] * Y[3, k])
+    return J
+
+
+@njit
+def cholesky_into(M, L):
+    """L L^T = M (lower triangle of M read, L's upper left as it was) by Cholesky, in place of
+    numpy.linalg.cholesky (no LAPACK call, no allocation): False where M is not positive
+    definite or not finite (numpy's LinAlgError)."""
+    n = M.shape[0]
+    if not np.all(np.isfinite(M)):
+        return False
+    for j in range(n):
+        d = M[j, j]
+        for k in range(j):
+            d -= L[j, k] * L[j, k]
+        if not d > 0.0:
+            return False
+        L[j, j] = math.sqrt(d)
+        for i in range(j + 1, n):
+            s = M[i, j]
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            L[i, j] = s / L[j, j]
+    return True
+
+
+@njit
+def lu_solve_into(A, B):
+    """X with A X = B, in place (A becomes its LU factors, B the solution), by Gaussian
+    elimination with partial pivoting as LAPACK's getrf/getrs, without numba's call overhead
+    (~1.5 us for an 8 x 8 system: copies, checks, Fortran order). False where a pivot is
+    exactly 0 or an entry not finite (numpy's LinAlgError)."""
+    n, k = A.shape[0], B.shape[1]
+    if not (np.all(np.isfinite(A)) and np.all(np.isfinite(B))):
+        return False
+    for j in range(n):
+        p = j
+        for i in range(j + 1, n):
+            if abs(A[i, j]) > abs(A[p, j]):
+                p = i
+        if A[p, j] == 0.0:
+            return False
+        if p != j:
+            for c in range(n):
+                A[j, c], A[p, c] = A[p, c], A[j, c]
+            for c in range(k):
+                B[j, c], B[p, c] = B[p, c], B[j, c]
+        inv = 1.0 / A[j, j]
+        for i in range(j + 1, n):
+            f = A[i, j] * inv
+            A[i, j] = f
+            for c in range(j + 1, n):
+                A[i, c] -= f * A[j, c]
+            for c in range(k):
+                B[i, c] -= f * B[j, c]
+    for j in range(n - 1, -1, -1):
+        inv = 1.0 / A[j, j]
+        for c in range(k):
+            s = B[j, c]
+            for i in range(j + 1, n):
+                s -= A[j, i] * B[i, c]
+            B[j, c] = s * inv
+    return True
 
 
 @njit
@@ -205,11 +285,10 @@ def plausible(th):
         if th[i] < 0.0:
             return False
     p1, p2, p3, p5 = th[0], th[1], th[2], th[4]
+    M, L = np.empty((3, 3)), np.empty((3, 3))
     for c2 in (-1.0, 1.0):
-        M = np.array([[p1 + p2 * c2, p3 + 0.5 * p2 * c2, -p5], [p3 + 0.5 * p2 * c2, p3, -p5], [-p5, -p5, p5]])
-        try:
-            np.linalg.cholesky(M)
-        except Exception:  # noqa: BLE001 - numba raises a LinAlgError: not positive definite
+        M[0, 0], M[1, 0], M[1, 1], M[2, 0], M[2, 1], M[2, 2] = p1 + p2 * c2, p3 + 0.5 * p2 * c2, p3, -p5, -p5, p5
+        if not cholesky_into(M, L):
             return False
     return True
 

@@ -28,7 +28,15 @@ import math
 
 import numpy as np
 
-from scara_drake.dynamics import N_THETA, accelerations_theta_jacobian, jacobians, plausible, rk4_step
+from scara_drake.dynamics import (
+    N_THETA,
+    accelerations_theta_jacobian,
+    cholesky_into,
+    jacobians,
+    lu_solve_into,
+    plausible,
+    rk4_step,
+)
 from scara_drake.jit import njit
 
 N_DIST = 4
@@ -159,20 +167,27 @@ def _hinf_correction(P0, K0, W8, theta_h):
     triangular, so G = [[G8, 0], [theta_h P0_r8 W8 G8, I]], G8 = (I - theta_h P0_88 W8)^-1.
     P0^-1 - theta_h W > 0 (section 5.2) holds iff I - theta_h L^T W8 L > 0, P0_88 = L L^T
     (Schur complement); ok False where it does not (the caller keeps K0, P0)."""
-    P88 = P0[:8, :8].copy()
-    try:
-        L = np.linalg.cholesky(P88)
-        np.linalg.cholesky(np.eye(8) - theta_h * (L.T @ W8 @ L))
-        G8 = np.linalg.inv(np.eye(8) - theta_h * (P88 @ W8))
-    except Exception:  # noqa: BLE001 - numba's LinAlgError: the condition fails here
+    n, m = K0.shape
+    P88, L, T = P0[:8, :8].copy(), np.zeros((8, 8)), np.empty((8, 8))
+    if not cholesky_into(P88, L):
         return K0, P0, False
-    n = P0.shape[0]
-    lower = theta_h * (np.ascontiguousarray(P0[8:, :8]) @ W8 @ G8)
+    LtWL = L.T @ (W8 @ L)
+    for i in range(8):
+        for j in range(8):
+            T[i, j] = (1.0 if i == j else 0.0) - theta_h * LtWL[i, j]
+    if not cholesky_into(T, LtWL):
+        return K0, P0, False
+    G8inv = -theta_h * (P88 @ W8)
+    XK = np.empty((8, n + m))  # G8 [P0_8*, K0_8*], by one solve
+    for i in range(8):
+        G8inv[i, i] += 1.0
+        XK[i, :n], XK[i, n:] = P0[i], K0[i]
+    if not lu_solve_into(G8inv, XK):  # G8 singular
+        return K0, P0, False
+    lower = theta_h * (np.ascontiguousarray(P0[8:, :8]) @ W8) @ XK
     K, P = np.empty_like(K0), np.empty((n, n))
-    K[:8] = G8 @ K0[:8]
-    K[8:] = K0[8:] + lower @ K0[:8]
-    P[:8] = G8 @ P0[:8]
-    P[8:] = P0[8:] + lower @ P0[:8]
+    K[:8], P[:8] = XK[:, n:], XK[:, :n]
+    K[8:], P[8:] = K0[8:] + lower[:, n:], P0[8:] + lower[:, :n]
     return K, P, True
 
 
@@ -262,9 +277,17 @@ def step(cfg, mem, y, u, out):
             force += z_last[8:12]
             if irw:
                 force += 0.5 * Ts * z_last[12:16]  # d over the period: its midpoint
-        FT = _jacobian(z_last, force, th, g, n, nd, irw, npar, t0) * Ts
-        Phi = np.eye(n) + FT + 0.5 * (FT @ FT)
-        Pp = Phi @ P_last @ Phi.T                                            # P^- = Phi P Phi^T (+ Qn)
+        FT = _jacobian(z_last, force, th, g, n, nd, irw, npar, t0)
+        FT *= Ts
+        # P^- = Phi P Phi^T (+ Qn), Phi = I + D: F is zero below row r (the random walks), so is
+        # D, and Phi P Phi^T = P + D P + (D P)^T + D P D^T (P symmetric) needs r-row products only
+        r = 12 if irw else 8
+        D = FT[:r] + 0.5 * (np.ascontiguousarray(FT[:r, :r]) @ FT[:r])
+        DP = D @ P_last
+        Pp = P_last.copy()
+        Pp[:r] += DP
+        Pp[:, :r] += DP.T
+        Pp[:r, :r] += DP @ D.T
         zp = z_last.copy()
         zp[:8] = rk4_step(z_last[:8].copy(), force, th, g, Ts)
         if irw:
@@ -350,10 +373,13 @@ def step(cfg, mem, y, u, out):
     if m == 0:
         z, P = zp, Pp
     else:
-        try:
-            Sinv_nu = np.linalg.solve(S, nu_u)
-            K0 = np.ascontiguousarray(np.linalg.solve(S, Pp[rows, :]).T)     # K0 = P^- C^T S^-1
-        except Exception:  # noqa: BLE001 - a singular S: restart below
+        CP = np.empty((m, n + 1))  # [C P^-, nu]
+        for a in range(m):
+            CP[a, :n], CP[a, n] = Pp[rows[a]], nu_u[a]
+        if lu_solve_into(S, CP):  # S^-1 [C P^-, nu]
+            Sinv_nu = CP[:, n].copy()
+            K0 = np.ascontiguousarray(CP[:, :n].T)                            # K0 = P^- C^T S^-1
+        else:  # a singular S: restart below
             reset = True
             Sinv_nu, K0 = nu_u, np.zeros((n, m))
         nis = nu_u @ Sinv_nu
@@ -368,14 +394,17 @@ def step(cfg, mem, y, u, out):
                 for k in range(N_THETA):
                     if k != P4:
                         K0[t0 + k] = 0.0
-        IKC = np.eye(n)
-        for a in range(m):
-            IKC[:, rows[a]] -= K0[:, a]
         Rm = np.empty((m, m))
         for a in range(m):
             for b in range(m):
                 Rm[a, b] = R[ch[a], ch[b]]
-        P = IKC @ Pp @ IKC.T + K0 @ Rm @ K0.T                                # Joseph form
+        # Joseph form (I - K0 C) P^- (I - K0 C)^T + K0 R K0^T = T - (T C^T - K0 R) K0^T,
+        # T = (I - K0 C) P^- = P^- - K0 (C P^-)
+        CP = np.empty((m, n))
+        for a in range(m):
+            CP[a] = Pp[rows[a]]
+        T = Pp - K0 @ CP
+        P = T - (T[:, rows] - K0 @ Rm) @ K0.T
         K = K0
         if theta_h > 0.0 and not reset:
             K, P, theta_ok = _hinf_correction(P, K0, W8, theta_h)           # eq. (103)
