@@ -224,7 +224,7 @@ def _hinf_solve(cfg, x_hat, x_ref, a_ref, theta, d_hat, u, mem, scratch):
     Pn = scratch[n * n + n * m:2 * n * n + n * m].reshape((n, n))
     Kn = np.empty((m, n))
     settings = np.array([cfg[6], cfg[5], cfg[7], cfg[4], 0.0])
-    status = riccati_warm(A.copy(), B.copy(), Rinv.copy(), LLt.copy(), Q.copy(), P.copy(), settings, Pn, Kn)
+    status = riccati_warm(A, B, Rinv, LLt, Q, P, settings, Pn, Kn)
     scratch[2 * n * n + n * m] = settings[4]
     if status == ACCEPTED:
         K[:, :] = Kn

@@ -5,7 +5,7 @@
 The controller relinearizes every Ts (eq. 16-17) and the solution moves little from one
 period to the next, so each period starts Newton-Kleinman from the last P: usually one
 step, each a Lyapunov equation, solved per component of the coupling graph (the quill
-decouples) by its symmetric Kronecker system in LAPACK. A solution is accepted only with a
+decouples) by its symmetric Kronecker system (Gaussian elimination, no LAPACK call). A solution is accepted only with a
 certificate (:func:`certified`); :class:`scara_drake.riccati.HinfRiccatiSolver` validates
 the rest and falls back to the reference solver (scipy, :mod:`scara_drake.riccati`), which is
 also the oracle of tests/test_riccati.py. Kernels (:mod:`scara_drake.jit`): no Python
@@ -14,6 +14,7 @@ objects, float64 arrays in and out.
 
 import numpy as np
 
+from scara_drake.dynamics import cholesky_into, lu_solve_into
 from scara_drake.jit import njit
 
 #: riccati_warm's verdicts
@@ -57,52 +58,52 @@ def components(A, S, Q):
 
 
 @njit
-def lyapunov(F, C):
-    """X = X^T with F^T X + X F = C (C symmetric): the symmetric Kronecker system of its
-    n (n + 1) / 2 unknowns, solved by LAPACK (numpy.linalg.solve). Raises on a singular
-    system (F has eigenvalues lambda_i + lambda_j = 0)."""
-    n = F.shape[0]
-    m = n * (n + 1) // 2
-    index = np.empty((n, n), np.int64)
+def _lyapunov_into(F, C, X, idx):
+    """X[idx, idx] = Y, Y = Y^T with F_b^T Y + Y F_b = C_b on the rows and columns ``idx`` of
+    F and C: the symmetric Kronecker system of its nb (nb + 1) / 2 unknowns, solved by
+    Gaussian elimination (:func:`scara_drake.dynamics.lu_solve_into`, without LAPACK's call
+    overhead). False on a singular system (F_b has eigenvalues lambda_i + lambda_j = 0)."""
+    nb = idx.shape[0]
+    m = nb * (nb + 1) // 2
+    index = np.empty((nb, nb), np.int64)
     r = 0
-    for i in range(n):
-        for j in range(i, n):
+    for i in range(nb):
+        for j in range(i, nb):
             index[i, j] = index[j, i] = r
             r += 1
     K = np.zeros((m, m))
-    rhs = np.empty(m)
-    for i in range(n):
-        for j in range(i, n):
+    rhs = np.empty((m, 1))
+    for i in range(nb):
+        for j in range(i, nb):
             row = index[i, j]
-            rhs[row] = C[i, j]
-            for k in range(n):  # (F^T X)_ij = sum_k F_ki X_kj, (X F)_ij = sum_k X_ik F_kj
-                K[row, index[k, j]] += F[k, i]
-                K[row, index[i, k]] += F[k, j]
-    x = np.linalg.solve(K, rhs)
-    X = np.empty((n, n))
-    for i in range(n):
-        for j in range(n):
-            X[i, j] = x[index[i, j]]
+            rhs[row, 0] = C[idx[i], idx[j]]
+            for k in range(nb):  # (F^T X)_ij = sum_k F_ki X_kj, (X F)_ij = sum_k X_ik F_kj
+                K[row, index[k, j]] += F[idx[k], idx[i]]
+                K[row, index[i, k]] += F[idx[k], idx[j]]
+    if not lu_solve_into(K, rhs):
+        return False
+    for i in range(nb):
+        for j in range(nb):
+            X[idx[i], idx[j]] = rhs[index[i, j], 0]
+    return True
+
+
+@njit
+def lyapunov(F, C):
+    """X = X^T with F^T X + X F = C (C symmetric), by :func:`_lyapunov_into`. Raises on a
+    singular system."""
+    X = np.empty_like(F)
+    if not _lyapunov_into(F, C, X, np.arange(F.shape[0])):
+        raise ValueError("singular Lyapunov equation")
     return X
 
 
 @njit
-def _lyapunov_by_component(F, C, label, count):
-    """:func:`lyapunov` one component at a time (F, C are zero between components)."""
-    n = F.shape[0]
-    X = np.zeros((n, n))
-    for b in range(count):
-        idx = np.array([i for i in range(n) if label[i] == b])
-        nb = idx.shape[0]
-        Fb, Cb = np.empty((nb, nb)), np.empty((nb, nb))
-        for a in range(nb):
-            for c in range(nb):
-                Fb[a, c], Cb[a, c] = F[idx[a], idx[c]], C[idx[a], idx[c]]
-        Xb = lyapunov(Fb, Cb)
-        for a in range(nb):
-            for c in range(nb):
-                X[idx[a], idx[c]] = Xb[a, c]
-    return X
+def _frobenius(M):
+    s = 0.0
+    for v in M.ravel():
+        s += v * v
+    return np.sqrt(s)
 
 
 @njit
@@ -118,37 +119,57 @@ def newton_kleinman(A, S, Q, Q_norm, P0, tol, max_iter):
         for j in range(n):
             if label[i] != label[j]:
                 P[i, j] = 0.0  # rounding noise of whatever solved it last
+    start, order = np.zeros(count + 1, np.int64), np.empty(n, np.int64)  # the components' indices
+    for b in range(count):
+        k = start[b]
+        for i in range(n):
+            if label[i] == b:
+                order[k] = i
+                k += 1
+        start[b + 1] = k
+    X, C = np.zeros((n, n)), np.empty((n, n))
+    PSP = P @ S @ P
     for it in range(max_iter):
-        try:
-            X = _lyapunov_by_component(A - S @ P, -Q - P @ S @ P, label, count)
-        except Exception:  # noqa: BLE001 - numba's LinAlgError: a singular step
-            return P, False, it, False
-        P = 0.5 * (X + X.T)
+        F = A - S @ P
+        for i in range(n):
+            for j in range(n):
+                C[i, j] = -Q[i, j] - PSP[i, j]
+        for b in range(count):
+            if not _lyapunov_into(F, C, X, order[start[b]:start[b + 1]]):
+                return P, False, it, False
+        for i in range(n):
+            for j in range(n):
+                P[i, j] = 0.5 * (X[i, j] + X[j, i])
         PSP = P @ S @ P
         AtP = A.T @ P
-        residual = AtP + AtP.T + Q - PSP
-        if np.sqrt(np.sum(residual * residual)) <= tol * (2.0 * np.sqrt(np.sum(AtP * AtP)) + Q_norm
-                                                          + np.sqrt(np.sum(PSP * PSP))):
+        r = 0.0
+        for i in range(n):
+            for j in range(n):
+                v = AtP[i, j] + AtP[j, i] + Q[i, j] - PSP[i, j]
+                r += v * v
+        if np.sqrt(r) <= tol * (2.0 * _frobenius(AtP) + Q_norm + _frobenius(PSP)):
             return P, True, it + 1, True
     return P, False, max_iter, True
 
 
 @njit
 def _positive_definite(M):
-    try:
-        np.linalg.cholesky(0.5 * (M + M.T))
-        return True
-    except Exception:  # noqa: BLE001 - numba's LinAlgError
-        return False
+    """The Cholesky factorization of (M + M^T) / 2 exists."""
+    n = M.shape[0]
+    Ms, L = np.empty((n, n)), np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            Ms[i, j] = 0.5 * (M[i, j] + M[j, i])
+    return cholesky_into(Ms, L)
 
 
 @njit
-def certified(A, B, Rinv, P):
+def certified(A, B, K, P):
     """P > 0 and W = -((A - B K)^T P + P (A - B K)) > 0 (Cholesky), K = R^-1 B^T P: then
     A - B K is Hurwitz (Lyapunov), and so is A - 2 B K, whose W is larger by 2 P B R^-1 B^T P."""
     if not _positive_definite(P):
         return False
-    AclP = (A - B @ (Rinv @ (B.T @ P))).T @ P
+    AclP = (A - B @ K).T @ P
     return _positive_definite(-(AclP + AclP.T))
 
 
@@ -164,6 +185,6 @@ def riccati_warm(A, B, Rinv, LLt_rho2, Q, P_guess, settings, P, K):
     settings[4] = iterations
     P[:, :] = Pn
     K[:, :] = Rinv @ (B.T @ Pn)
-    if not (ok and converged and np.all(np.isfinite(Pn))) or not certified(A, B, Rinv, Pn):
+    if not (ok and converged and np.all(np.isfinite(Pn))) or not certified(A, B, K, Pn):
         return FALLBACK
     return ACCEPTED if np.max(np.abs(Pn - P_guess)) <= 0.1 * np.max(np.abs(Pn)) else VALIDATE
