@@ -97,7 +97,10 @@ def bias(q, v, th, g):
 @njit
 def inverse_dynamics(q, v, a, th, g):
     """tau = M(q) a + C(q, v) + G + d~(v) (4), eq. (1) solved for the torque."""
-    return mass_matrix(q, th) @ a + bias(q, v, th, g)
+    M, tau = mass_matrix(q, th), bias(q, v, th, g)
+    for i in range(4):
+        tau[i] += M[i, 0] * a[0] + M[i, 1] * a[1] + M[i, 2] * a[2] + M[i, 3] * a[3]
+    return tau
 
 
 @njit
@@ -132,11 +135,20 @@ def xdot(x, force, th, g):
 @njit
 def rk4_step(x, force, th, g, h):
     """x after one classical Runge-Kutta step of length h of eq. (13), ``force`` held."""
+    xt, out = np.empty(8), np.empty(8)  # the stages' states (no temporaries: same arithmetic)
     k1 = xdot(x, force, th, g)
-    k2 = xdot(x + 0.5 * h * k1, force, th, g)
-    k3 = xdot(x + 0.5 * h * k2, force, th, g)
-    k4 = xdot(x + h * k3, force, th, g)
-    return x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    for i in range(8):
+        xt[i] = x[i] + 0.5 * h * k1[i]
+    k2 = xdot(xt, force, th, g)
+    for i in range(8):
+        xt[i] = x[i] + 0.5 * h * k2[i]
+    k3 = xdot(xt, force, th, g)
+    for i in range(8):
+        xt[i] = x[i] + h * k3[i]
+    k4 = xdot(xt, force, th, g)
+    for i in range(8):
+        out[i] = x[i] + (h / 6.0) * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+    return out
 
 
 # ----------------------------------------------------------------------- eq. (16)-(70)
@@ -218,7 +230,7 @@ def cholesky_into(M, L):
     numpy.linalg.cholesky (no LAPACK call, no allocation): False where M is not positive
     definite or not finite (numpy's LinAlgError)."""
     n = M.shape[0]
-    if not np.all(np.isfinite(M)):
+    if not all_finite(M):
         return False
     for j in range(n):
         d = M[j, j]
@@ -236,13 +248,37 @@ def cholesky_into(M, L):
 
 
 @njit
+def mm(A, B):
+    """A @ B for the kernels' small matrices (up to ~8 x 8 twice as fast as numba's BLAS call,
+    which allocates and dispatches; any layout, transposed views included)."""
+    C = np.zeros((A.shape[0], B.shape[1]))
+    for i in range(A.shape[0]):
+        for k in range(A.shape[1]):
+            a = A[i, k]
+            if a != 0.0:  # the Jacobians' and the gains' zeros
+                for j in range(B.shape[1]):
+                    C[i, j] += a * B[k, j]
+    return C
+
+
+@njit
+def all_finite(A):
+    """np.all(np.isfinite(A)) for a matrix, without the temporary."""
+    for i in range(A.shape[0]):
+        for j in range(A.shape[1]):
+            if not np.isfinite(A[i, j]):
+                return False
+    return True
+
+
+@njit
 def lu_solve_into(A, B):
     """X with A X = B, in place (A becomes its LU factors, B the solution), by Gaussian
     elimination with partial pivoting as LAPACK's getrf/getrs, without numba's call overhead
     (~1.5 us for an 8 x 8 system: copies, checks, Fortran order). False where a pivot is
     exactly 0 or an entry not finite (numpy's LinAlgError)."""
     n, k = A.shape[0], B.shape[1]
-    if not (np.all(np.isfinite(A)) and np.all(np.isfinite(B))):
+    if not (all_finite(A) and all_finite(B)):
         return False
     for j in range(n):
         p = j
@@ -260,17 +296,19 @@ def lu_solve_into(A, B):
         for i in range(j + 1, n):
             f = A[i, j] * inv
             A[i, j] = f
-            for c in range(j + 1, n):
-                A[i, c] -= f * A[j, c]
+            if f != 0.0:  # the Kronecker systems are sparse
+                for c in range(j + 1, n):
+                    A[i, c] -= f * A[j, c]
+                for c in range(k):
+                    B[i, c] -= f * B[j, c]
+    for j in range(n - 1, -1, -1):  # row by row (contiguous), each sum in the order of i
+        for i in range(j + 1, n):
+            a = A[j, i]
             for c in range(k):
-                B[i, c] -= f * B[j, c]
-    for j in range(n - 1, -1, -1):
+                B[j, c] -= a * B[i, c]
         inv = 1.0 / A[j, j]
         for c in range(k):
-            s = B[j, c]
-            for i in range(j + 1, n):
-                s -= A[j, i] * B[i, c]
-            B[j, c] = s * inv
+            B[j, c] *= inv
     return True
 
 

@@ -31,9 +31,11 @@ import numpy as np
 from scara_drake.dynamics import (
     N_THETA,
     accelerations_theta_jacobian,
+    all_finite,
     cholesky_into,
     jacobians,
     lu_solve_into,
+    mm,
     plausible,
     rk4_step,
 )
@@ -171,20 +173,20 @@ def _hinf_correction(P0, K0, W8, theta_h):
     P88, L, T = P0[:8, :8].copy(), np.zeros((8, 8)), np.empty((8, 8))
     if not cholesky_into(P88, L):
         return K0, P0, False
-    LtWL = L.T @ (W8 @ L)
+    LtWL = mm(L.T, mm(W8, L))
     for i in range(8):
         for j in range(8):
             T[i, j] = (1.0 if i == j else 0.0) - theta_h * LtWL[i, j]
     if not cholesky_into(T, LtWL):
         return K0, P0, False
-    G8inv = -theta_h * (P88 @ W8)
+    G8inv = -theta_h * mm(P88, W8)
     XK = np.empty((8, n + m))  # G8 [P0_8*, K0_8*], by one solve
     for i in range(8):
         G8inv[i, i] += 1.0
         XK[i, :n], XK[i, n:] = P0[i], K0[i]
     if not lu_solve_into(G8inv, XK):  # G8 singular
         return K0, P0, False
-    lower = theta_h * (np.ascontiguousarray(P0[8:, :8]) @ W8) @ XK
+    lower = mm(theta_h * mm(P0[8:, :8], W8), XK)
     K, P = np.empty_like(K0), np.empty((n, n))
     K[:8], P[:8] = XK[:, n:], XK[:, :n]
     K[8:], P[8:] = K0[8:] + lower[:, n:], P0[8:] + lower[:, :n]
@@ -399,12 +401,19 @@ def step(cfg, mem, y, u, out):
             for b in range(m):
                 Rm[a, b] = R[ch[a], ch[b]]
         # Joseph form (I - K0 C) P^- (I - K0 C)^T + K0 R K0^T = T - (T C^T - K0 R) K0^T,
-        # T = (I - K0 C) P^- = P^- - K0 (C P^-)
-        CP = np.empty((m, n))
-        for a in range(m):
-            CP[a] = Pp[rows[a]]
-        T = Pp - K0 @ CP
-        P = T - (T[:, rows] - K0 @ Rm) @ K0.T
+        # T = (I - K0 C) P^- = P^- - K0 (C P^-), both rank-m updates in place
+        P, K0T = Pp.copy(), np.ascontiguousarray(K0.T)
+        for i in range(n):
+            for a in range(m):
+                c, r = K0[i, a], rows[a]
+                for j in range(n):
+                    P[i, j] -= c * Pp[r, j]
+        G = P[:, rows] - mm(K0, Rm)
+        for i in range(n):
+            for a in range(m):
+                c = G[i, a]
+                for j in range(n):
+                    P[i, j] -= c * K0T[a, j]
         K = K0
         if theta_h > 0.0 and not reset:
             K, P, theta_ok = _hinf_correction(P, K0, W8, theta_h)           # eq. (103)
@@ -414,7 +423,9 @@ def step(cfg, mem, y, u, out):
                     if k != P4:
                         K[t0 + k] = 0.0
         z = zp + K @ nu_u
-        P = 0.5 * (P + P.T)
+        for i in range(n):  # P = (P + P^T) / 2, in place (P is this step's)
+            for j in range(i + 1, n):
+                P[i, j] = P[j, i] = 0.5 * (P[i, j] + P[j, i])
         if npar and not reset:  # bounds and plausibility, else the prior's theta
             tc = np.minimum(np.maximum(z[t0:t0 + 9], lo), hi)
             if np.isnan(tc[0]) or np.isnan(tc[1]) or np.isnan(tc[2]) or np.isnan(tc[4]):
@@ -425,7 +436,7 @@ def step(cfg, mem, y, u, out):
                 projected = np.any(tc != z[t0:t0 + 9])
                 z[t0:t0 + 9] = tc
     if not reset:
-        reset = not (np.all(np.isfinite(z)) and np.all(np.isfinite(P)))
+        reset = not (np.all(np.isfinite(z)) and all_finite(P))
     if reset:  # restart from the measured positions with P0 and the nominal parameters
         z = z_last.copy() if np.all(np.isfinite(z_last)) else np.zeros(n)
         for c in range(4):

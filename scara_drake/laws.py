@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from scara_drake.dynamics import accelerations, inverse_dynamics, jacobians, mass_matrix
+from scara_drake.dynamics import accelerations, inverse_dynamics, jacobians, mass_matrix, mm
 from scara_drake.jit import njit
 from scara_drake.newton_kleinman import ACCEPTED, FALLBACK, riccati_warm
 
@@ -244,7 +244,7 @@ def _hinf_output(cfg, x_hat, x_ref, a_ref, theta, d_hat, u, V, mem):
     e = np.empty(n)
     for a in range(n):
         e[a] = x_hat[tracked[a]] - x_ref[tracked[a]]
-    gain = mass_matrix(x_hat[0::2].copy(), theta) @ K if cfg[0] != 0.0 else K.copy()
+    gain = mm(mass_matrix(x_hat[0::2].copy(), theta), K) if cfg[0] != 0.0 else K.copy()
     un = np.zeros(4)
     fb = gain @ e
     for b in range(m):

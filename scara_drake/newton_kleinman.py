@@ -14,7 +14,7 @@ objects, float64 arrays in and out.
 
 import numpy as np
 
-from scara_drake.dynamics import cholesky_into, lu_solve_into
+from scara_drake.dynamics import cholesky_into, lu_solve_into, mm
 from scara_drake.jit import njit
 
 #: riccati_warm's verdicts
@@ -24,7 +24,7 @@ ACCEPTED, VALIDATE, FALLBACK = 0, 1, 2
 @njit
 def quadratic_term(B, Rinv, LLt_rho2, factor):
     """S = c B R^-1 B^T - L L^T / rho^2 (the bracket of eq. 82/90)."""
-    return factor * (B @ Rinv @ B.T) - LLt_rho2
+    return factor * mm(mm(B, Rinv), B.T) - LLt_rho2
 
 
 @njit
@@ -128,9 +128,9 @@ def newton_kleinman(A, S, Q, Q_norm, P0, tol, max_iter):
                 k += 1
         start[b + 1] = k
     X, C = np.zeros((n, n)), np.empty((n, n))
-    PSP = P @ S @ P
+    PSP = mm(mm(P, S), P)
     for it in range(max_iter):
-        F = A - S @ P
+        F = A - mm(S, P)
         for i in range(n):
             for j in range(n):
                 C[i, j] = -Q[i, j] - PSP[i, j]
@@ -140,8 +140,8 @@ def newton_kleinman(A, S, Q, Q_norm, P0, tol, max_iter):
         for i in range(n):
             for j in range(n):
                 P[i, j] = 0.5 * (X[i, j] + X[j, i])
-        PSP = P @ S @ P
-        AtP = A.T @ P
+        PSP = mm(mm(P, S), P)
+        AtP = mm(A.T, P)
         r = 0.0
         for i in range(n):
             for j in range(n):
@@ -169,7 +169,7 @@ def certified(A, B, K, P):
     A - B K is Hurwitz (Lyapunov), and so is A - 2 B K, whose W is larger by 2 P B R^-1 B^T P."""
     if not _positive_definite(P):
         return False
-    AclP = (A - B @ K).T @ P
+    AclP = mm((A - mm(B, K)).T, P)
     return _positive_definite(-(AclP + AclP.T))
 
 
@@ -184,7 +184,7 @@ def riccati_warm(A, B, Rinv, LLt_rho2, Q, P_guess, settings, P, K):
     Pn, converged, iterations, ok = newton_kleinman(A, S, Q, settings[0], P_guess, settings[1], int(settings[2]))
     settings[4] = iterations
     P[:, :] = Pn
-    K[:, :] = Rinv @ (B.T @ Pn)
+    K[:, :] = mm(Rinv, mm(B.T, Pn))
     if not (ok and converged and np.all(np.isfinite(Pn))) or not certified(A, B, K, Pn):
         return FALLBACK
     return ACCEPTED if np.max(np.abs(Pn - P_guess)) <= 0.1 * np.max(np.abs(Pn)) else VALIDATE
