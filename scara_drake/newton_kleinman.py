@@ -5,10 +5,11 @@
 The controller relinearizes every Ts (eq. 16-17) and the solution moves little from one
 period to the next, so each period starts Newton-Kleinman from the last P: usually one
 step, each a Lyapunov equation, solved per component of the coupling graph (the quill
-decouples) by its symmetric Kronecker system (Gaussian elimination, no LAPACK call). A solution is accepted only with a
-certificate (:func:`certified`); :class:`scara_drake.riccati.HinfRiccatiSolver` validates
-the rest and falls back to the reference solver (scipy, :mod:`scara_drake.riccati`), which is
-also the oracle of tests/test_riccati.py. Kernels (:mod:`scara_drake.jit`): no Python
+decouples) by its symmetric Kronecker system (Gaussian elimination, no LAPACK call). A
+solution is accepted only with a certificate (:func:`certified`);
+:class:`scara_drake.riccati.HinfRiccatiSolver` validates the rest and falls back to the
+reference solver (scipy, :mod:`scara_drake.riccati`), which is also the oracle of
+tests/test_riccati.py. Kernels (:mod:`scara_drake.jit`): no Python
 objects, float64 arrays in and out.
 """
 
