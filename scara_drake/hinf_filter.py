@@ -50,11 +50,11 @@ COUNTERS = ("updates", "rejected_measurements", "theta_violations", "gated_measu
 HEAD = ("n", "forces", "parameters", "g", "Ts", "theta", "gate", "resync_after", "hold_nis", "partial",
         "significance", "freeze_after", "rest_speed", "irw", "adapt", "adapt_alpha", "adapt_z0", "adapt_attack",
         "adapt_release", "adapt_max", "adapt_window", "gate_rate", "adapt_R", "R_rate", "R_clip", "R_floor",
-        "kappa_R", "kappa_gate")
+        "kappa_R", "kappa_gate", "adapt_after")
 #: the adaptive parts' defaults (HinfKalmanFilter's keywords of the same names)
 ADAPTIVE_DEFAULTS = {"adapt_alpha": 0.05, "adapt_z0": 3.0, "adapt_attack": 0.5, "adapt_release": 2.0,
                      "adapt_max": 1e12, "adapt_window": 0.02, "gate_rate": 0.3, "R_rate": 2e-3, "R_clip": 3.0,
-                     "R_floor": 1e-14}
+                     "R_floor": 1e-14, "adapt_after": 200.0}
 
 
 def winsorized_moment(c: float) -> float:
@@ -95,7 +95,7 @@ def config(n, forces, parameters, g, Ts, theta, gate, resync_after, hold_nis, pa
             freeze_after, rest_speed, float(irw), float(adapt), a["adapt_alpha"], a["adapt_z0"], a["adapt_attack"],
             a["adapt_release"], a["adapt_max"], a["adapt_window"], a["gate_rate"] if gate_adaptive else 0.0,
             float(adapt_R), a["R_rate"], a["R_clip"], a["R_floor"], winsorized_moment(a["R_clip"]),
-            winsorized_moment(3.0)]
+            winsorized_moment(3.0), a["adapt_after"]]
     parts = [np.array(head, float), theta_nominal, lower, upper, np.asarray(force_intensity, float), Qn, R, W, P0]
     return np.ascontiguousarray(np.concatenate([np.asarray(p, float).ravel() for p in parts]))
 
@@ -221,7 +221,8 @@ def step(cfg, mem, y, u, out):
       rises by attack (z_j^2 - z0^2) / z0^2 while z_j > z0 and falls by Ts / release
       otherwise, within [0, log adapt_max]: quiet (the nominal run's low torque noise) until
       the innovations show a force the model lacks, then fast; a rise also adds the force
-      noise of ``adapt_window`` seconds at the new intensity to P;
+      noise of ``adapt_window`` seconds at the new intensity to P; with ``adapt_R`` it rises
+      only once the noise estimate has ``adapt_after`` samples;
     - ``adapt_R``: the noise variance per channel from the third difference of y,
       e = (y_k - 3 y_k-1 + 3 y_k-2 - y_k-3) / sqrt(20) (white noise: var e = sigma^2; the
       motion adds Ts^3 times the third derivative / sqrt(20)), winsorized at ``R_clip`` sigma
@@ -238,6 +239,7 @@ def step(cfg, mem, y, u, out):
     alpha, z0, attack, release, lmax, window = cfg[15], cfg[16], cfg[17], cfg[18], math.log(cfg[19]), cfg[20]
     gate_rate, adapt_R, R_rate, R_clip, R_floor, kappa_R, kappa_g = (cfg[21], cfg[22] != 0.0, cfg[23], cfg[24],
                                                                       cfg[25], cfg[26], cfg[27])
+    adapt_after = cfg[28]
     o, nn = len(HEAD), n * n
     th_nom, lo, hi = cfg[o:o + 9], cfg[o + 9:o + 18], cfg[o + 18:o + 27]
     qj = cfg[o + 27:o + 31]
@@ -333,7 +335,12 @@ def step(cfg, mem, y, u, out):
                 adapt_m[c] += alpha * (min(max(nu[c], -cap), cap) - adapt_m[c])
                 z2 = adapt_m[c] ** 2 * (2.0 - alpha) / (alpha * S0)
             ell = math.log(lam[c])
-            if z2 > z0 * z0:
+            # z2 is calibrated by S, so by the noise estimate: the intensity waits for its first
+            # adapt_after samples (their sd ~ sqrt(2 / N): 10 % at 200), else one low early
+            # estimate (its first samples winsorized at a too small R) reads as a force: the
+            # intensity went to its cap at the start and decayed for seconds (setpoint5, seed 7:
+            # 5.1e-6 against 1.9e-6 second-half RMSE)
+            if z2 > z0 * z0 and (not adapt_R or R_count[c] >= adapt_after):
                 ell += attack * (z2 - z0 * z0) / (z0 * z0)
             else:
                 ell -= Ts / release

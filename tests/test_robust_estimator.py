@@ -48,6 +48,22 @@ def test_the_force_channel_is_quiet_on_the_nominal_robot_and_opens_under_a_force
     assert loop.estimator.counters(context)["gated_measurements"] == 0
 
 
+@pytest.mark.parametrize("seed", range(8))
+def test_no_false_alarm_at_the_start_of_a_nominal_run(seed):
+    """The force channel stays quiet through the start of the nominal run, whatever the noise
+    sample: lambda = 1 on every joint every 20 ms of the first 0.6 s. Before the intensity
+    waited for the noise estimate's first 200 samples, seed 7 sent joint 2's to its cap (1e12)
+    in the first 0.25 s, and the run's second-half RMSE was 5.1e-6 against 1.9e-6."""
+    loop = build_closed_loop("robust_nominal", reference="setpoint5", seed=seed)
+    sim = loop.create_simulator()
+    context = loop.estimator.GetMyContextFromRoot(sim.get_context())
+    worst = 1.0
+    for k in range(1, 31):
+        sim.AdvanceTo(0.02 * k)
+        worst = max(worst, float(loop.estimator.force_intensity_factor(context).max()))
+    assert worst == 1.0
+
+
 def test_the_force_estimate_follows_the_sine():
     """d_hat on joint 1 against the 2 N m, 3 Hz sine over the last second of 3 s: measured RMS
     of the difference 0.07 N m (3.5 % of the amplitude); bound 0.2 N m."""
