@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml | $(BIN)/python
 	$(BIN)/python -m pip install --quiet -e ".[dev]"
 	touch $(STAMP)
 
-# the per-sample kernels compiled ahead of time (scara_drake/compiled.py; a no-op when the
+# the per-sample kernels compiled ahead of time (scara_drake/kernels/compiled.py; a no-op when the
 # module of the current sources exists); without a C compiler numba's JIT kernels run instead
 kernels: $(STAMP)
 	$(BIN)/scara-drake build-kernels || echo "make: the kernels are not compiled ahead of time; numba's JIT kernels will run"

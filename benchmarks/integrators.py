@@ -43,7 +43,7 @@ CANDIDATES = [
 
 
 def run(scenario):
-    from scara_drake.closed_loop import build_closed_loop
+    from scara_drake.sim.closed_loop import build_closed_loop
 
     loop = build_closed_loop(scenario)
     sim = loop.create_simulator()
@@ -55,9 +55,9 @@ def run(scenario):
 
 
 def main():
-    from scara_drake.reference import setpoint_names
-    from scara_drake.scenario import Scenario
-    from scara_drake.threads import pin_blas_threads
+    from scara_drake.base.threads import pin_blas_threads
+    from scara_drake.robot.reference import setpoint_names
+    from scara_drake.sim.scenario import Scenario
 
     pin_blas_threads()
     parser = argparse.ArgumentParser()

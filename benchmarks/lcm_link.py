@@ -32,7 +32,7 @@ import numpy as np
 
 ENV = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MPLBACKEND": "Agg"}
 _CTRL_C = ("import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
-           "from scara_drake.cli import main; sys.exit(main())")
+           "from scara_drake.app.cli import main; sys.exit(main())")
 
 
 def cpu_model() -> str:
@@ -51,7 +51,7 @@ class Listener(threading.Thread):
     def __init__(self, url):
         from pydrake.lcm import DrakeLcm
 
-        from scara_drake.lcm_interface import COMMAND_CHANNEL, STATUS_CHANNEL, decode_command, decode_status
+        from scara_drake.sim.lcm_interface import COMMAND_CHANNEL, STATUS_CHANNEL, decode_command, decode_status
 
         super().__init__(daemon=True)
         self.lcm = DrakeLcm(url)
@@ -84,7 +84,7 @@ def worst_second_half(metrics) -> float:
 
 
 def one_run(scenario, duration, prefix, folder, pin=False):
-    from scara_drake.lcm_interface import HOLD, WATCHDOG, H
+    from scara_drake.sim.lcm_interface import HOLD, WATCHDOG, H
 
     url = f"udpm://239.255.76.67:{random.randint(20_000, 60_000)}?ttl=0"
     listener = Listener(url)
@@ -137,7 +137,7 @@ def main():
           f"speed index {speed_index_us():.1f} us (sum(range(1000)); lower is faster)"
           + (f"; both processes under chrt -f {args.chrt}" if prefix else "")
           + ("; the driver on CPU 0, the controller on CPU 1" if args.pin else ""), flush=True)
-    from scara_drake.simulate import simulate
+    from scara_drake.sim.simulate import simulate
 
     reference = simulate(args.scenario, duration_s=args.duration).metrics()
     one = worst_second_half(reference)

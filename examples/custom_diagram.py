@@ -1,17 +1,17 @@
 """Build the closed loop by hand: swap the controller, add your own LeafSystem and loggers.
 
-``scara_drake.closed_loop.build_closed_loop()`` wires the standard loop (station -> H-inf
+``scara_drake.sim.closed_loop.build_closed_loop()`` wires the standard loop (station -> H-inf
 Kalman filter -> controller -> station, reference -> controller). This script does the same
 wiring with Drake's DiagramBuilder around the station, as with manipulation's hardware
 station, so that any part can be changed:
 
 * ``add_scara_station(builder, scenario)`` adds the robot (plant from the URDF, joint stops,
   position sensor) and exports its ports ``u`` -> ``y``, ``x``, ``plant_state``;
-* the controller is any registry name (``--controller``, ``scara_drake.registry``): every
+* the controller is any registry name (``--controller``, ``scara_drake.control.registry``): every
   controller has the ports x_hat, x_ref (Drake's [q; v]), a_ref -> u (and V, its Lyapunov
   function, where it has one);
 * ``ToolPoseSensor``, a LeafSystem defined here, turns a state into the tool pose
-  (x, y, z, yaw) with :mod:`scara_drake.kinematics`; one instance watches the robot, one
+  (x, y, z, yaw) with :mod:`scara_drake.robot.kinematics`; one instance watches the robot, one
   the reference;
 * ``LogVectorOutput`` loggers record both tool poses and the torques.
 
@@ -31,15 +31,15 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import BasicVector, DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import LogVectorOutput
 
-from scara_drake import registry
-from scara_drake.closed_loop import make_estimator
-from scara_drake.kinematics import ScaraKinematics
-from scara_drake.model import ScaraModel
-from scara_drake.reference import resolve
-from scara_drake.scenario import Scenario
-from scara_drake.state import POSITION_INDICES
-from scara_drake.station import add_scara_station
-from scara_drake.systems import ReferenceSource
+from scara_drake.base.state import POSITION_INDICES
+from scara_drake.control import registry
+from scara_drake.robot.kinematics import ScaraKinematics
+from scara_drake.robot.model import ScaraModel
+from scara_drake.robot.reference import resolve
+from scara_drake.sim.closed_loop import make_estimator
+from scara_drake.sim.reference_source import ReferenceSource
+from scara_drake.sim.scenario import Scenario
+from scara_drake.sim.station import add_scara_station
 
 
 class ToolPoseSensor(LeafSystem):

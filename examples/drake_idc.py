@@ -21,13 +21,13 @@ from pydrake.systems.controllers import InverseDynamicsController
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import LogVectorOutput, ZeroOrderHold
 
-from scara_drake.closed_loop import make_estimator
-from scara_drake.model import ScaraModel
-from scara_drake.plant import make_plant
-from scara_drake.reference import resolve
-from scara_drake.scenario import Scenario
-from scara_drake.station import add_scara_station
-from scara_drake.systems import ReferenceSource
+from scara_drake.robot.model import ScaraModel
+from scara_drake.robot.plant import make_plant
+from scara_drake.robot.reference import resolve
+from scara_drake.sim.closed_loop import make_estimator
+from scara_drake.sim.reference_source import ReferenceSource
+from scara_drake.sim.scenario import Scenario
+from scara_drake.sim.station import add_scara_station
 
 
 def build(reference: str = "setpoint3", kp: float = 100.0, kd: float = 20.0, ki: float = 0.0,

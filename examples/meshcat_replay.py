@@ -14,9 +14,9 @@ import argparse
 import sys
 from pathlib import Path
 
-from scara_drake import registry
-from scara_drake.meshcat_utils import session_url, start_meshcat
-from scara_drake.simulate import simulate
+from scara_drake.app.meshcat_utils import session_url, start_meshcat
+from scara_drake.control import registry
+from scara_drake.sim.simulate import simulate
 
 
 def main(argv=None) -> int:

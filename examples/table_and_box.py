@@ -17,8 +17,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from scara_drake.scenario import load_scenario
-from scara_drake.simulate import simulate
+from scara_drake.sim.scenario import load_scenario
+from scara_drake.sim.simulate import simulate
 
 SCENARIO = Path(__file__).resolve().parent / "table_and_box.yaml"
 POSITIONS = ("x1", "x3", "x5", "x7")

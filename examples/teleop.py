@@ -1,6 +1,6 @@
 """Drive the SCARA from a browser: Meshcat sliders set the tool pose, a controller tracks it live.
 
-The same as ``scara-drake meshcat`` (see :mod:`scara_drake.teleop`): open the printed URL,
+The same as ``scara-drake meshcat`` (see :mod:`scara_drake.app.teleop`): open the printed URL,
 move the sliders (tool x, y, z and yaw through the inverse kinematics, or ``--sliders
 joint``), press ``run setpoint1`` .. ``run setpoint8`` (keys 1-8) to run a test, ``flip
 elbow`` (E) to change the arm's branch, and stop with Ctrl-C or ``quit`` (Q).
@@ -13,9 +13,9 @@ from __future__ import annotations
 import argparse
 import sys
 
-from scara_drake import registry
-from scara_drake.meshcat_utils import session_url, start_meshcat
-from scara_drake.teleop import SLIDER_MODES, run_teleop
+from scara_drake.app.meshcat_utils import session_url, start_meshcat
+from scara_drake.app.teleop import SLIDER_MODES, run_teleop
+from scara_drake.control import registry
 
 
 def main(argv=None) -> int:

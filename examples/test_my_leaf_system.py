@@ -14,8 +14,8 @@ import pytest
 from custom_diagram import ToolPoseSensor  # pytest puts this folder on sys.path
 from pydrake.systems.framework import DiagramBuilder
 
-from scara_drake.kinematics import ScaraKinematics
-from scara_drake.plant import add_scara_plant, make_plant, scara_joints
+from scara_drake.robot.kinematics import ScaraKinematics
+from scara_drake.robot.plant import add_scara_plant, make_plant, scara_joints
 
 
 @pytest.fixture(scope="module")
@@ -72,7 +72,7 @@ def test_the_pose_depends_on_the_positions_only(kinematics):
 
 def test_a_different_urdf_gives_a_different_tool_pose(kinematics, tmp_path):
     """The kinematics are read from the plant, not typed in: a longer arm 2 moves the tool."""
-    from scara_drake.parameters import default_urdf_path
+    from scara_drake.robot.parameters import default_urdf_path
 
     text = default_urdf_path().read_text().replace('<origin xyz="0.275 0 -0.11" rpy="0 0 0"/>',
                                                    '<origin xyz="0.300 0 -0.11" rpy="0 0 0"/>')

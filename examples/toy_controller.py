@@ -1,6 +1,6 @@
 """Add a controller in one file and one registry line: a toy "joint PD with feedforward".
 
-A controller is a :class:`~scara_drake.systems.held_torque.HeldTorqueController` subclass
+A controller is a :class:`~scara_drake.control.held_torque.HeldTorqueController` subclass
 that implements ``control(x_hat, x_ref, a_ref, model) -> (u, V)``; the base class gives it the
 ports (x_hat, x_ref, a_ref, and the filter's theta_hat, d_hat -> u, V), the zero-order hold,
 clamping to the effort limits, the non-finite guard and named counters; with an estimator
@@ -19,10 +19,10 @@ import sys
 
 import numpy as np
 
-from scara_drake import registry
-from scara_drake.simulate import simulate
-from scara_drake.state import split
-from scara_drake.systems.held_torque import HeldTorqueController, diagonal_gain
+from scara_drake.base.state import split
+from scara_drake.control import registry
+from scara_drake.control.held_torque import HeldTorqueController, diagonal_gain
+from scara_drake.sim.simulate import simulate
 
 
 class ToyPd(HeldTorqueController):
@@ -45,7 +45,7 @@ class ToyPd(HeldTorqueController):
         return u, 0.5 * float(de @ de + e @ (self.Kp * e))
 
 
-# the one registry line (a package controller's line lives in scara_drake/registry.py)
+# the one registry line (a package controller's line lives in scara_drake/control/registry.py)
 registry.register(registry.ControllerEntry("toy-pd", ToyPd, "joint PD with the reference's feedforward (a toy)"),
                   replace=True)
 

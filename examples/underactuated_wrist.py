@@ -37,8 +37,8 @@ import sys
 
 import numpy as np
 
-from scara_drake.simulate import simulate
-from scara_drake.state import STATE_NAMES
+from scara_drake.base.state import STATE_NAMES
+from scara_drake.sim.simulate import simulate
 
 WRIST_MOTOR_REMOVED = (True, True, True, False)
 ALL_BUT_X7 = (True,) * 6 + (False, True)
@@ -53,7 +53,7 @@ def conserved_quantity(model, x):
 
 
 def variants():
-    """name -> keyword arguments of :func:`scara_drake.simulate.simulate`."""
+    """name -> keyword arguments of :func:`scara_drake.sim.simulate.simulate`."""
     return {
         "hinf-4": dict(controller="hinf"),
         "hinf-3-no-x7": dict(controller="hinf", controller_options={"actuated": WRIST_MOTOR_REMOVED,

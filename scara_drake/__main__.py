@@ -2,6 +2,6 @@
 
 import sys
 
-from scara_drake.cli import main
+from scara_drake.app.cli import main
 
 sys.exit(main())

@@ -38,14 +38,14 @@ class CliResult:
 
 @pytest.fixture(scope="session")
 def params():
-    from scara_drake.parameters import ScaraParameters
+    from scara_drake.robot.parameters import ScaraParameters
 
     return ScaraParameters.from_urdf()
 
 
 @pytest.fixture(scope="session")
 def model(params):
-    from scara_drake.model import ScaraModel
+    from scara_drake.robot.model import ScaraModel
 
     return ScaraModel(params)
 
@@ -54,7 +54,7 @@ def model(params):
 def cli(capsys):
     """Run ``scara-drake ARGS...`` in this process; returns a CliResult (argparse's own exits
     included)."""
-    from scara_drake.cli import main
+    from scara_drake.app.cli import main
 
     def run(*args) -> CliResult:
         capsys.readouterr()

@@ -3,7 +3,7 @@ sys.path)."""
 
 import numpy as np
 
-from scara_drake.state import drake_from_paper
+from scara_drake.base.state import drake_from_paper
 
 X_HAT = np.array([0.31, 0.2, 0.52, -0.1, 0.11, 0.01, 0.21, 0.3])
 X_REF = np.array([0.30, 0.05, 0.50, 0.02, 0.10, -0.01, 0.20, 0.1])

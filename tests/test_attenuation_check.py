@@ -1,4 +1,4 @@
-"""The H-infinity claim as a check that can fail (issue #23): scara_drake/hinf_norms.py and
+"""The H-infinity claim as a check that can fail (issue #23): scara_drake/studies/hinf_norms.py and
 `scara-drake attenuation`."""
 
 from __future__ import annotations
@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from scara_drake.hinf_norms import check, hinf_norm_continuous, hinf_norm_discrete
-from scara_drake.scenario import Scenario
+from scara_drake.sim.scenario import Scenario
+from scara_drake.studies.hinf_norms import check, hinf_norm_continuous, hinf_norm_discrete
 
 
 def _sweep(A, B, C, omegas):
@@ -37,7 +37,7 @@ def test_the_continuous_norm_against_closed_forms_and_a_sweep():
 
 def test_the_sampled_norm_tends_to_the_continuous_one():
     """The pair above sampled at 1 ms (zero-order hold): within 0.3 % of the continuous norm."""
-    from scara_drake.hinf_norms import _discretize
+    from scara_drake.studies.hinf_norms import _discretize
 
     wn, zeta = 3.0, 0.05
     A = np.array([[0.0, 1.0], [-wn**2, -2 * zeta * wn]])

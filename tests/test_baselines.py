@@ -9,11 +9,11 @@ import pytest
 from helpers import A_REF, SETPOINTS, X_HAT, X_REF, fixed_context, one_update
 from scipy.linalg import solve_continuous_are
 
-from scara_drake.simulate import simulate
-from scara_drake.state import join, split
-from scara_drake.systems import ComputedTorqueController, LqrController, PdGravityController
-from scara_drake.systems.held_torque import mid_range_state
-from scara_drake.tuning import hinf_tuning
+from scara_drake.base.state import join, split
+from scara_drake.control.baselines import ComputedTorqueController, LqrController, PdGravityController
+from scara_drake.control.held_torque import mid_range_state
+from scara_drake.control.tuning import hinf_tuning
+from scara_drake.sim.simulate import simulate
 
 CLASSES = {"computed-torque": ComputedTorqueController, "lqr": LqrController, "pd": PdGravityController}
 

@@ -12,7 +12,7 @@ environment variable CI is set: then they fail, so CI cannot pass without runnin
 (``.ci/run`` installs the packages and sets CI).
 
 Measured with Chromium 156 on the 1024x768 screenshots of a 2 s setpoint3 run (the camera
-``simulate`` sets, scara_drake/replay.py; identical in repeated runs): in the last frame the
+``simulate`` sets, scara_drake/sim/replay.py; identical in repeated runs): in the last frame the
 arm's materials cover 3065 (arm_orange), 14362 (arm_blue) and 881 (tool_green) pixels (the
 robot seen through its ghost, which has converged onto it), in one region 322 x 470 px (0.61
 of the height; at 1400 x 900, 0.61 too, against 0.26 with the fixed camera simulate set
@@ -32,8 +32,8 @@ import xml.etree.ElementTree as ET
 import numpy as np
 import pytest
 
-from scara_drake.cli import main
-from scara_drake.parameters import default_urdf_path
+from scara_drake.app.cli import main
+from scara_drake.robot.parameters import default_urdf_path
 
 pytestmark = pytest.mark.browser
 
@@ -139,8 +139,8 @@ def shots(tmp_path_factory):
 def still_shots(tmp_path_factory):
     """The first and last frames of a replay whose robot does not move: setpoint1 started on
     its own setpoint, without noise."""
-    from scara_drake.meshcat_utils import start_meshcat
-    from scara_drake.simulate import simulate
+    from scara_drake.app.meshcat_utils import start_meshcat
+    from scara_drake.sim.simulate import simulate
 
     chromium = chromium_or_skip()
     out = tmp_path_factory.mktemp("still")
@@ -223,10 +223,10 @@ def test_replay_screenshot_shows_the_robot(shots):
 
 
 def trail_pixels(image) -> int:
-    """Pixels of the tool's trail colour (scara_drake.replay.TRAIL_RGBA)."""
+    """Pixels of the tool's trail colour (scara_drake.sim.replay.TRAIL_RGBA)."""
     import matplotlib.colors as mc
 
-    from scara_drake.replay import TRAIL_RGBA
+    from scara_drake.sim.replay import TRAIL_RGBA
 
     h0 = 360.0 * colorsys.rgb_to_hsv(TRAIL_RGBA.r(), TRAIL_RGBA.g(), TRAIL_RGBA.b())[0]
     hsv = mc.rgb_to_hsv(image)

@@ -1,13 +1,13 @@
 """The new claim rows and the agreement summary judge what they are given: each verdict can
 say no (issue #23). Fabricated metrics, no simulation: the criteria themselves, in
-scara_drake/claims.py and scara_drake/reproduce.py, are under test."""
+scara_drake/studies/claims.py and scara_drake/studies/reproduce.py, are under test."""
 
 from __future__ import annotations
 
 import pytest
 
-from scara_drake.claims import JUDGED, PERIOD_SHARE, paper_claims
-from scara_drake.reproduce import AGREE_FACTOR, _cells, _moves
+from scara_drake.studies.claims import JUDGED, PERIOD_SHARE, paper_claims
+from scara_drake.studies.reproduce import AGREE_FACTOR, _cells, _moves
 
 TESTS = ["setpoint1", "setpoint2"]
 POS = ("x1", "x3", "x5", "x7")

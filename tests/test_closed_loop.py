@@ -11,9 +11,9 @@ import os
 import numpy as np
 import pytest
 
-from scara_drake.closed_loop import build_closed_loop
-from scara_drake.reference import setpoint_names
-from scara_drake.simulate import simulate
+from scara_drake.robot.reference import setpoint_names
+from scara_drake.sim.closed_loop import build_closed_loop
+from scara_drake.sim.simulate import simulate
 
 POS, VEL = [0, 2, 4, 6], [1, 3, 5, 7]
 
@@ -130,7 +130,7 @@ def test_simulate_writes_results(tmp_path):
 
 
 def test_meshcat_replay_is_self_contained(tmp_path):
-    from scara_drake.meshcat_utils import start_meshcat
+    from scara_drake.app.meshcat_utils import start_meshcat
 
     meshcat = start_meshcat()
     assert meshcat.web_url().startswith("http://localhost:")
@@ -138,7 +138,7 @@ def test_meshcat_replay_is_self_contained(tmp_path):
     html = (tmp_path / "replay.html").read_text()
     assert len(html) > 1_000_000  # measured 2.4 MB: meshcat's JavaScript is inlined
     assert "<script" in html and "http://localhost" not in html.split("<body")[0][:2000]
-    from scara_drake.replay import GHOST_PATH, TRAIL_PATH
+    from scara_drake.sim.replay import GHOST_PATH, TRAIL_PATH
 
     assert meshcat.HasPath(f"{GHOST_PATH}/tool") and meshcat.HasPath(f"{TRAIL_PATH}/0000")  # tests/test_replay.py
 

@@ -1,4 +1,4 @@
-"""scara_drake.compiled: the kernels compiled ahead of time (numba.pycc) and the JIT fallback.
+"""scara_drake.kernels.compiled: the kernels compiled ahead of time (numba.pycc) and the JIT fallback.
 
 The module runs numba's machine code for the same functions, so the closed loops with it are
 compared with numba's JIT dispatchers for bit equality. Its wrappers check no argument, so a
@@ -20,9 +20,9 @@ import types
 import numpy as np
 import pytest
 
-from scara_drake import compiled
-from scara_drake.errors import ConfigError
-from scara_drake.simulate import simulate
+from scara_drake.base.errors import ConfigError
+from scara_drake.kernels import compiled
+from scara_drake.sim.simulate import simulate
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
 
@@ -120,8 +120,8 @@ def test_a_simulation_on_the_compiled_kernels_imports_no_numba(module):
     """The point of the module: a process that simulates on it loads neither numba nor LLVM
     (~120 MiB)."""
     code = ("import sys\n"
-            "from scara_drake.simulate import simulate\n"
-            "from scara_drake.compiled import kernels\n"
+            "from scara_drake.sim.simulate import simulate\n"
+            "from scara_drake.kernels.compiled import kernels\n"
             "r = simulate('setpoint3', controller='hinf', duration_s=0.05, figures=False)\n"
             "assert kernels().origin.startswith('compiled'), kernels().origin\n"
             "print(sorted(m for m in sys.modules if m.split('.')[0] in ('numba', 'llvmlite')))\n")
@@ -166,7 +166,7 @@ def test_a_missing_module_is_built_on_first_use_and_said(module, tmp_path):
     build, then the compiled module (here copied in by a stand-in for the build, so that the
     test does not compile for minutes)."""
     code = ("import shutil, subprocess\n"
-            "from scara_drake import compiled\n"
+            "from scara_drake.kernels import compiled\n"
             f"src = compiled.Path({module.__file__!r})\n"
             "def child(folder):\n"
             "    path = compiled.module_path(folder)\n"
@@ -198,8 +198,8 @@ def test_the_estimate_is_the_last_build_on_this_cpu(tmp_path):
 
 
 def test_without_a_compiler_the_jit_kernels_run_and_it_is_said(module, tmp_path):
-    code = ("from scara_drake import compiled\n"
-            "from scara_drake.errors import ConfigError\n"
+    code = ("from scara_drake.kernels import compiled\n"
+            "from scara_drake.base.errors import ConfigError\n"
             "def no_build(folder=None):\n"
             "    raise ConfigError('build-kernels: compiling failed (no gcc)')\n"
             "compiled.build_in_subprocess = no_build\n"

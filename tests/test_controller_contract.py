@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 from helpers import A_REF, X_HAT, X_REF, fixed_context, one_update
 
-from scara_drake import registry
-from scara_drake.closed_loop import build_closed_loop
-from scara_drake.errors import ScenarioError
-from scara_drake.systems.held_torque import BASE_COUNTERS, HeldTorqueController
+from scara_drake.base.errors import ScenarioError
+from scara_drake.control import registry
+from scara_drake.control.held_torque import BASE_COUNTERS, HeldTorqueController
+from scara_drake.sim.closed_loop import build_closed_loop
 
 NAMES = registry.names()
 #: the package's controllers: the base's contract (hold, guard, clamp, counters) is theirs
@@ -96,7 +96,7 @@ def test_unknown_controller_lists_the_choices():
 
 
 def test_a_controller_instance_is_accepted(model):
-    from scara_drake.systems.baselines import PdGravityController
+    from scara_drake.control.baselines import PdGravityController
 
     mine = PdGravityController(model, omega=8.0, name="my_pd")
     loop = build_closed_loop("setpoint1", controller=mine, log=False)
@@ -120,7 +120,7 @@ def test_the_estimate_serves_every_controller(controller, model, params):
     controller.GetInputPort("d_hat").FixValue(context, d_hat)
     u_d, _, _ = one_update(controller, context)
     np.testing.assert_allclose(u_d, u_nominal - d_hat, rtol=1e-9, atol=1e-9)
-    from scara_drake.model import ScaraModel
+    from scara_drake.robot.model import ScaraModel
 
     # on the reference (e = 0): off it, a gain scheduled on M(theta) moves with theta too, and
     # at 30 rad/s the 0.1-0.2 rad errors of X_HAT would cancel the gravity (measured 0.68 N)

@@ -11,8 +11,8 @@ import json
 import numpy as np
 import pytest
 
-from scara_drake.cycle import cycle_metrics, tool_errors_mm
-from scara_drake.scenario import TaskReference, load_scenario, packaged_scenarios
+from scara_drake.planning.cycle import cycle_metrics, tool_errors_mm
+from scara_drake.sim.scenario import TaskReference, load_scenario, packaged_scenarios
 
 FIELDS = ("cycle_time_s", "time_optimal_bound_s", "max_tool_error_mm", "rms_tool_error_mm", "peak_torque_fraction",
           "saturated", "place_errors_mm")
@@ -20,7 +20,7 @@ FIELDS = ("cycle_time_s", "time_optimal_bound_s", "max_tool_error_mm", "rms_tool
 
 @pytest.fixture(scope="module")
 def nominal(tmp_path_factory):
-    from scara_drake.cycle import run_cycle
+    from scara_drake.planning.cycle import run_cycle
 
     out = tmp_path_factory.mktemp("cycle")
     return out, run_cycle(packaged_scenarios()["cycle"], out)
@@ -52,7 +52,7 @@ def test_an_unknown_payload_is_learnt_within_the_first_cycle(tmp_path):
     <= 1 mm over the first cycle (the quill's sag at the start, before the estimate has the
     payload: measured 0.67 mm), <= 0.05 mm at the place points (measured 0.004 mm), no torque
     at its limit."""
-    from scara_drake.cycle import run_cycle
+    from scara_drake.planning.cycle import run_cycle
 
     m = run_cycle(packaged_scenarios()["cycle_payload_2kg"], tmp_path)
     assert m["true_payload_kg"] == 2.0 and m["finite"] and not m["saturated"]
@@ -64,7 +64,7 @@ def _by_hand(duration, quill_offset, u1, payload_kg, bound_s):
     quill ``quill_offset(t)`` [m] above it, u1 constant."""
     from types import SimpleNamespace
 
-    from scara_drake.kinematics import ScaraKinematics
+    from scara_drake.robot.kinematics import ScaraKinematics
 
     t = np.arange(0, duration, 1e-3)
     x_ref = np.zeros((len(t), 8))
@@ -126,8 +126,8 @@ def test_cli_cycle_needs_a_task_reference(tmp_path, cli):
 
 
 def test_meshcat_replay_shows_the_path(tmp_path):
-    from scara_drake.cycle import PATH_LINE, run_cycle
-    from scara_drake.meshcat_utils import start_meshcat
+    from scara_drake.app.meshcat_utils import start_meshcat
+    from scara_drake.planning.cycle import PATH_LINE, run_cycle
 
     meshcat = start_meshcat()
     # the cycle's options are hinf's (bandwidth 50): computed torque starts from its own
@@ -157,7 +157,7 @@ def test_cycle_metrics_per_cycle_by_hand():
 
 
 def test_repeat_path_needs_a_closed_path_and_a_count():
-    from scara_drake.task_space import TaskPath, WaypointError, adept_cycle_path, repeat_path
+    from scara_drake.planning.task_space import TaskPath, WaypointError, adept_cycle_path, repeat_path
 
     cycle = adept_cycle_path()
     twice = repeat_path(cycle, 2)

@@ -11,10 +11,10 @@ from pathlib import Path
 
 import pytest
 
-from scara_drake import graphviz as diagrams
-from scara_drake import registry
-from scara_drake.cli import main
-from scara_drake.closed_loop import build_closed_loop
+from scara_drake.app import graphviz as diagrams
+from scara_drake.app.cli import main
+from scara_drake.control import registry
+from scara_drake.sim.closed_loop import build_closed_loop
 
 DIAGRAMS_DIR = Path(__file__).resolve().parents[1] / "diagrams"
 REGENERATE = "diagrams/ is stale: run `scara-drake diagrams` and commit diagrams/"

@@ -24,10 +24,10 @@ from pydrake.systems.primitives import FirstOrderTaylorApproximation
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import paper_printed as pp  # noqa: E402
 
-from scara_drake.crosscheck import DrakeReference, random_states  # noqa: E402
-from scara_drake.model import ScaraModel  # noqa: E402
-from scara_drake.parameters import ScaraParameters  # noqa: E402
-from scara_drake.state import DRAKE_INDEX_OF_PAPER, drake_from_paper, paper_from_drake, split  # noqa: E402
+from scara_drake.base.state import DRAKE_INDEX_OF_PAPER, drake_from_paper, paper_from_drake, split  # noqa: E402
+from scara_drake.robot.crosscheck import DrakeReference, random_states  # noqa: E402
+from scara_drake.robot.model import ScaraModel  # noqa: E402
+from scara_drake.robot.parameters import ScaraParameters  # noqa: E402
 
 N_STATES = 20
 SEED = 2023

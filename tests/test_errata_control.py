@@ -7,13 +7,13 @@ import csv
 import numpy as np
 import pytest
 
-from scara_drake.crosscheck import DrakeReference
-from scara_drake.dynamics import rk4_step
-from scara_drake.paper_tables import PACKAGED_DIR
-from scara_drake.riccati import RiccatiError, min_feasible_rho, solve_hinf_riccati
-from scara_drake.simulate import simulate
-from scara_drake.systems.hinf_controller import NonlinearHinfController, default_hinf_weights
-from scara_drake.systems.hinf_kalman_filter import discretize
+from scara_drake.control.hinf_controller import NonlinearHinfController, default_hinf_weights
+from scara_drake.control.riccati import RiccatiError, min_feasible_rho, solve_hinf_riccati
+from scara_drake.estimation.hinf_kalman_filter import discretize
+from scara_drake.kernels.dynamics import rk4_step
+from scara_drake.robot.crosscheck import DrakeReference
+from scara_drake.sim.simulate import simulate
+from scara_drake.studies.paper_tables import PACKAGED_DIR
 
 REFERENCE = PACKAGED_DIR  # the printed tables ship with the package
 
@@ -22,7 +22,7 @@ REFERENCE = PACKAGED_DIR  # the printed tables ship with the package
 def hold_runs():
     """A constant hold with the quill high in its stroke (0.205 m, so that the sag stays above
     the lower stop), 4 s, no noise: the printed law and the feedforward law."""
-    from scara_drake.reference import Constant, ProfileTrajectory
+    from scara_drake.robot.reference import Constant, ProfileTrajectory
 
     hold = ProfileTrajectory("quill_high_hold", [Constant(0.5), Constant(0.8), Constant(0.205), Constant(0.6)],
                              duration=4.0, x0=[0.2, 0, 0.5, 0, 0.15, 0, 0.3, 0])
@@ -88,7 +88,7 @@ def test_E22_printed_kf_time_update_is_biased(model):
     sim = Simulator(plant, context.Clone())
     sim.get_mutable_integrator().set_target_accuracy(1e-13)
     sim.AdvanceTo(Ts)
-    from scara_drake.state import paper_from_drake
+    from scara_drake.base.state import paper_from_drake
 
     x_true = paper_from_drake(plant.GetPositionsAndVelocities(sim.get_context()))
     A, B = model.jacobians(x, u)
@@ -180,7 +180,7 @@ def test_E26_eq82_is_not_the_riccati_equation_of_cost_80(model):
     Isaacs residual of the consistent P is ~1e-12 of 1/2 e'Qe, of the printed P 0.5-1.5; the
     printed P(R) equals the consistent P(R/2) to round-off; the applied loop's per-joint
     natural frequency is 1/sqrt(2) of the designed one (wn^2, the stiffness, is half)."""
-    from scara_drake.tuning import joint_modes, mid_range_point
+    from scara_drake.control.tuning import joint_modes, mid_range_point
 
     x, u = mid_range_point(model)
     A, B = model.jacobians(x, u)

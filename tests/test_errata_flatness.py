@@ -22,12 +22,12 @@ from scipy.signal import lsim
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from test_flatness_controller import SP1_Q, true_state_loop  # noqa: E402
 
-from scara_drake.crosscheck import DrakeReference, random_states  # noqa: E402
-from scara_drake.model import ScaraModel  # noqa: E402
-from scara_drake.reference import setpoint  # noqa: E402
-from scara_drake.state import POSITION_INDICES, VELOCITY_INDICES, split  # noqa: E402
-from scara_drake.systems.flatness_controller import Z_FROM_X, FlatnessController, z_from_x  # noqa: E402
-from scara_drake.systems.held_torque import HeldTorqueController  # noqa: E402
+from scara_drake.base.state import POSITION_INDICES, VELOCITY_INDICES, split  # noqa: E402
+from scara_drake.control.flatness_controller import Z_FROM_X, FlatnessController, z_from_x  # noqa: E402
+from scara_drake.control.held_torque import HeldTorqueController  # noqa: E402
+from scara_drake.robot.crosscheck import DrakeReference, random_states  # noqa: E402
+from scara_drake.robot.model import ScaraModel  # noqa: E402
+from scara_drake.robot.reference import setpoint  # noqa: E402
 
 K1, K2 = 5.0, 20.0  # the controller's defaults
 

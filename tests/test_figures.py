@@ -12,7 +12,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from scara_drake.simulate import SimulationResult  # noqa: E402
+from scara_drake.sim.simulate import SimulationResult  # noqa: E402
 
 
 @pytest.fixture(autouse=True)
@@ -35,7 +35,7 @@ def made_up_result(n=4000, dt=1e-3, offsets=(0.5, -0.8, 0.07, 0.7), floor=1e-6):
 
 
 def test_error_plots_are_log_magnitudes_with_a_second_half_panel():
-    from scara_drake.plots import error_figure
+    from scara_drake.sim.plots import error_figure
 
     r = made_up_result()
     fig = error_figure(r, "made up")
@@ -60,7 +60,7 @@ def test_error_plots_are_log_magnitudes_with_a_second_half_panel():
 
 def test_error_plot_of_a_long_run_keeps_the_peaks():
     """Decimated for the screen (at most MAX_LINE_POINTS a line), the largest error stays."""
-    from scara_drake.plots import MAX_LINE_POINTS, error_figure
+    from scara_drake.sim.plots import MAX_LINE_POINTS, error_figure
 
     r = made_up_result(n=60_000)
     r.x[45_123, 0] = 3e-4  # one spike in the steady state
@@ -74,7 +74,7 @@ def test_error_plot_of_a_long_run_keeps_the_peaks():
 
 
 def test_an_error_that_is_zero_throughout_says_so():
-    from scara_drake.plots import error_figure
+    from scara_drake.sim.plots import error_figure
 
     r = made_up_result()
     r.x[:] = 0.0
@@ -92,8 +92,8 @@ def comparison_results(plan, values):
 def test_comparison_chart_draws_dots_on_a_log_axis_with_the_legend_outside():
     from matplotlib.patches import Rectangle
 
-    from scara_drake.plots import controller_title
-    from scara_drake.reproduce import comparison_figure, make_plan
+    from scara_drake.sim.plots import controller_title
+    from scara_drake.studies.reproduce import comparison_figure, make_plan
 
     plan = make_plan(variants=["hinf", "pd", "lqr"])
     values = {"hinf": np.geomspace(1e-6, 5e-6, 8), "pd": np.geomspace(1e-2, 1e-1, 8), "lqr": np.full(8, 3e-2)}
@@ -125,7 +125,7 @@ def test_comparison_chart_draws_dots_on_a_log_axis_with_the_legend_outside():
 
 
 def montecarlo_summary():
-    from scara_drake.montecarlo import draw_robot, summarize
+    from scara_drake.studies.montecarlo import draw_robot, summarize
 
     results = []
     for i in range(12):
@@ -139,7 +139,7 @@ def montecarlo_summary():
 
 
 def test_montecarlo_figure_plots_the_worst_rmse_against_each_perturbation():
-    from scara_drake.montecarlo import FIGURE_PANELS, montecarlo_figure
+    from scara_drake.studies.montecarlo import FIGURE_PANELS, montecarlo_figure
 
     summary = montecarlo_summary()
     fig = montecarlo_figure(summary)
@@ -162,7 +162,7 @@ def test_montecarlo_figure_plots_the_worst_rmse_against_each_perturbation():
 
 
 def waypoint(x, y, z, dwell=0.0):
-    from scara_drake.task_space import TaskWaypoint
+    from scara_drake.planning.task_space import TaskWaypoint
 
     return TaskWaypoint(x, y, z, dwell_s=dwell)
 
@@ -173,9 +173,9 @@ def made_up_trajectory(waypoints, segments):
 
 
 def test_cycle_phases_of_the_standard_cycle():
-    from scara_drake.closed_loop import plan_task
-    from scara_drake.cycle import cycle_phases
-    from scara_drake.scenario import packaged_scenarios
+    from scara_drake.planning.cycle import cycle_phases
+    from scara_drake.sim.closed_loop import plan_task
+    from scara_drake.sim.scenario import packaged_scenarios
 
     scenario = packaged_scenarios()["cycle"]  # 50 ms dwells at B and back at A
     phases = cycle_phases(plan_task(scenario.reference, scenario))
@@ -186,7 +186,7 @@ def test_cycle_phases_of_the_standard_cycle():
 
 
 def test_cycle_phases_of_other_paths():
-    from scara_drake.cycle import cycle_phases
+    from scara_drake.planning.cycle import cycle_phases
 
     # in the plane: no pick or place
     flat = made_up_trajectory([waypoint(0.4, 0.0, 0.1), waypoint(0.4, 0.2, 0.1), waypoint(0.3, 0.2, 0.1)],
@@ -207,11 +207,11 @@ def test_cycle_figure_marks_the_phases_along_the_path():
     """On the along-path axis, the place is a line at the distance the reference travels to
     B (25 mm up, 305 mm across, 25 mm down), the picks at 0 and at the end; on the time axis
     every phase with a duration is a shaded span."""
-    from scara_drake.closed_loop import plan_task
-    from scara_drake.cycle import cycle_figure, cycle_phases
-    from scara_drake.kinematics import ScaraKinematics
-    from scara_drake.scenario import packaged_scenarios
-    from scara_drake.state import join
+    from scara_drake.base.state import join
+    from scara_drake.planning.cycle import cycle_figure, cycle_phases
+    from scara_drake.robot.kinematics import ScaraKinematics
+    from scara_drake.sim.closed_loop import plan_task
+    from scara_drake.sim.scenario import packaged_scenarios
 
     scenario = packaged_scenarios()["cycle"]
     trajectory = plan_task(scenario.reference, scenario)

@@ -16,14 +16,14 @@ from pydrake.systems.analysis import ApplySimulatorConfig, Simulator, SimulatorC
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import LogVectorOutput
 
-from scara_drake.closed_loop import build_closed_loop
-from scara_drake.errors import ScenarioError
-from scara_drake.plant import add_scara_plant
-from scara_drake.reference import resolve
-from scara_drake.simulate import simulate
-from scara_drake.state import VELOCITY_INDICES, drake_from_paper, paper_from_drake, split
-from scara_drake.systems import ComputedTorqueController, FlatnessController
-from scara_drake.systems.flatness_controller import z_from_x
+from scara_drake.base.errors import ScenarioError
+from scara_drake.base.state import VELOCITY_INDICES, drake_from_paper, paper_from_drake, split
+from scara_drake.control.baselines import ComputedTorqueController
+from scara_drake.control.flatness_controller import FlatnessController, z_from_x
+from scara_drake.robot.plant import add_scara_plant
+from scara_drake.robot.reference import resolve
+from scara_drake.sim.closed_loop import build_closed_loop
+from scara_drake.sim.simulate import simulate
 
 # ---------------------------------------------------------------- helpers
 
@@ -46,7 +46,7 @@ def true_state_loop(controller, reference, x0, duration: float, Ts: float = 1e-3
     builder = DiagramBuilder()
     plant, _ = add_scara_plant(builder)
     ctrl = builder.AddSystem(controller)
-    from scara_drake.systems import ReferenceSource
+    from scara_drake.sim.reference_source import ReferenceSource
 
     source = builder.AddSystem(ReferenceSource(trajectory))
     builder.Connect(plant.get_state_output_port(), ctrl.GetInputPort("x_hat"))  # [q; v] both

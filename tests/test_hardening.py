@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 
 from scara_drake import __version__
-from scara_drake.errors import ModelStructureError, ScaraError, SchedulerError, SweepError, TrajectoryError
+from scara_drake.base.errors import ModelStructureError, ScaraError, SchedulerError, SweepError, TrajectoryError
 
 ROOT = Path(__file__).resolve().parent.parent
 URDF = (ROOT / "scara_drake" / "models" / "scara.urdf").read_text()
@@ -122,8 +122,8 @@ def test_enormous_counts_and_rates_are_refused_at_once(tmp_path, cli, args, word
 
 
 def test_parse_number_rules():
-    from scara_drake.errors import ConfigError
-    from scara_drake.numbers import check_number, parse_number
+    from scara_drake.base.errors import ConfigError
+    from scara_drake.base.numbers import check_number, parse_number
 
     assert parse_number(" 2.5 ", "x", 0, 3) == 2.5
     assert parse_number("-0", "x", 0, 3) == 0.0
@@ -188,8 +188,8 @@ def test_csv_with_a_byte_order_mark_is_accepted(tmp_path, cli):
 def test_csv_spline_starts_at_rest(tmp_path, cli):
     """The spline's velocity at t0 is ~-5.6e-17 (clamped at rest, up to round-off); the loop refused
     to start ('starts moving'). It is rest within REST_TOLERANCE, and the run starts."""
-    from scara_drake.closed_loop import REST_TOLERANCE, build_closed_loop
-    from scara_drake.reference import load_csv
+    from scara_drake.robot.reference import load_csv
+    from scara_drake.sim.closed_loop import REST_TOLERANCE, build_closed_loop
 
     path = tmp_path / "ref.csv"
     path.write_text(GOOD_CSV)
@@ -204,7 +204,7 @@ def test_csv_directory_and_negative_zero(tmp_path, cli):
     folder.mkdir()
     out = tmp_path / "out"
     refused(cli("simulate", "--out", out, "--duration", "0.2", "--reference", folder), "is a directory", out=out)
-    from scara_drake.reference import load_csv
+    from scara_drake.robot.reference import load_csv
 
     path = tmp_path / "z.csv"
     path.write_text("t,q1,q2,q3,q4\n-0,0,0,0.1,0\n0.5,-0.0,0.1,0.1,0\n1.0,0.2,0.1,0.1,0\n")
@@ -213,7 +213,7 @@ def test_csv_directory_and_negative_zero(tmp_path, cli):
 
 def test_nan_reference_fails_the_limit_check_not_the_riccati_solver(params):
     """NaN compares False with everything: the check let it through and the Riccati solver took the blame."""
-    from scara_drake.reference import Trajectory
+    from scara_drake.robot.reference import Trajectory
 
     class Broken(Trajectory):
         def evaluate(self, t):
@@ -238,7 +238,7 @@ LIMITS = 'lower="-1.8325957145940461" upper="1.8325957145940461"'
 
 def test_urdf_lower_above_upper_is_exit_2_and_catchable_from_the_api(tmp_path, cli):
     """Drake's assertion exited 1 from the CLI and raised SystemExit from ScaraParameters.from_urdf."""
-    from scara_drake.parameters import ScaraParameters
+    from scara_drake.robot.parameters import ScaraParameters
 
     path = _urdf(tmp_path, LIMITS, 'lower="1.8325957145940461" upper="-1.8325957145940461"')
     out = tmp_path / "out"
@@ -267,7 +267,7 @@ def test_urdf_numbers_are_checked_by_element_and_attribute(tmp_path, cli, old, n
 
 
 def test_urdf_file_problems(tmp_path, cli):
-    from scara_drake.parameters import ScaraParameters
+    from scara_drake.robot.parameters import ScaraParameters
 
     folder = tmp_path / "d.urdf"
     folder.mkdir()
@@ -307,9 +307,9 @@ def test_reproduce_of_an_impossible_scenario_fails_before_the_runs(tmp_path, cli
 
 
 def test_failed_runs_raise_a_sweep_error_or_a_runtime_error(monkeypatch):
-    from scara_drake import executor
-    from scara_drake.experiments import Run
-    from scara_drake.scenario import Scenario
+    from scara_drake.sim.scenario import Scenario
+    from scara_drake.studies import executor
+    from scara_drake.studies.experiments import Run
 
     specs = [Run.of(Scenario(reference="setpoint99", duration_s=0.1 + i / 10), label=f"bad {i}") for i in range(2)]
     with pytest.raises(SweepError, match=r"2 of 2 run\(s\) failed: bad 0: unknown reference 'setpoint99'"):
@@ -367,7 +367,7 @@ def test_a_fifo_or_device_node_is_never_replaced(tmp_path, cli):
 
 
 def test_a_link_to_a_regular_file_is_written_through(tmp_path):
-    from scara_drake.io import atomic_write_text
+    from scara_drake.base.io import atomic_write_text
 
     target = tmp_path / "real.json"
     target.write_text("old")
@@ -381,7 +381,7 @@ def test_an_interrupt_as_the_temporary_file_appears_leaves_nothing(tmp_path, mon
     """Ctrl-C between the temporary file's creation and the return of its name (inside
     tempfile.mkstemp) left a .tmp in a sweep's cache (seen once in CI: the interrupt test
     below)."""
-    from scara_drake.io import atomic_write_text
+    from scara_drake.base.io import atomic_write_text
 
     real_open, fds = os.open, []
 
@@ -399,7 +399,7 @@ def test_an_interrupt_as_the_temporary_file_appears_leaves_nothing(tmp_path, mon
 
 
 def test_disk_full_is_one_line_naming_the_file_and_leaves_nothing(tmp_path, cli, monkeypatch):
-    import scara_drake.io as sio
+    import scara_drake.base.io as sio
 
     def full(fd):
         raise OSError(errno.ENOSPC, "No space left on device")
@@ -494,17 +494,17 @@ def test_interrupting_a_parallel_sweep(tmp_path, signum):
     assert alive == []
     cached = list((out / "cache").glob("*.json"))
     assert len(cached) >= 1 and leftovers(out) == []
-    from scara_drake.cache import ResultCache
+    from scara_drake.studies.cache import ResultCache
 
     assert all(ResultCache(out / "cache").get(p.stem) is not None for p in cached)
 
 
 # ---------------------------------------------------------------------------- the cache
 def _one_cached_run(tmp_path):
-    from scara_drake.cache import ResultCache
-    from scara_drake.executor import run_all
-    from scara_drake.experiments import Run
-    from scara_drake.scenario import Scenario
+    from scara_drake.sim.scenario import Scenario
+    from scara_drake.studies.cache import ResultCache
+    from scara_drake.studies.executor import run_all
+    from scara_drake.studies.experiments import Run
 
     cache = ResultCache(tmp_path / "cache")
     spec = Run.of(Scenario(reference="setpoint2", duration_s=0.05), decimate=1)
@@ -522,7 +522,7 @@ def _flip(data: bytes) -> bytes:
                                     "json not JSON", "json not UTF-8", "npz missing arrays", "npz wrong shape"])
 def test_a_damaged_cache_entry_is_recomputed(tmp_path, damage):
     """Each of these crashed every rerun until deleted by hand (or crashed later, in the plots)."""
-    from scara_drake.executor import run_all
+    from scara_drake.studies.executor import run_all
 
     cache, spec, key, first = _one_cached_run(tmp_path)
     npz, meta = cache.directory / f"{key}.npz", cache.directory / f"{key}.json"
@@ -563,7 +563,7 @@ def test_damaged_cache_through_the_cli(tmp_path, cli):
 
 
 def test_claims(tmp_path):
-    from scara_drake.cache import ResultCache
+    from scara_drake.studies.cache import ResultCache
 
     cache = ResultCache(tmp_path)
     assert cache.claim("k1") and cache.claim_is_live("k1")
@@ -610,7 +610,7 @@ def test_two_simulations_into_one_folder(tmp_path):
 
 
 def test_concurrent_writers_of_one_file_never_share_a_temporary_name(tmp_path):
-    from scara_drake.io import atomic_write_bytes
+    from scara_drake.base.io import atomic_write_bytes
 
     errors = []
 
@@ -661,7 +661,7 @@ def test_an_http_server_is_not_a_dask_scheduler(tmp_path, cli, http_server):
 
 
 def test_a_server_that_talks_first_but_is_not_dask(tmp_path):
-    from scara_drake.executor import check_scheduler
+    from scara_drake.studies.executor import check_scheduler
 
     listener = socket.socket()
     listener.bind(("127.0.0.1", 0))
@@ -713,7 +713,7 @@ def test_montecarlo_robots_are_perturbed_and_reported(tmp_path, cli):
     assert result.code == 0, result.err
     assert "m2 +0%" not in result.out and "[2/2] hinf/setpoint3/robot 1" in result.out and "ETA" in result.out
     rows = json.loads((out / "montecarlo.json").read_text())["all"]
-    from scara_drake.montecarlo import draw_robot
+    from scara_drake.studies.montecarlo import draw_robot
 
     for i, row in enumerate(rows):
         assert row["robot"]["m2"] == pytest.approx(draw_robot(0, i)["m2"]) and row["robot"]["m2"] != 1.0
@@ -730,7 +730,7 @@ def test_scenario_file_with_a_bom_and_one_that_is_not_utf8(tmp_path, cli):
 
 # ---------------------------------------------------------------------------- progress
 def test_progress_lines_have_an_eta_and_no_bar_off_a_terminal(capsys):
-    from scara_drake.progress import Progress
+    from scara_drake.base.progress import Progress
 
     lines = []
     with Progress(4, lines=lines.append) as meter:
@@ -749,8 +749,8 @@ def test_progress_lines_have_an_eta_and_no_bar_off_a_terminal(capsys):
 def test_figures_have_units_and_words(tmp_path):
     import matplotlib.pyplot as plt
 
-    from scara_drake import plots
-    from scara_drake.experiments import series_to_result
+    from scara_drake.sim import plots
+    from scara_drake.studies.experiments import series_to_result
 
     t = np.linspace(0, 1, 20)
     data = {"series": {"t": t, "x": np.zeros((20, 8)), "x_hat": np.zeros((20, 8)), "x_ref": np.zeros((20, 8)),
@@ -821,7 +821,7 @@ def test_scenario_initial_q_and_string_numbers(tmp_path, cli):
         scenario = tmp_path / "s.yaml"
         scenario.write_text(text)
         refused(cli("simulate", "--out", out, "--scenario", scenario), words, out=out)
-    from scara_drake import registry
+    from scara_drake.control import registry
 
     assert registry.number_text("1.0e3") == 1000.0 and registry.number_text("paper") is None
 
@@ -832,8 +832,8 @@ def test_paper_tables_folder_problems(tmp_path, cli):
     empty.mkdir()
     refused(cli("reproduce", "--out", out, "--quick", "--variants", "hinf", "--paper-tables", empty),
             "holds none of the printed tables", out=out)
-    from scara_drake.errors import ScenarioError
-    from scara_drake.paper_tables import PACKAGED_DIR, read_paper_table
+    from scara_drake.base.errors import ScenarioError
+    from scara_drake.studies.paper_tables import PACKAGED_DIR, read_paper_table
 
     bad = tmp_path / "bad"
     bad.mkdir()
@@ -848,7 +848,7 @@ def test_paper_tables_folder_problems(tmp_path, cli):
 
 def test_the_package_exports_the_simulate_function_whatever_was_imported_first():
     import scara_drake
-    import scara_drake.simulate  # noqa: F401 - the submodule import that used to shadow the function
+    import scara_drake.sim.simulate  # noqa: F401 - the submodule import that used to shadow the function
     from scara_drake import simulate
 
     assert callable(simulate) and simulate.__name__ == "simulate" and scara_drake.simulate is simulate
@@ -863,10 +863,10 @@ def test_scenario_directory_and_missing_files(tmp_path, cli):
 
 
 def test_run_all_rejects_bad_jobs_and_dedupes():
-    from scara_drake.errors import ConfigError
-    from scara_drake.executor import run_all
-    from scara_drake.experiments import Run
-    from scara_drake.scenario import Scenario
+    from scara_drake.base.errors import ConfigError
+    from scara_drake.sim.scenario import Scenario
+    from scara_drake.studies.executor import run_all
+    from scara_drake.studies.experiments import Run
 
     for jobs in (0, -1, True, 1.5):
         with pytest.raises(ConfigError, match="jobs"):
@@ -916,8 +916,8 @@ def test_option_values_that_are_words_or_empty(tmp_path, cli):
 # no crash, nothing half-written, nothing lost.
 
 def _tiny_runs(n, duration=0.05, **fields):
-    from scara_drake.experiments import Run
-    from scara_drake.scenario import Scenario
+    from scara_drake.sim.scenario import Scenario
+    from scara_drake.studies.experiments import Run
 
     return [Run.of(Scenario(reference="setpoint3", duration_s=duration, seed=i, **fields), label=f"tiny {i}")
             for i in range(n)]
@@ -930,7 +930,7 @@ def _age(path, seconds):
 
 # ---------------------------------------------------------------------------- 1. claims
 def test_an_empty_claim_is_taken_over_once_it_is_older_than_the_grace(tmp_path):
-    from scara_drake import cache as C
+    from scara_drake.studies import cache as C
 
     lines = []
     cache = C.ResultCache(tmp_path, notify=lines.append)
@@ -943,7 +943,7 @@ def test_an_empty_claim_is_taken_over_once_it_is_older_than_the_grace(tmp_path):
 
 
 def test_a_claim_of_another_host_is_waited_for_then_taken_over_when_not_refreshed(tmp_path):
-    from scara_drake import cache as C
+    from scara_drake.studies import cache as C
 
     lines = []
     cache = C.ResultCache(tmp_path, notify=lines.append)
@@ -958,7 +958,7 @@ def test_a_claim_of_another_host_is_waited_for_then_taken_over_when_not_refreshe
 
 
 def test_a_claim_of_a_dead_process_on_this_host_is_taken_over_at_once(tmp_path):
-    from scara_drake import cache as C
+    from scara_drake.studies import cache as C
 
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
     lines = []
@@ -972,7 +972,7 @@ def test_a_claim_of_a_dead_process_on_this_host_is_taken_over_at_once(tmp_path):
 
 
 def test_a_claim_whose_pid_now_belongs_to_another_process_is_stale(tmp_path):
-    from scara_drake import cache as C
+    from scara_drake.studies import cache as C
 
     lines = []
     cache = C.ResultCache(tmp_path, notify=lines.append)
@@ -986,7 +986,7 @@ def test_a_claim_whose_pid_now_belongs_to_another_process_is_stale(tmp_path):
 
 
 def test_a_claim_is_whole_from_its_first_instant_and_names_its_owner(tmp_path):
-    from scara_drake.cache import ResultCache
+    from scara_drake.studies.cache import ResultCache
 
     cache = ResultCache(tmp_path)
     assert cache.claim("k")
@@ -998,7 +998,7 @@ def test_a_claim_is_whole_from_its_first_instant_and_names_its_owner(tmp_path):
 
 
 def test_a_live_claim_is_refreshed_by_its_holder(tmp_path, monkeypatch):
-    from scara_drake import cache as C
+    from scara_drake.studies import cache as C
 
     monkeypatch.setattr(C, "HEARTBEAT_S", 0.05)
     cache = C.ResultCache(tmp_path)
@@ -1013,8 +1013,8 @@ def test_a_live_claim_is_refreshed_by_its_holder(tmp_path, monkeypatch):
 
 def test_a_sweep_with_a_stale_empty_claim_finishes_with_a_message(tmp_path):
     """The issue's example (``: > OUT/cache/<key>.claim``: it stopped at 23/24 for ever)."""
-    from scara_drake import cache as C
-    from scara_drake.executor import run_all
+    from scara_drake.studies import cache as C
+    from scara_drake.studies.executor import run_all
 
     specs = _tiny_runs(2)
     claim = tmp_path / f"{specs[1].key()}.claim"
@@ -1028,9 +1028,9 @@ def test_a_sweep_with_a_stale_empty_claim_finishes_with_a_message(tmp_path):
 
 
 def test_a_sweep_waits_for_a_live_claim_with_a_message_then_uses_its_result(tmp_path):
-    from scara_drake.cache import ResultCache
-    from scara_drake.executor import run_all
-    from scara_drake.experiments import run_one
+    from scara_drake.studies.cache import ResultCache
+    from scara_drake.studies.executor import run_all
+    from scara_drake.studies.experiments import run_one
 
     spec = _tiny_runs(1)[0]
     other = ResultCache(tmp_path)
@@ -1057,7 +1057,7 @@ def test_a_sweep_waits_for_a_live_claim_with_a_message_then_uses_its_result(tmp_
 # ---------------------------------------------------------------------------- 2. cache keys over contents
 @pytest.mark.parametrize("field", ["reference", "robot.urdf", "reference.waypoints_file"])
 def test_the_cache_key_changes_when_a_file_the_run_reads_changes(tmp_path, field):
-    from scara_drake.experiments import Run
+    from scara_drake.studies.experiments import Run
 
     if field == "reference":
         path, text = tmp_path / "ref.csv", GOOD_CSV
@@ -1077,7 +1077,7 @@ def test_the_cache_key_changes_when_a_file_the_run_reads_changes(tmp_path, field
 
 
 def test_a_relative_path_is_keyed_on_the_file_it_resolves_to(tmp_path, monkeypatch):
-    from scara_drake.experiments import Run
+    from scara_drake.studies.experiments import Run
 
     for name, row in (("a", "0.2"), ("b", "0.3")):
         (tmp_path / name).mkdir()
@@ -1091,8 +1091,8 @@ def test_a_relative_path_is_keyed_on_the_file_it_resolves_to(tmp_path, monkeypat
 
 @pytest.mark.parametrize("planted", ["another run's entry", "another key"])
 def test_an_entry_that_does_not_match_its_key_or_spec_is_a_miss(tmp_path, planted):
-    from scara_drake.cache import ResultCache
-    from scara_drake.executor import run_all
+    from scara_drake.studies.cache import ResultCache
+    from scara_drake.studies.executor import run_all
 
     a, b = _tiny_runs(2)
     cache = ResultCache(tmp_path)
@@ -1118,7 +1118,7 @@ def _first_run(cli, out):
 
 @pytest.mark.parametrize("failure", ["disk full", "interrupt"])
 def test_a_failure_while_writing_leaves_the_old_results_whole(tmp_path, cli, monkeypatch, failure):
-    from scara_drake import plots
+    from scara_drake.sim import plots
 
     out = tmp_path / "out"
     old = _first_run(cli, out)
@@ -1153,8 +1153,8 @@ def test_a_planted_link_inside_out_is_replaced_not_written_through(tmp_path, cli
 
 
 def test_a_link_inside_a_cache_is_replaced_not_written_through(tmp_path):
-    from scara_drake.cache import ResultCache
-    from scara_drake.executor import run_all
+    from scara_drake.studies.cache import ResultCache
+    from scara_drake.studies.executor import run_all
 
     (spec,) = _tiny_runs(1)
     outside = tmp_path / "precious.json"
@@ -1193,7 +1193,7 @@ def test_what_a_killed_run_left_beside_the_folder_is_recovered(tmp_path, cli):
 
 
 def test_an_interrupted_swap_is_undone(tmp_path):
-    from scara_drake.io import recover_results_folder
+    from scara_drake.base.io import recover_results_folder
 
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
     old = tmp_path / f".out.old-{int(dead.stdout)}-abcd"
@@ -1217,7 +1217,7 @@ def test_montecarlo_keeps_its_cache_across_the_swap(tmp_path, cli):
 # ---------------------------------------------------------------------------- 4. Meshcat
 @pytest.fixture(scope="module")
 def gated_meshcat():
-    from scara_drake.meshcat_utils import session_gate, start_meshcat
+    from scara_drake.app.meshcat_utils import session_gate, start_meshcat
 
     meshcat = start_meshcat()
     yield meshcat, session_gate(meshcat)
@@ -1282,7 +1282,7 @@ def test_the_meshcat_gate(gated_meshcat, case, expected):
 
 
 def test_the_printed_meshcat_url_carries_the_token_and_the_default_stays_local(gated_meshcat):
-    from scara_drake.meshcat_utils import session_url
+    from scara_drake.app.meshcat_utils import session_url
 
     meshcat, gate = gated_meshcat
     assert session_url(meshcat) == f"http://localhost:{gate.port}/?token={gate.token}"
@@ -1303,7 +1303,7 @@ def test_an_endless_request_head_is_cut(gated_meshcat):
 def test_simulate_releases_its_diagram():
     import gc
 
-    from scara_drake.simulate import simulate
+    from scara_drake.sim.simulate import simulate
 
     simulate("setpoint3", duration_s=0.05, figures=False)
     gc.collect()
@@ -1323,7 +1323,7 @@ def test_simulate_leaves_no_python_system_behind():
 
     from pydrake.systems.framework import LeafSystem
 
-    from scara_drake.simulate import simulate
+    from scara_drake.sim.simulate import simulate
 
     gc.collect()
     before = {id(o) for o in gc.get_objects() if isinstance(o, LeafSystem)}
@@ -1364,7 +1364,7 @@ def test_a_stations_plant_is_freed_with_its_diagram():
     catches is nine times that)."""
     from pydrake.systems.framework import DiagramBuilder
 
-    from scara_drake.plant import add_scara_plant
+    from scara_drake.robot.plant import add_scara_plant
 
     def build():
         builder = DiagramBuilder()
@@ -1388,7 +1388,7 @@ def test_simulate_keeps_no_memory_run_after_run():
     (+1.5 at 400). Here 60 runs after 3 (0.13 s a run idle; ~24 s at load 7 on 2 cores):
     measured +0.6 MiB (three processes), bound 2.5 MiB (+1.9 margin; the old code: +9.1 and
     +10.0)."""
-    from scara_drake.simulate import simulate
+    from scara_drake.sim.simulate import simulate
 
     for _ in range(3):
         simulate(None, duration_s=0.05, figures=False)
@@ -1400,7 +1400,7 @@ def test_simulate_keeps_no_memory_run_after_run():
 
 
 def test_workers_are_recycled(monkeypatch):
-    from scara_drake import executor
+    from scara_drake.studies import executor
 
     made = []
 
@@ -1432,8 +1432,8 @@ def test_workers_are_recycled(monkeypatch):
 def test_a_killed_worker_is_replaced_and_its_run_rerun(tmp_path):
     import multiprocessing
 
-    from scara_drake.cache import ResultCache
-    from scara_drake.executor import run_all
+    from scara_drake.studies.cache import ResultCache
+    from scara_drake.studies.executor import run_all
 
     specs = _tiny_runs(4, duration=1.0)
     lines, box = [], {}
@@ -1485,8 +1485,8 @@ def test_a_killed_worker_is_replaced_and_its_run_rerun(tmp_path):
     ("robot: {coulomb: [[1], 0, 0, 0]}", "scenario field robot.coulomb[0] = [1]: must be a number"),
 ])
 def test_scenario_shapes_are_named_with_their_path(text, words):
-    from scara_drake.errors import ScenarioError
-    from scara_drake.scenario import load_scenario
+    from scara_drake.base.errors import ScenarioError
+    from scara_drake.sim.scenario import load_scenario
 
     with pytest.raises(ScenarioError) as info:
         load_scenario(data=text)
@@ -1503,8 +1503,8 @@ def test_nested_yaml_is_refused_not_a_recursion_error(tmp_path, cli):
 @pytest.mark.parametrize("data,words", [(123, "got int 123"), (b"seed: 1", "got bytes"),
                                         (["seed: 1"], "got list")])
 def test_load_scenario_data_must_be_text(data, words):
-    from scara_drake.errors import ScenarioError
-    from scara_drake.scenario import load_scenario
+    from scara_drake.base.errors import ScenarioError
+    from scara_drake.sim.scenario import load_scenario
 
     with pytest.raises(ScenarioError, match="load_scenario: data must be YAML text") as info:
         load_scenario(data=data)
@@ -1512,8 +1512,8 @@ def test_load_scenario_data_must_be_text(data, words):
 
 
 def test_load_scenario_other_arguments_are_checked():
-    from scara_drake.errors import ScenarioError
-    from scara_drake.scenario import load_scenario
+    from scara_drake.base.errors import ScenarioError
+    from scara_drake.sim.scenario import load_scenario
 
     with pytest.raises(ScenarioError, match="scenario_name must be a str"):
         load_scenario(data="a: {seed: 1}", scenario_name=5)
@@ -1537,7 +1537,7 @@ def test_a_truncated_compiled_kernel_module_is_refused_not_a_sigbus(tmp_path):
     import numpy
 
     donor = next(Path(numpy.__file__).parent.rglob("_multiarray_umath*.so"))
-    code = ("import sys; from pathlib import Path; from scara_drake import compiled; "
+    code = ("import sys; from pathlib import Path; from scara_drake.kernels import compiled; "
             "p = compiled.module_path(sys.argv[1]); d = Path(sys.argv[2]).read_bytes(); "
             "p.write_bytes(d[: len(d) // 2]); print(compiled.load(sys.argv[1]))")
     done = subprocess.run([sys.executable, "-c", code, str(tmp_path), str(donor)], capture_output=True, text=True,
@@ -1618,8 +1618,8 @@ def test_a_pipe_where_a_file_belongs_is_refused_not_waited_on(tmp_path, cli, wha
 
 
 def test_a_stop_request_lost_in_a_callback_still_stops_the_run():
-    from scara_drake import interrupts
-    from scara_drake.simulate import simulate
+    from scara_drake.base import interrupts
+    from scara_drake.sim.simulate import simulate
 
     interrupts.request(signal.SIGTERM)  # what the handler records before its exception dies in C++
     with pytest.raises(KeyboardInterrupt):
@@ -1628,8 +1628,8 @@ def test_a_stop_request_lost_in_a_callback_still_stops_the_run():
 
 
 def test_the_cli_reports_a_stop_that_died_in_a_callback(tmp_path, cli, monkeypatch):
-    from scara_drake import interrupts
-    from scara_drake.commands import scenarios
+    from scara_drake.app.commands import scenarios
+    from scara_drake.base import interrupts
 
     def lost(args):  # the command finished, but a SIGTERM arrived while C++ was calling back
         interrupts.request(signal.SIGTERM)
@@ -1661,8 +1661,8 @@ def _with_func(add_parser, func):
     ("faults: ['dropout:t=0..1..2']", "must be T or T0..T1 (two dots)"),
 ])
 def test_values_that_were_silently_accepted_are_refused(text, words):
-    from scara_drake.errors import ScaraError
-    from scara_drake.scenario import load_scenario
+    from scara_drake.base.errors import ScaraError
+    from scara_drake.sim.scenario import load_scenario
 
     with pytest.raises(ScaraError) as info:
         load_scenario(data=text)
@@ -1670,7 +1670,7 @@ def test_values_that_were_silently_accepted_are_refused(text, words):
 
 
 def test_yaml_merge_keys_are_not_duplicates():
-    from scara_drake.scenario import load_scenario
+    from scara_drake.sim.scenario import load_scenario
 
     s = load_scenario(data="robot:\n  <<: {payload_kg: 1.0}\n  payload_kg: 2.0\n")
     assert s.robot.payload_kg == 2.0
@@ -1682,7 +1682,7 @@ def test_a_fault_after_the_end_is_refused_before_the_run(tmp_path, cli):
 
 
 def test_the_rejected_or_gated_share_never_exceeds_all_samples():
-    from scara_drake.health import assess
+    from scara_drake.sim.health import assess
 
     health = assess({"kf_rejected_measurements": 500, "kf_gated_measurements": 44}, 500)
     assert health["measurements"]["rejected_or_gated_share"] == 1.0

@@ -4,12 +4,12 @@ itself (attenuation.py); a frozen sensor is injected, detected and counted."""
 import numpy as np
 import pytest
 
-from scara_drake.attenuation import attenuation, mismatch
-from scara_drake.faults import parse_fault
-from scara_drake.health import MAX_MEASUREMENT_SHARE, assess
-from scara_drake.model import ScaraModel
-from scara_drake.simulate import simulate
-from scara_drake.state import join
+from scara_drake.base.state import join
+from scara_drake.robot.model import ScaraModel
+from scara_drake.sim.attenuation import attenuation, mismatch
+from scara_drake.sim.faults import parse_fault
+from scara_drake.sim.health import MAX_MEASUREMENT_SHARE, assess
+from scara_drake.sim.simulate import simulate
 
 
 # ---------------------------------------------------------------- health

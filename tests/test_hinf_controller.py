@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 from helpers import A_REF, after_update, fixed_context, one_update
 
-from scara_drake.model import ScaraModel
-from scara_drake.riccati import RiccatiError, hinf_gain, solve_hinf_riccati
-from scara_drake.state import split
-from scara_drake.systems.hinf_controller import NonlinearHinfController
+from scara_drake.base.state import split
+from scara_drake.control.hinf_controller import NonlinearHinfController
+from scara_drake.control.riccati import RiccatiError, hinf_gain, solve_hinf_riccati
+from scara_drake.robot.model import ScaraModel
 
 # a reference at rest, so that the printed law (no feedforward) is checked on a plain error
 X_HAT = np.array([0.31, 0.2, 0.52, -0.1, 0.11, 0.01, 0.21, 0.3])

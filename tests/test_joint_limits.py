@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from scara_drake.systems.joint_limits import DAMPING_ONSET, JointLimitForces, limit_counts
+from scara_drake.sim.joint_limits import DAMPING_ONSET, JointLimitForces, limit_counts
 
 
 @pytest.fixture(scope="module")

@@ -1,13 +1,13 @@
 """HinfKalmanFilter as a LeafSystem on its own (issue #3, items 3 and 9), against a textbook
 filter written here (the time update by RK4 and the second-order Phi, eq. (103) in its
-printed D form): the kernel (scara_drake.hinf_filter) is the only implementation in the package."""
+printed D form): the kernel (scara_drake.kernels.hinf_filter) is the only implementation in the package."""
 
 import numpy as np
 import pytest
 
-from scara_drake.errors import ConfigError
-from scara_drake.state import paper_from_drake
-from scara_drake.systems.hinf_kalman_filter import C_POSITIONS, HinfKalmanFilter, ThetaTooLargeError
+from scara_drake.base.errors import ConfigError
+from scara_drake.base.state import paper_from_drake
+from scara_drake.estimation.hinf_kalman_filter import C_POSITIONS, HinfKalmanFilter, ThetaTooLargeError
 
 X0 = np.array([0.3, 0.2, 0.5, -0.1, 0.1, 0.05, 0.2, 0.3])
 U = np.array([2.0, 1.0, 25.0, 0.01])
@@ -201,7 +201,7 @@ def test_payload_prior_correlates_the_parameters_along_the_payload_direction(mod
     prior = HinfKalmanFilter(model, parameters=True, payload_prior_kg=2.0)
     v = HinfKalmanFilter.payload_direction(model)
     assert np.all(v[:4] > 0) and np.all(v[4:] == 0)
-    from scara_drake.model import ScaraModel
+    from scara_drake.robot.model import ScaraModel
 
     np.testing.assert_allclose(ScaraModel(model.params.with_payload(2.0)).theta_params,
                                model.theta_params + 2.0 * v, rtol=1e-12)  # linear in the mass
@@ -217,9 +217,9 @@ def test_payload_prior_moves_the_arm_masses_with_the_gravity_it_sees():
     """The standard cycle with an unknown 2 kg payload, 20 ms in: without the prior only p4
     (the quill's gravity) has moved; with a 2 kg prior p1..p3 follow it (measured: p1 at
     0.001 and 0.876 of its true change, p4 at 0.87 and 0.93)."""
-    from scara_drake.closed_loop import build_closed_loop
-    from scara_drake.model import ScaraModel
-    from scara_drake.scenario import resolve_scenario
+    from scara_drake.robot.model import ScaraModel
+    from scara_drake.sim.closed_loop import build_closed_loop
+    from scara_drake.sim.scenario import resolve_scenario
 
     base = resolve_scenario("cycle_payload_2kg")
     nominal = ScaraModel(base.replace(robot={"payload_kg": 0.0}).true_params()).theta_params
@@ -269,7 +269,7 @@ def test_a_long_rest_leaves_the_estimate_and_the_controller_alone():
     """200 s of setpoint3 (at rest after ~1 s): no rho back-off, no projection, the controller's
     parameters within 1e-3 of nominal (before the rest hold: 33,427 back-offs, 9,941
     projections and p3 at 0.46; after: 0, 0, measured |theta_c / nominal - 1| = 0)."""
-    from scara_drake.simulate import simulate
+    from scara_drake.sim.simulate import simulate
 
     r = simulate("setpoint3", duration_s=200.0, log_every=100, figures=False)
     assert r.counters["controller_rho_backoffs"] == 0

@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 import scipy.linalg as sla
 
-from scara_drake import dynamics, laws, newton_kleinman
-from scara_drake.compiled import kernels
-from scara_drake.crosscheck import random_states
-from scara_drake.riccati import HinfRiccatiSolver, solve_hinf_riccati
-from scara_drake.systems.hinf_controller import E_VELOCITY
+from scara_drake.control.hinf_controller import E_VELOCITY
+from scara_drake.control.riccati import HinfRiccatiSolver, solve_hinf_riccati
+from scara_drake.kernels import dynamics, laws, newton_kleinman
+from scara_drake.kernels.compiled import kernels
+from scara_drake.robot.crosscheck import random_states
 
 
 def _stable(rng, n):
@@ -87,7 +87,7 @@ def test_guard_silences_clamps_replaces_and_counts():
 def _drake_inverse_dynamics(model, q, v, a):
     from pydrake.multibody.tree import MultibodyForces
 
-    from scara_drake.plant import make_plant
+    from scara_drake.robot.plant import make_plant
 
     plant = make_plant(params=model.params)
     ctx = plant.CreateDefaultContext()

@@ -9,8 +9,8 @@ tolerances below are 1e-12 m / rad for the forward map and 1e-9 for the round tr
 import numpy as np
 import pytest
 
-from scara_drake.kinematics import ScaraKinematics, UnreachableError
-from scara_drake.plant import make_plant, scara_joints
+from scara_drake.robot.kinematics import ScaraKinematics, UnreachableError
+from scara_drake.robot.plant import make_plant, scara_joints
 
 TOOL_OFFSET = (0.03, -0.01, -0.07)  # a fingertip: off the wrist axis, below the flange
 

@@ -1,4 +1,4 @@
-"""The package's imports go down its layers and never round in a circle (issue #24, step 2).
+"""The package's imports go down its layers and never round in a circle (issue #24, steps 2-3).
 
 Every module of ``scara_drake`` is parsed with :mod:`ast`; every import statement counts,
 at any depth (function-level imports too), absolute or relative. ``import scara_drake.a.b``
@@ -10,11 +10,14 @@ the registry's ``"module:Class"`` entries, the package's lazy names) are not imp
 statements and are not counted; the registry's are checked by
 tests/test_controller_contract.py.
 
-:data:`LAYERS` is the design, lowest first: a module may import modules of its own layer and
-of the layers before it. docs/ARCHITECTURE.md draws the same table. The exceptions the code
-has today are listed, each with its reason, in :data:`ALLOWED_UPWARD` and
+The layout shows the layers: each layer is a subpackage of ``scara_drake`` (``scara_drake/sim/``
+...), and a module's layer is the subpackage it is in. :data:`LAYERS` names them, lowest
+first: a module may import modules of its own layer and of the layers before it. Only
+``scara_drake/__init__.py`` and ``scara_drake/__main__.py`` stand at the top, in the layers
+:data:`TOP_LEVEL` gives them. docs/ARCHITECTURE.md draws the same table. The exceptions the
+code has today are listed, each with its reason, in :data:`ALLOWED_UPWARD` and
 :data:`ALLOWED_CYCLE_EDGES`; an exception the code no longer needs fails too, so the lists
-only shrink. A new module must be placed in a layer.
+only shrink. A new module goes into the subpackage of its layer.
 """
 
 from __future__ import annotations
@@ -26,64 +29,56 @@ from pathlib import Path
 PACKAGE_DIR = Path(__file__).resolve().parents[1] / "scara_drake"
 ARCHITECTURE = PACKAGE_DIR.parent / "docs" / "ARCHITECTURE.md"
 
-#: layer -> its modules (names relative to the package: ``systems.sensor``; the package
-#: itself is ``scara_drake``, a subpackage's ``__init__`` is the subpackage's name), lowest first
-LAYERS = {
+#: the layers, lowest first: each is the subpackage ``scara_drake/<layer>/`` (module names are
+#: relative to the package: ``sim.sensor``; a subpackage's ``__init__`` is the subpackage's name)
+LAYERS = (
     # no numerics of the robot, no Drake systems: errors, numbers read from outside, files,
-    # the state order, numba's lazy decorator, process set-up; ``scara_drake`` is __version__
-    # and the lazy public API (its names resolve to their modules, see the module docstring)
-    "base": ("scara_drake", "errors", "numbers", "io", "state", "jit", "threads", "textlocale", "interrupts",
-             "yamlshape", "release", "progress"),
+    # the state order, numba's lazy decorator, process set-up
+    "base",
     # the per-sample arithmetic, written once (numba), and its compiled-ahead provider: they
     # know nothing of the systems (constants packed from plain parameters)
-    "kernels": ("dynamics", "newton_kleinman", "hinf_filter", "laws", "compiled"),
+    "kernels",
     # the robot: URDF, parameters, Drake's plant, the analytic model, kinematics, the
     # cross-checks, and the joint references it is asked to follow (the setpoint tests, CSV;
     # tuning fits rho along them)
-    "robot": ("plant", "parameters", "model", "kinematics", "crosscheck", "reference"),
-    # Riccati, tuning, the registry, the controllers and the estimator (LeafSystems)
-    "control": ("riccati", "tuning", "registry", "systems.held_torque", "systems.hinf_controller",
-                "systems.baselines", "systems.flatness_controller", "systems.drake_idc",
-                "systems.hinf_kalman_filter"),
+    "robot",
+    # Riccati, tuning, the registry, the controllers (LeafSystems)
+    "control",
+    # the H-inf Kalman filter (LeafSystem); it solves its Riccati equation with control.riccati
+    "estimation",
     # one run: the scenario, the station (plant, sensor, actuators, stops, perturbations), the
     # reference side, the closed loop, simulate and its results (metrics, health, figures,
-    # replay), and the LCM link that swaps the station for a robot's driver. ``systems`` (the
-    # subpackage's __init__) re-exports controllers and station parts alike; Python runs it
-    # before any ``scara_drake.systems.X``, so importing a controller also loads the sensor
-    "sim": ("scenario", "faults", "perturbations", "station", "systems", "systems.sensor", "systems.actuator",
-            "systems.joint_limits", "systems.reference_source", "systems.start_shaping",
-            "systems.teleop_reference", "loop_reference", "closed_loop", "simulate", "metrics", "health",
-            "attenuation", "plots",
-            "replay", "lcmtypes", "lcm_interface", "driver", "lcm_control"),
+    # replay), and the LCM link that swaps the station for a robot's driver
+    "sim",
     # task space: waypoints -> a joint reference (Toppra), and the pick-and-place cycle
-    "planning": ("task_space", "cycle"),
+    "planning",
     # many runs: specs, execution, cache, sweeps, the paper's tables and claims, the H-inf
     # claim checked at operating points along the references (hinf_norms)
-    "studies": ("experiments", "executor", "cache", "montecarlo", "robustness", "comparison", "reproduce",
-                "reproduction_doc", "paper_tables", "claims", "hinf_norms", "tradeoff"),
+    "studies",
     # measurement of the loops
-    "perf": ("bench", "loop_profile"),
+    "perf",
     # what a user runs: the command line, teleoperation, Meshcat, the diagrams
-    "app": ("cli", "__main__", "commands", "commands.args", "commands.attenuation", "commands.bench",
-            "commands.build_kernels", "commands.check_model", "commands.control", "commands.cycle",
-            "commands.diagrams", "commands.driver", "commands.meshcat", "commands.montecarlo",
-            "commands.reproduce", "commands.robustness", "commands.scenarios", "commands.simulate", "commands.tune",
-            "teleop", "meshcat_utils", "graphviz"),
-}
+    "app",
+)
+
+#: the modules at the top of the package -> their layer: ``scara_drake`` is __version__ and the
+#: lazy public API (its names resolve to their modules, see the module docstring), ``__main__``
+#: is ``python -m scara_drake``
+TOP_LEVEL = {"scara_drake": "base", "__main__": "app"}
 
 #: (importer, imported) imports that go up a layer today, each with its reason
 ALLOWED_UPWARD = {
     # sim -> planning: the loop's reference is planned (Toppra) by loop_reference, which the
     # station (its initial state) and the loop share; the planning layer sits above sim
-    ("loop_reference", "task_space"),
+    ("sim.loop_reference", "planning.task_space"),
     # perf -> app: the bench times every subcommand's --help and reads their names from
     # cli.COMMANDS (function-level import in bench.bench_startup)
-    ("bench", "cli"),
+    ("perf.bench", "app.cli"),
 }
 
 #: (importer, imported) imports that close a circle today, each with its reason; the circle
 #: check runs on the graph without them
-ALLOWED_CYCLE_EDGES: set = set()  # none (lcm_control.py, above closed_loop and simulate, broke the last)
+ALLOWED_CYCLE_EDGES: set = set()  # none (sim.lcm_control, above closed_loop and simulate, broke the last)
 
 
 def package_modules(package_dir: Path = PACKAGE_DIR) -> dict[str, Path]:
@@ -161,12 +156,15 @@ def import_graph(package_dir: Path = PACKAGE_DIR) -> dict[tuple[str, str], str]:
     return edges
 
 
-def layer_of(layers: dict = LAYERS) -> dict[str, int]:
-    """Module -> its layer's index (the first layer that names it)."""
-    index = {}
-    for i, members in enumerate(layers.values()):
-        for module in members:
-            index.setdefault(module, i)
+def layer_of(modules, layers=LAYERS, top_level=None) -> dict[str, int]:
+    """Module -> its layer's index: the layer of its subpackage (the first part of its name),
+    or :data:`TOP_LEVEL`'s for a module at the top. Modules in no layer are left out."""
+    top_level = TOP_LEVEL if top_level is None else top_level
+    names, index = list(layers), {}
+    for module in modules:
+        layer = top_level.get(module, module.split(".")[0])
+        if layer in names:
+            index[module] = names.index(layer)
     return index
 
 
@@ -239,23 +237,27 @@ def circles(edges) -> list[list[str]]:
     return paths
 
 
-def upward_imports(edges, layers: dict = LAYERS, allowed=frozenset()) -> list[str]:
+def upward_imports(edges, layers=LAYERS, allowed=frozenset(), top_level=None) -> list[str]:
     """One line for each import of a higher layer that is not in ``allowed``."""
-    layer, names = layer_of(layers), list(layers)
+    layer = layer_of({m for edge in edges for m in edge}, layers, top_level)
+    names = list(layers)
     return [f"{a} ({names[layer[a]]}) imports {b} ({names[layer[b]]}) at {where}"
             for (a, b), where in sorted(edges.items())
             if a in layer and b in layer and layer[b] > layer[a] and (a, b) not in allowed]
 
 
-def test_every_module_is_in_exactly_one_layer():
+def test_every_module_is_in_a_layer():
+    """Every module is in the subpackage of a layer, or one of :data:`TOP_LEVEL`; every layer
+    is a subpackage (with its ``__init__``)."""
     modules = set(package_modules())
-    placed = [module for members in LAYERS.values() for module in members]
-    twice = sorted({m for m in placed if placed.count(m) > 1})
-    assert not twice, f"in more than one layer: {twice}"
+    placed = layer_of(modules)
     assert not sorted(modules - set(placed)), (
-        f"modules in no layer (add them to LAYERS in tests/test_layers.py and docs/ARCHITECTURE.md): "
-        f"{sorted(modules - set(placed))}")
-    assert not sorted(set(placed) - modules), f"LAYERS names modules that do not exist: {sorted(set(placed) - modules)}"
+        f"modules in no layer (move them into the subpackage of their layer, scara_drake/<layer>/, "
+        f"LAYERS in tests/test_layers.py; and draw them in docs/ARCHITECTURE.md): {sorted(modules - set(placed))}")
+    assert not sorted(set(LAYERS) - modules), f"layers without their subpackage: {sorted(set(LAYERS) - modules)}"
+    assert not sorted(set(TOP_LEVEL) - modules), f"TOP_LEVEL names modules that do not exist: " \
+                                                 f"{sorted(set(TOP_LEVEL) - modules)}"
+    assert set(TOP_LEVEL.values()) <= set(LAYERS)
 
 
 def test_no_import_circle():
@@ -273,7 +275,7 @@ def test_no_import_goes_up_a_layer():
 def test_every_exception_is_still_needed():
     """An exception the code no longer has is removed from the list (so it only shrinks)."""
     edges = import_graph()
-    layer = layer_of()
+    layer = layer_of(package_modules())
     for a, b in sorted(ALLOWED_UPWARD):
         assert (a, b) in edges, f"ALLOWED_UPWARD: {a} no longer imports {b}: remove the exception"
         assert layer[b] > layer[a], f"ALLOWED_UPWARD: {a} -> {b} no longer goes up a layer: remove the exception"
@@ -287,13 +289,14 @@ def test_every_exception_is_still_needed():
 def drawn_layers(text: str, modules) -> dict[str, set]:
     """Layer -> modules as the first drawing of docs/ARCHITECTURE.md names them: a line starts
     with its layer's name (continuation lines with spaces), the modules stand in the column
-    after it up to a gap of two spaces; ``systems/{a, b}`` is ``systems.a, systems.b`` and
-    ``commands/*`` the package ``commands`` and its modules."""
+    after it up to a gap of two spaces, by their names in the layer's subpackage (``sensor``
+    for ``sim.sensor``); ``commands/*`` is the package ``commands`` and its modules; the
+    modules at the top of the package are ``__init__`` and ``__main__``."""
     drawing = text.split("```")[1]
     chunks: dict[str, list] = {}
     layer = None
     for line in drawing.splitlines():
-        head, body = line[:12].strip(), line[12:]
+        head, body = line[:14].strip(), line[14:]
         if head in LAYERS:
             layer = head
         elif head or layer is None:
@@ -301,9 +304,7 @@ def drawn_layers(text: str, modules) -> dict[str, set]:
         chunks.setdefault(layer, []).append(re.split(r"\s{2,}", body.strip())[0])
     drawn = {}
     for layer, parts in chunks.items():
-        text = " ".join(parts)
-        text = re.sub(r"(\w+)/\{([^}]*)\}", lambda m: ", ".join(f"{m[1]}.{n.strip()}" for n in m[2].split(",")), text)
-        names = {n.strip() for n in text.split(",") if n.strip()}
+        names = {n.strip() for n in " ".join(parts).split(",") if n.strip()}
         for name in [n for n in names if n.endswith("/*")]:
             names.remove(name)
             package = name[:-2]
@@ -312,23 +313,36 @@ def drawn_layers(text: str, modules) -> dict[str, set]:
     return drawn
 
 
+def layer_members(modules) -> dict[str, set]:
+    """Layer -> its modules as the drawing names them (see :func:`drawn_layers`)."""
+    members: dict[str, set] = {layer: set() for layer in LAYERS}
+    for module in modules:
+        if module in TOP_LEVEL:
+            members[TOP_LEVEL[module]].add("__init__" if module == PACKAGE_DIR.name else module)
+        elif "." in module and module.split(".")[0] in members:
+            members[module.split(".")[0]].add(module.split(".", 1)[1])
+    return members
+
+
 def test_the_architecture_page_draws_these_layers():
-    drawn = drawn_layers(ARCHITECTURE.read_text(encoding="utf-8"), package_modules())
+    modules = package_modules()
+    members = layer_members(modules)
+    drawn = drawn_layers(ARCHITECTURE.read_text(encoding="utf-8"),
+                         {m.split(".", 1)[1] for m in modules if "." in m})
     assert list(drawn) == list(reversed(LAYERS)), "docs/ARCHITECTURE.md draws the layers top down, as LAYERS"
-    for layer, members in LAYERS.items():
-        assert drawn[layer] == set(members), (
-            f"docs/ARCHITECTURE.md, layer {layer}: missing {sorted(set(members) - drawn[layer])}, "
-            f"not in LAYERS {sorted(drawn[layer] - set(members))}")
+    for layer in LAYERS:
+        assert drawn[layer] == members[layer], (
+            f"docs/ARCHITECTURE.md, layer {layer}: missing {sorted(members[layer] - drawn[layer])}, "
+            f"not in scara_drake/{layer}/ {sorted(drawn[layer] - members[layer])}")
 
 
 def test_the_parser_sees_every_kind_of_import():
-    """Function-level, ``from scara_drake import module`` and re-exported names are edges."""
+    """Function-level, ``from scara_drake.<layer> import module`` and re-exported names are edges."""
     edges = import_graph()
-    assert ("closed_loop", "lcm_interface") in edges     # inside build_closed_loop
-    assert ("bench", "reproduce") in edges               # `from scara_drake import reproduce`, in a function
-    assert ("cli", "scara_drake") in edges               # `from scara_drake import __version__`
-    assert ("systems", "systems.sensor") in edges        # a subpackage's __init__
-    assert ("commands.tune", "tuning") in edges          # `from scara_drake import registry, tuning`
+    assert ("sim.closed_loop", "sim.lcm_interface") in edges     # inside build_closed_loop
+    assert ("perf.bench", "studies.reproduce") in edges          # in a function: `from scara_drake.studies import ...`
+    assert ("app.cli", "scara_drake") in edges                   # `from scara_drake import __version__`
+    assert ("app.commands.tune", "control.tuning") in edges      # `from scara_drake.control import registry, tuning`
 
 
 def test_the_check_finds_a_circle_and_an_upward_import(tmp_path):
@@ -344,9 +358,13 @@ def test_the_check_finds_a_circle_and_an_upward_import(tmp_path):
     assert set(edges) == {("low", "high"), ("high", "low"), ("high", "sub.thing"), ("sub", "sub.thing"),
                           ("sub.thing", "high")}
     assert edges[("low", "high")] == "pkg/low.py:2"
-    layers = {"base": ("pkg", "low"), "top": ("high", "sub", "sub.thing")}
-    assert upward_imports(edges, layers) == ["low (base) imports high (top) at pkg/low.py:2"]
-    assert upward_imports(edges, layers, allowed={("low", "high")}) == []
+    # the layers of this package: the subpackage "sub" is the upper one; "low" and "high" stand
+    # at the top, in base and in sub
+    layers, top_level = ("base", "sub"), {"pkg": "base", "low": "base", "high": "sub"}
+    assert upward_imports(edges, layers, top_level=top_level) == ["low (base) imports high (sub) at pkg/low.py:2"]
+    assert upward_imports(edges, layers, allowed={("low", "high")}, top_level=top_level) == []
+    assert layer_of(package_modules(pkg), layers, top_level) == {"pkg": 0, "low": 0, "sub": 1, "sub.thing": 1,
+                                                                 "high": 1}
     assert components(edges) == [["high", "low", "sub.thing"]]
     assert circles(edges) == [["high", "low", "high"]]
     assert circles(set(edges) - {("high", "low")}) == [["high", "sub.thing", "high"]]

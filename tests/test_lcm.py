@@ -21,8 +21,8 @@ import numpy as np
 import pytest
 from pydrake.lcm import DrakeLcm
 
-from scara_drake.lcm_control import LcmRun
-from scara_drake.lcm_interface import (
+from scara_drake.sim.lcm_control import LcmRun
+from scara_drake.sim.lcm_interface import (
     BEYOND_LIMIT,
     COMMAND_CHANNEL,
     FROM_THE_FUTURE,
@@ -45,7 +45,7 @@ from scara_drake.lcm_interface import (
     encode_status,
     open_lcm,
 )
-from scara_drake.lcmtypes import (
+from scara_drake.sim.lcmtypes import (
     SOURCES,
     check_lcm_url,
     fingerprint,
@@ -55,7 +55,7 @@ from scara_drake.lcmtypes import (
     parse_lcm,
     struct_hash,
 )
-from scara_drake.scenario import resolve_scenario
+from scara_drake.sim.scenario import resolve_scenario
 
 ENV = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MPLBACKEND": "Agg"}
 
@@ -152,7 +152,7 @@ def test_the_command_codec_is_the_class():
     ("udpm://239.255.76.67:7667?lossy=1", "unknown option 'lossy'"), ("memq://", "one process only"), ("", "give"),
 ])
 def test_bad_urls_are_named(url, words):
-    from scara_drake.errors import ConfigError
+    from scara_drake.base.errors import ConfigError
 
     with pytest.raises(ConfigError, match=words):
         check_lcm_url(url)
@@ -162,8 +162,8 @@ def test_bad_urls_are_named(url, words):
 def _pair(scenario, *, duration=None):
     """A driver and the controller's loop on one memq:// LCM (the statuses of the first
     period are kept by a subscription made first: memq drops a message nobody listens to)."""
-    from scara_drake.closed_loop import build_closed_loop
-    from scara_drake.driver import Driver
+    from scara_drake.sim.closed_loop import build_closed_loop
+    from scara_drake.sim.driver import Driver
 
     lcm = DrakeLcm("memq://")
     driver = Driver(scenario, lcm=lcm)
@@ -196,7 +196,7 @@ def _turns(lcm, driver, run, periods, *, answer=True, b=0):
 def test_over_memq_the_loop_is_the_simulation():
     """Status by status, the LCM loop is the simulation of one process, bit for bit: y and
     u_applied delivered as doubles, the command applied on the period it answers."""
-    from scara_drake.simulate import simulate
+    from scara_drake.sim.simulate import simulate
 
     base = resolve_scenario("setpoint3")
     # the filter starts where the simulated one does: the robot's start given (with noise the
@@ -222,7 +222,7 @@ def test_a_late_first_answer_still_runs_the_simulation(late):
     way the controller's instants are the robot's, and the run is the simulation bit for bit
     (before, a late first answer put the controller a period ahead of the robot for the whole
     run: 3.1x one process's second-half RMSE on setpoint3 over two processes)."""
-    from scara_drake.simulate import simulate
+    from scara_drake.sim.simulate import simulate
 
     base = resolve_scenario("setpoint3")
     scenario = base.replace(duration_s=0.2, initial_q=[0.1, -0.2, 0.12, 0.2])
@@ -268,7 +268,7 @@ class _Statuses:
 
 
 def _driver_alone(scenario=None):
-    from scara_drake.driver import Driver
+    from scara_drake.sim.driver import Driver
 
     lcm = DrakeLcm("memq://")
     driver = Driver(scenario or resolve_scenario("setpoint3"), lcm=lcm)
@@ -396,7 +396,7 @@ def _multicast_url():
 
 
 _RESTORE_SIGINT = ("import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
-                   "from scara_drake.cli import main; sys.exit(main())")
+                   "from scara_drake.app.cli import main; sys.exit(main())")
 
 
 def _start(*args):
@@ -542,7 +542,7 @@ def test_two_processes_the_controller_stops_when_the_driver_disappears(tmp_path)
 
 # ---------------------------------------------------------------------------- the command line
 def test_help_does_not_import_drake():
-    code = ("import sys; from scara_drake.cli import main\n"
+    code = ("import sys; from scara_drake.app.cli import main\n"
             "for c in ('driver', 'control'):\n"
             "    try:\n        main([c, '--help'])\n    except SystemExit:\n        pass\n"
             "print('pydrake' in sys.modules, 'numpy' in sys.modules)\n")
@@ -590,9 +590,9 @@ def test_control_that_fails_leaves_the_previous_results_whole(cli, tmp_path):
 
 
 def test_a_driver_of_another_period_is_refused():
-    from scara_drake.closed_loop import build_closed_loop
-    from scara_drake.driver import Driver
-    from scara_drake.errors import ConfigError
+    from scara_drake.base.errors import ConfigError
+    from scara_drake.sim.closed_loop import build_closed_loop
+    from scara_drake.sim.driver import Driver
 
     lcm = DrakeLcm("memq://")
     driver = Driver(resolve_scenario("setpoint3").replace(Ts=0.002), lcm=lcm)
@@ -603,7 +603,7 @@ def test_a_driver_of_another_period_is_refused():
 
 
 def test_what_the_link_did_degrades_a_run():
-    from scara_drake.lcm_control import link_degradation
+    from scara_drake.sim.lcm_control import link_degradation
 
     clean = {"missed_fraction": 0.001, "missed_periods": 10, "periods": 10_000, "driver_hold_events": 0,
              "hold_periods": 1, "commands_refused": 0}
@@ -614,7 +614,7 @@ def test_what_the_link_did_degrades_a_run():
 
 
 def test_two_drivers_on_one_url_stop_the_controller():
-    from scara_drake.driver import Driver
+    from scara_drake.sim.driver import Driver
 
     scenario = resolve_scenario("setpoint3").replace(duration_s=1.0)
     lcm, driver, loop, run = _pair(scenario)

@@ -1,12 +1,12 @@
-"""The loop profiler (scara_drake/loop_profile.py): exclusive times, undone patches, and runs
+"""The loop profiler (scara_drake/perf/loop_profile.py): exclusive times, undone patches, and runs
 that are the uninstrumented loop's, bit for bit."""
 
 import numpy as np
 import pytest
 
-from scara_drake import compiled
-from scara_drake.closed_loop import build_closed_loop
-from scara_drake.loop_profile import KERNEL_ROWS, REST, ROWS, CallbackClock, _callbacks, instrumented, profile_loop
+from scara_drake.kernels import compiled
+from scara_drake.perf.loop_profile import KERNEL_ROWS, REST, ROWS, CallbackClock, _callbacks, instrumented, profile_loop
+from scara_drake.sim.closed_loop import build_closed_loop
 
 
 class FakeClock:

@@ -5,8 +5,8 @@ an error that never settles reads None, not the run's length."""
 import numpy as np
 import pytest
 
-from scara_drake.metrics import compute_metrics, convergence_times, settling_times
-from scara_drake.reference import setpoint
+from scara_drake.robot.reference import setpoint
+from scara_drake.sim.metrics import compute_metrics, convergence_times, settling_times
 
 T = np.arange(0.0, 10.0, 1e-3)
 

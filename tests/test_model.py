@@ -10,14 +10,14 @@ import numpy as np
 import pytest
 
 from scara_drake import ScaraModel, ScaraParameters
-from scara_drake.crosscheck import (
+from scara_drake.base.state import split
+from scara_drake.robot.crosscheck import (
     TOLERANCES,
     DrakeReference,
     finite_difference_jacobians,
     random_states,
     run_checks,
 )
-from scara_drake.state import split
 
 N_STATES = 200
 

@@ -6,7 +6,7 @@ import os
 import numpy as np
 import pytest
 
-from scara_drake.montecarlo import MASS_RANGE, draw_robot, summarize
+from scara_drake.studies.montecarlo import MASS_RANGE, draw_robot, summarize
 
 
 def test_draws_are_seeded_per_run_and_in_range():
@@ -52,9 +52,9 @@ def test_dask_cluster_gives_the_same_results_as_local_processes():
         if os.environ.get("CI"):
             pytest.fail("dask[distributed] is a dev dependency: CI must have it")
         pytest.skip("dask[distributed] not installed (pip install 'scara_drake[dask]')")
-    from scara_drake.executor import run_all
-    from scara_drake.experiments import Run
-    from scara_drake.scenario import Scenario
+    from scara_drake.sim.scenario import Scenario
+    from scara_drake.studies.executor import run_all
+    from scara_drake.studies.experiments import Run
 
     specs = [Run.of(Scenario(reference=r, duration_s=0.3)) for r in ("setpoint1", "setpoint2")]
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:

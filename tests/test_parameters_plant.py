@@ -13,8 +13,7 @@ from scara_drake import (
     default_urdf_path,
     make_plant,
 )
-from scara_drake.crosscheck import DrakeReference, random_states
-from scara_drake.state import (
+from scara_drake.base.state import (
     DRAKE_INDEX_OF_PAPER,
     drake_from_paper,
     join,
@@ -22,6 +21,7 @@ from scara_drake.state import (
     paper_matrix_from_drake,
     split,
 )
+from scara_drake.robot.crosscheck import DrakeReference, random_states
 
 
 def test_defaults_are_the_documented_assumption():

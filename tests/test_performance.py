@@ -12,7 +12,11 @@ import numpy as np
 import pytest
 
 from scara_drake import ScaraModel
-from scara_drake.bench import (
+from scara_drake.app.cli import COMMANDS
+from scara_drake.control.hinf_controller import NonlinearHinfController
+from scara_drake.control.riccati import HinfRiccatiSolver, hinf_gain, solve_hinf_riccati
+from scara_drake.kernels.compiled import kernels
+from scara_drake.perf.bench import (
     BOTH_ROW,
     CONTROLLER_ROW,
     FILTER_ROW,
@@ -21,11 +25,7 @@ from scara_drake.bench import (
     format_table,
     recorded_trajectory,
 )
-from scara_drake.cli import COMMANDS
-from scara_drake.compiled import kernels
-from scara_drake.riccati import HinfRiccatiSolver, hinf_gain, solve_hinf_riccati
-from scara_drake.simulate import simulate
-from scara_drake.systems.hinf_controller import NonlinearHinfController
+from scara_drake.sim.simulate import simulate
 
 
 def test_fast_riccati_step_equals_the_reference_along_a_real_run():
@@ -117,7 +117,7 @@ def test_a_simulation_without_figures_imports_no_optimizer_and_no_matplotlib(tmp
     (~12 MiB, only figures) stay out of a run that draws nothing, and come when they are used."""
     code = (
         "import sys\n"
-        "from scara_drake.simulate import simulate\n"
+        "from scara_drake.sim.simulate import simulate\n"
         "r = simulate('setpoint3', duration_s=0.01, figures=False)\n"
         "print(sorted(m for m in ('scipy.optimize', 'matplotlib') if m in sys.modules))\n"
         "r.save(sys.argv[1], figures=True)\n"
@@ -130,7 +130,7 @@ def test_a_simulation_without_figures_imports_no_optimizer_and_no_matplotlib(tmp
 
 
 def test_blas_is_pinned_to_one_thread_unless_the_user_chose(monkeypatch):
-    from scara_drake import threads
+    from scara_drake.base import threads
 
     for name in threads.THREAD_VARIABLES:
         monkeypatch.delenv(name, raising=False)

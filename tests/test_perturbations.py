@@ -7,10 +7,10 @@ import pytest
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 
-from scara_drake.errors import ScenarioError
-from scara_drake.perturbations import BandLimitedNoise
-from scara_drake.scenario import Scenario, load_scenario
-from scara_drake.station import add_scara_station
+from scara_drake.base.errors import ScenarioError
+from scara_drake.sim.perturbations import BandLimitedNoise
+from scara_drake.sim.scenario import Scenario, load_scenario
+from scara_drake.sim.station import add_scara_station
 
 
 def _station(yaml_text: str = "{}", q0=(0.0, 0.5, 0.1, 0.0)):
@@ -107,7 +107,7 @@ def test_band_limited_noise_has_its_std_and_is_seeded():
 
 
 def test_a_payload_event_changes_the_total_mass_at_its_time():
-    from scara_drake.closed_loop import build_closed_loop
+    from scara_drake.sim.closed_loop import build_closed_loop
 
     loop = build_closed_loop(Scenario(reference="setpoint1", duration_s=0.2, noise_std=0.0).replace(
         robot={"payload_events": [{"t_s": 0.05, "payload_kg": 2.0}]}), log=False)
@@ -123,7 +123,7 @@ def test_a_payload_event_changes_the_total_mass_at_its_time():
 
 
 def test_the_actuation_delay_applies_the_command_one_period_late():
-    from scara_drake.closed_loop import build_closed_loop
+    from scara_drake.sim.closed_loop import build_closed_loop
 
     def applied(delay):
         loop = build_closed_loop(Scenario(reference="setpoint3", duration_s=0.05, noise_std=0.0).replace(

@@ -25,7 +25,7 @@ def test_every_python_block_runs(tmp_path, monkeypatch, capsys):
 
 
 def test_the_readme_scenario_file_loads():
-    from scara_drake.scenario import load_scenario
+    from scara_drake.sim.scenario import load_scenario
 
     (block,) = re.findall(r"^```yaml\n(.*?)^```", README.read_text(), re.S | re.M)
     heavy = load_scenario(data=block, scenario_name="heavy")

@@ -6,8 +6,8 @@ import warnings
 import numpy as np
 import pytest
 
-from scara_drake.faults import FaultError, parse_fault
-from scara_drake.simulate import simulate
+from scara_drake.sim.faults import FaultError, parse_fault
+from scara_drake.sim.simulate import simulate
 
 
 @pytest.mark.parametrize("text,message", [
@@ -111,9 +111,9 @@ def test_riccati_failure_mid_run_keeps_the_last_gain(monkeypatch):
     kept and counted. Injected where the solutions come from: in those periods the kernel's
     warm start is off (so it leaves the period to Python, as when it cannot certify) and the
     scipy solver and the back-off solvers raise."""
-    from scara_drake.errors import RiccatiError
-    from scara_drake.systems import hinf_controller
-    from scara_drake.systems.hinf_controller import NonlinearHinfController
+    from scara_drake.base.errors import RiccatiError
+    from scara_drake.control import hinf_controller
+    from scara_drake.control.hinf_controller import NonlinearHinfController
 
     real_step, real_scipy, real_backoff = (NonlinearHinfController._step, hinf_controller.solve_hinf_riccati,
                                            hinf_controller.HinfRiccatiSolver.solve)
@@ -185,8 +185,8 @@ def test_cli_fault_run(tmp_path, cli):
 
 
 def test_meshcat_binds_localhost_and_warns_otherwise(monkeypatch):
-    from scara_drake import meshcat_utils
-    from scara_drake.meshcat_utils import start_meshcat
+    from scara_drake.app import meshcat_utils
+    from scara_drake.app.meshcat_utils import start_meshcat
 
     seen = {}
 

@@ -1,4 +1,4 @@
-"""What replay.html shows besides the recorded robot (scara_drake/replay.py): the reference
+"""What replay.html shows besides the recorded robot (scara_drake/sim/replay.py): the reference
 as a ghost, the tool's trail drawn as it is travelled, and a camera that frames the robot.
 
 The recording is checked through stand-ins for Meshcat and its MeshcatAnimation that keep
@@ -12,9 +12,9 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from scara_drake import replay
-from scara_drake.kinematics import ScaraKinematics
-from scara_drake.state import POSITION_INDICES, join
+from scara_drake.base.state import POSITION_INDICES, join
+from scara_drake.robot.kinematics import ScaraKinematics
+from scara_drake.sim import replay
 
 
 class Animation:
@@ -65,7 +65,7 @@ class Scene:
 
 @pytest.fixture(scope="module")
 def loop():
-    from scara_drake.closed_loop import build_closed_loop
+    from scara_drake.sim.closed_loop import build_closed_loop
 
     return build_closed_loop("setpoint3", duration_s=2.0)
 

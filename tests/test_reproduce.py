@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from scara_drake.experiments import Run
-from scara_drake.paper_tables import PAPER_TABLES
-from scara_drake.scenario import RobotConfig, Scenario
+from scara_drake.sim.scenario import RobotConfig, Scenario
+from scara_drake.studies.experiments import Run
+from scara_drake.studies.paper_tables import PAPER_TABLES
 
 VARIANTS = ["hinf", "hinf-nominal", "flatness", "hinf-printed", "computed-torque", "lqr"]  # the claims' runs
 
@@ -118,8 +118,8 @@ def test_rerun_uses_the_cache_and_progress_lines(quick):
 def test_interrupted_sweep_resumes(tmp_path):
     """A cache entry is written as soon as a run finishes; a damaged or half-written entry
     is recomputed, not trusted."""
-    from scara_drake.cache import ResultCache
-    from scara_drake.executor import run_all
+    from scara_drake.studies.cache import ResultCache
+    from scara_drake.studies.executor import run_all
 
     cache = ResultCache(tmp_path / "cache")
     specs = [Run.of(Scenario(reference=r, duration_s=0.2)) for r in ("setpoint1", "setpoint2")]
@@ -153,9 +153,9 @@ def test_a_source_change_during_a_sweep_does_not_lose_results(tmp_path, monkeypa
     (it did once: KeyError at the end of a 40-run Monte Carlo)."""
     import itertools
 
-    from scara_drake import experiments
-    from scara_drake.cache import ResultCache
-    from scara_drake.executor import run_all
+    from scara_drake.studies import experiments
+    from scara_drake.studies.cache import ResultCache
+    from scara_drake.studies.executor import run_all
 
     counter = itertools.count()
     monkeypatch.setattr(experiments, "code_fingerprint", lambda: f"edit{next(counter)}")

@@ -5,8 +5,8 @@ import pytest
 import scipy.linalg as sla
 
 from scara_drake import ScaraModel
-from scara_drake.crosscheck import random_states
-from scara_drake.riccati import (
+from scara_drake.control.hinf_controller import default_hinf_weights
+from scara_drake.control.riccati import (
     HinfRiccatiSolver,
     RiccatiError,
     _solve_schur,
@@ -16,7 +16,7 @@ from scara_drake.riccati import (
     solve_hinf_riccati,
     validate_hinf_solution,
 )
-from scara_drake.systems.hinf_controller import default_hinf_weights
+from scara_drake.robot.crosscheck import random_states
 
 
 def _random_problem(rng, n=6, m=3):

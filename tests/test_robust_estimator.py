@@ -6,9 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from scara_drake.closed_loop import build_closed_loop
-from scara_drake.hinf_filter import winsorized_moment
-from scara_drake.systems.start_shaping import StartShaping
+from scara_drake.kernels.hinf_filter import winsorized_moment
+from scara_drake.sim.closed_loop import build_closed_loop
+from scara_drake.sim.start_shaping import StartShaping
 
 SINE_J1 = [{"kind": "sine", "joint": 1, "amplitude": 2.0, "frequency_hz": 3.0}]
 

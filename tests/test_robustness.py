@@ -6,11 +6,11 @@ import json
 import numpy as np
 import pytest
 
-from scara_drake import robustness
-from scara_drake.closed_loop import build_closed_loop
-from scara_drake.errors import ConfigError, ScenarioError
-from scara_drake.scenario import Scenario, packaged_scenarios
-from scara_drake.simulate import simulate
+from scara_drake.base.errors import ConfigError, ScenarioError
+from scara_drake.sim.closed_loop import build_closed_loop
+from scara_drake.sim.scenario import Scenario, packaged_scenarios
+from scara_drake.sim.simulate import simulate
+from scara_drake.studies import robustness
 
 
 def test_every_case_is_a_packaged_scenario():

@@ -13,11 +13,12 @@ import yaml
 from pydrake.systems.analysis import Simulator, SimulatorConfig
 from pydrake.systems.framework import DiagramBuilder, LeafSystem
 
-from scara_drake import registry
-from scara_drake.closed_loop import build_closed_loop, connect_loop, make_estimator
-from scara_drake.errors import ScaraError, ScenarioError
-from scara_drake.reference import setpoint_names
-from scara_drake.scenario import (
+from scara_drake.base.errors import ScaraError, ScenarioError
+from scara_drake.control import registry
+from scara_drake.robot.reference import setpoint_names
+from scara_drake.sim.closed_loop import build_closed_loop, connect_loop, make_estimator
+from scara_drake.sim.reference_source import ReferenceSource
+from scara_drake.sim.scenario import (
     RobotConfig,
     Scenario,
     TaskReference,
@@ -25,9 +26,8 @@ from scara_drake.scenario import (
     packaged_scenarios,
     resolve_scenario,
 )
-from scara_drake.simulate import simulate
-from scara_drake.station import add_scara_station
-from scara_drake.systems.reference_source import ReferenceSource
+from scara_drake.sim.simulate import simulate
+from scara_drake.sim.station import add_scara_station
 
 PERTURBED = """
 # a user's file: two named scenarios
@@ -184,7 +184,7 @@ def test_the_station_composes_the_drake_way(model):
     x0 = np.array([0.2, 0, 0.5, 0, 0.06, 0, 0.3, 0])
     estimator = builder.AddSystem(make_estimator(scenario, model, x0))
     controller = builder.AddSystem(registry.create("computed-torque", model, scenario.Ts))
-    from scara_drake.reference import setpoint
+    from scara_drake.robot.reference import setpoint
 
     source = builder.AddSystem(ReferenceSource(setpoint(1)))
     connect_loop(builder, station, estimator, controller, source)
@@ -236,7 +236,7 @@ def test_a_registry_instance_is_recorded_by_its_name_and_reruns_exactly(tmp_path
 def test_a_custom_instance_is_recorded_as_not_rerunnable(tmp_path, model):
     """A controller the registry did not make never records hinf: its scenario.yaml says it
     cannot be rerun and why, and loading it refuses instead of running another controller."""
-    from scara_drake.systems.baselines import PdGravityController
+    from scara_drake.control.baselines import PdGravityController
 
     mine = PdGravityController(model, omega=8.0, name="my_pd")
     result = simulate("setpoint3", controller=mine, duration_s=0.2, out=tmp_path / "a", figures=False)
@@ -279,7 +279,7 @@ REF_CSV = "t,q1,q2,q3,q4\n0,0,0,0.1,0\n0.5,0.1,0.1,0.1,0\n1.0,0.2,0.1,0.1,0\n"
 
 def test_relative_paths_in_a_scenario_file_are_relative_to_the_file(tmp_path, monkeypatch):
     """issue #25: the same file run from another folder reads the same CSV, URDF and waypoints."""
-    from scara_drake.plant import default_urdf_path
+    from scara_drake.robot.plant import default_urdf_path
 
     folder = tmp_path.resolve() / "cell"
     folder.mkdir()
@@ -304,7 +304,7 @@ def test_relative_paths_in_a_scenario_file_are_relative_to_the_file(tmp_path, mo
 def test_a_runs_scenario_yaml_names_its_files_by_absolute_paths(tmp_path, monkeypatch):
     """scenario.yaml reruns the run from any folder; the cache key of a file's scenario does
     not depend on the working folder either (it hashes the resolved file's contents)."""
-    from scara_drake.experiments import Run, input_files
+    from scara_drake.studies.experiments import Run, input_files
 
     tmp_path = tmp_path.resolve()
     (tmp_path / "ref.csv").write_text(REF_CSV)
@@ -329,7 +329,7 @@ def test_the_station_starts_where_the_loop_starts(scenario):
     """issue #25, item 3: one rule for the initial state (closed_loop.initial_state): a station
     built from a scenario alone starts where build_closed_loop starts it (setpoint3: at its
     reference's start [0.1, -0.2, 0.12, 0.2], no longer the middle of the ranges [0, 0, 0.105, 0])."""
-    from scara_drake.closed_loop import initial_state
+    from scara_drake.sim.closed_loop import initial_state
 
     builder = DiagramBuilder()
     station = add_scara_station(builder, scenario)
@@ -403,7 +403,7 @@ def test_a_bad_directive_is_named(directive, message):
 
 
 def test_a_model_file_of_a_directive_is_in_the_cache_key(tmp_path):
-    from scara_drake.experiments import Run, input_files
+    from scara_drake.studies.experiments import Run, input_files
 
     model = tmp_path / "box.sdf"
     model.write_text(Path(BOX).read_text())
@@ -487,8 +487,8 @@ def test_plain_yaml_round_trips_every_kind_of_field():
 def test_scale_flags_set_factors_on_every_command_with_a_payload(command):
     """issue #25, item 6: factors everywhere: --scale KEY=FACTOR (repeatable) beside --payload,
     --m2-change F the shorthand for --scale m2=1+F (it sets the factor, as every flag sets its field)."""
-    from scara_drake.cli import build_parser
-    from scara_drake.commands.args import scenario_overrides
+    from scara_drake.app.cli import build_parser
+    from scara_drake.app.commands.args import scenario_overrides
 
     parse = build_parser().parse_args
     out = ["--out", "x"] if command != "driver" else []
@@ -506,8 +506,8 @@ def test_a_scenarios_controller_options_are_its_controllers():
     """The cycle runs hinf at 50 rad/s: another --controller starts from its own defaults
     (computed torque has no option 'bandwidth'); the same controller keeps them, and
     --option still applies."""
-    from scara_drake.cli import build_parser
-    from scara_drake.commands.args import scenario_overrides
+    from scara_drake.app.cli import build_parser
+    from scara_drake.app.commands.args import scenario_overrides
 
     parse = build_parser().parse_args
     base = packaged_scenarios()["cycle"]

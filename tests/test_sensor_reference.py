@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 
 from scara_drake import ScaraParameters
-from scara_drake.errors import TrajectoryError
-from scara_drake.reference import load_csv, resolve, setpoint, setpoint_names
-from scara_drake.state import drake_from_paper
-from scara_drake.systems.reference_source import ReferenceSource
-from scara_drake.systems.sensor import PositionSensor
+from scara_drake.base.errors import TrajectoryError
+from scara_drake.base.state import drake_from_paper
+from scara_drake.robot.reference import load_csv, resolve, setpoint, setpoint_names
+from scara_drake.sim.reference_source import ReferenceSource
+from scara_drake.sim.sensor import PositionSensor
 
 
 def _y(sensor, t, q=(0.0, 0.0, 0.0, 0.0)):

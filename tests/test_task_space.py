@@ -1,4 +1,4 @@
-"""Task-space planning (scara_drake/task_space.py): IK path on one branch, Toppra time
+"""Task-space planning (scara_drake/planning/task_space.py): IK path on one branch, Toppra time
 scaling within the limits, waypoint files, the datasheet cycle.
 
 Numbers measured on the packaged URDF (adept cycle, margin 0.8, smoothing 8 ms), which the
@@ -23,11 +23,11 @@ import math
 import numpy as np
 import pytest
 
-from scara_drake import task_space as ts
-from scara_drake.kinematics import ScaraKinematics, UnreachableError
-from scara_drake.model import ScaraModel
-from scara_drake.parameters import ScaraParameters
-from scara_drake.reference import Trajectory, resolve
+from scara_drake.planning import task_space as ts
+from scara_drake.robot.kinematics import ScaraKinematics, UnreachableError
+from scara_drake.robot.model import ScaraModel
+from scara_drake.robot.parameters import ScaraParameters
+from scara_drake.robot.reference import Trajectory, resolve
 
 Z = 0.2  # a height in the middle of the quill's stroke (tool z range 0.11 .. 0.32 m)
 
@@ -436,7 +436,7 @@ def test_the_hinf_loop_tracks_the_planned_cycle_within_the_actuators(cycle_0kg, 
     Measured: position error at most 1.1e-4 rad (theta1); largest torque 252 N on the quill
     (planned 0.8 x 300 N = 240 N, the rest is feedback inside the 20 % headroom), 122 N m of
     150 on the shoulder."""
-    from scara_drake.simulate import simulate
+    from scara_drake.sim.simulate import simulate
 
     result = simulate(controller="hinf", reference=cycle_0kg, figures=False)
     q_ref, _, _ = cycle_0kg.evaluate(result.t)

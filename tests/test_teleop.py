@@ -15,11 +15,9 @@ import numpy as np
 import pytest
 from pydrake.systems.analysis import Simulator
 
-from scara_drake.cli import main
-from scara_drake.kinematics import ScaraKinematics
-from scara_drake.meshcat_utils import start_meshcat
-from scara_drake.reference import setpoint
-from scara_drake.teleop import (
+from scara_drake.app.cli import main
+from scara_drake.app.meshcat_utils import start_meshcat
+from scara_drake.app.teleop import (
     CARTESIAN_SLIDERS,
     JOINT_SLIDERS,
     QUIT_BUTTON,
@@ -28,6 +26,8 @@ from scara_drake.teleop import (
     TeleopSession,
     critically_damped_transition,
 )
+from scara_drake.robot.kinematics import ScaraKinematics
+from scara_drake.robot.reference import setpoint
 
 
 def packb(message: dict) -> bytes:
@@ -188,7 +188,7 @@ def test_run_cycle_button_runs_the_standard_cycle(clean, kin):
     click(clean, "run cycle")
     report = session.run(1.0)
     assert report.tests == ["cycle"]
-    from scara_drake.task_space import adept_cycle_path
+    from scara_drake.planning.task_space import adept_cycle_path
 
     start = adept_cycle_path().waypoints[0]
     np.testing.assert_allclose(report.target_tool, [start.x, start.y, start.z], atol=1e-9)
@@ -248,7 +248,7 @@ def test_ctrl_c_ends_the_cli_cleanly():
     # The child re-installs Python's SIGINT handler: a job started in the background by a
     # non-interactive shell inherits SIGINT ignored, and Ctrl-C is what is tested here.
     code = ("import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
-            "from scara_drake.cli import main; sys.exit(main())")
+            "from scara_drake.app.cli import main; sys.exit(main())")
     child = subprocess.Popen([sys.executable, "-c", code, "meshcat", "--controller", "computed-torque",
                               "--duration", "600"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:

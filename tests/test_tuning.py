@@ -1,12 +1,12 @@
 """Fair comparison (issue #11, item 3): every controller is tuned to the same closed loop at
-mid-range, measured on the gain actually applied (scara_drake.tuning)."""
+mid-range, measured on the gain actually applied (scara_drake.control.tuning)."""
 
 import numpy as np
 import pytest
 
-from scara_drake import registry
-from scara_drake.systems.held_torque import mid_range_state
-from scara_drake.tuning import (
+from scara_drake.control import registry
+from scara_drake.control.held_torque import mid_range_state
+from scara_drake.control.tuning import (
     WN,
     ZETA,
     hinf_tuning,

@@ -13,11 +13,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from scara_drake.crosscheck import DrakeReference, random_states
-from scara_drake.reference import setpoint
-from scara_drake.riccati import RiccatiError
-from scara_drake.state import split
-from scara_drake.systems import NonlinearHinfController
+from scara_drake.base.state import split
+from scara_drake.control.hinf_controller import NonlinearHinfController
+from scara_drake.control.riccati import RiccatiError
+from scara_drake.robot.crosscheck import DrakeReference, random_states
+from scara_drake.robot.reference import setpoint
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
 import underactuated_wrist as uw  # noqa: E402

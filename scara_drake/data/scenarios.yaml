@@ -1,5 +1,5 @@
 # The packaged scenarios of scara_drake (scara-drake scenarios lists them).
-# Each is a scara_drake.scenario.Scenario in Drake's YAML; fields not given keep their
+# Each is a scara_drake.sim.scenario.Scenario in Drake's YAML; fields not given keep their
 # defaults (controller hinf, noise_std 1e-5, seed 0, Ts 1 ms, the packaged URDF).
 # Run one with: scara-drake simulate --scenario setpoint3 --out DIR
 

@@ -1,0 +1,1 @@
+"""Layer control: Riccati, tuning, the controller registry and the controllers (LeafSystems)."""

@@ -1,0 +1,1 @@
+"""Layer estimation: the H-infinity Kalman filter (a LeafSystem)."""

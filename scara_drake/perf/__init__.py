@@ -1,0 +1,1 @@
+"""Layer perf: measurement of the loops (scara-drake bench, the per-callback profile)."""

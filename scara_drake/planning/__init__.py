@@ -1,0 +1,1 @@
+"""Layer planning: task space (waypoints -> a joint reference, Toppra) and the pick-and-place cycle."""

@@ -1,0 +1,1 @@
+"""Layer robot: URDF, parameters, Drake's plant, the model, kinematics, cross-checks, joint references."""

@@ -1,0 +1,1 @@
+"""Layer studies: many runs: specs, execution, the cache, the sweeps, the paper's tables and claims."""
