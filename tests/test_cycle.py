@@ -11,8 +11,8 @@ import json
 import numpy as np
 import pytest
 
-from scara_drake.planning.cycle import cycle_metrics, tool_errors_mm
 from scara_drake.sim.scenario import TaskReference, load_scenario, packaged_scenarios
+from scara_drake.studies.cycle import cycle_metrics, tool_errors_mm
 
 FIELDS = ("cycle_time_s", "time_optimal_bound_s", "max_tool_error_mm", "rms_tool_error_mm", "peak_torque_fraction",
           "saturated", "place_errors_mm")
@@ -20,7 +20,7 @@ FIELDS = ("cycle_time_s", "time_optimal_bound_s", "max_tool_error_mm", "rms_tool
 
 @pytest.fixture(scope="module")
 def nominal(tmp_path_factory):
-    from scara_drake.planning.cycle import run_cycle
+    from scara_drake.studies.cycle import run_cycle
 
     out = tmp_path_factory.mktemp("cycle")
     return out, run_cycle(packaged_scenarios()["cycle"], out)
@@ -52,7 +52,7 @@ def test_an_unknown_payload_is_learnt_within_the_first_cycle(tmp_path):
     <= 1 mm over the first cycle (the quill's sag at the start, before the estimate has the
     payload: measured 0.67 mm), <= 0.05 mm at the place points (measured 0.004 mm), no torque
     at its limit."""
-    from scara_drake.planning.cycle import run_cycle
+    from scara_drake.studies.cycle import run_cycle
 
     m = run_cycle(packaged_scenarios()["cycle_payload_2kg"], tmp_path)
     assert m["true_payload_kg"] == 2.0 and m["finite"] and not m["saturated"]
@@ -127,7 +127,7 @@ def test_cli_cycle_needs_a_task_reference(tmp_path, cli):
 
 def test_meshcat_replay_shows_the_path(tmp_path):
     from scara_drake.app.meshcat_utils import start_meshcat
-    from scara_drake.planning.cycle import PATH_LINE, run_cycle
+    from scara_drake.studies.cycle import PATH_LINE, run_cycle
 
     meshcat = start_meshcat()
     # the cycle's options are hinf's (bandwidth 50): computed torque starts from its own

@@ -173,9 +173,9 @@ def made_up_trajectory(waypoints, segments):
 
 
 def test_cycle_phases_of_the_standard_cycle():
-    from scara_drake.planning.cycle import cycle_phases
     from scara_drake.sim.closed_loop import plan_task
     from scara_drake.sim.scenario import packaged_scenarios
+    from scara_drake.studies.cycle import cycle_phases
 
     scenario = packaged_scenarios()["cycle"]  # 50 ms dwells at B and back at A
     phases = cycle_phases(plan_task(scenario.reference, scenario))
@@ -186,7 +186,7 @@ def test_cycle_phases_of_the_standard_cycle():
 
 
 def test_cycle_phases_of_other_paths():
-    from scara_drake.planning.cycle import cycle_phases
+    from scara_drake.studies.cycle import cycle_phases
 
     # in the plane: no pick or place
     flat = made_up_trajectory([waypoint(0.4, 0.0, 0.1), waypoint(0.4, 0.2, 0.1), waypoint(0.3, 0.2, 0.1)],
@@ -208,10 +208,10 @@ def test_cycle_figure_marks_the_phases_along_the_path():
     B (25 mm up, 305 mm across, 25 mm down), the picks at 0 and at the end; on the time axis
     every phase with a duration is a shaded span."""
     from scara_drake.base.state import join
-    from scara_drake.planning.cycle import cycle_figure, cycle_phases
     from scara_drake.robot.kinematics import ScaraKinematics
     from scara_drake.sim.closed_loop import plan_task
     from scara_drake.sim.scenario import packaged_scenarios
+    from scara_drake.studies.cycle import cycle_figure, cycle_phases
 
     scenario = packaged_scenarios()["cycle"]
     trajectory = plan_task(scenario.reference, scenario)

@@ -42,6 +42,9 @@ LAYERS = (
     # cross-checks, and the joint references it is asked to follow (the setpoint tests, CSV;
     # tuning fits rho along them)
     "robot",
+    # task space: waypoints -> a joint reference (IK and Toppra on the robot's model), below
+    # the loop that follows it
+    "planning",
     # Riccati, tuning, the registry, the controllers (LeafSystems)
     "control",
     # the H-inf Kalman filter (LeafSystem); it solves its Riccati equation with control.riccati
@@ -50,10 +53,9 @@ LAYERS = (
     # reference side, the closed loop, simulate and its results (metrics, health, figures,
     # replay), and the LCM link that swaps the station for a robot's driver
     "sim",
-    # task space: waypoints -> a joint reference (Toppra), and the pick-and-place cycle
-    "planning",
     # many runs: specs, execution, cache, sweeps, the paper's tables and claims, the H-inf
-    # claim checked at operating points along the references (hinf_norms)
+    # claim checked at operating points along the references (hinf_norms), and the
+    # pick-and-place cycle (a planned path run and measured)
     "studies",
     # measurement of the loops
     "perf",
@@ -68,9 +70,6 @@ TOP_LEVEL = {"scara_drake": "base", "__main__": "app"}
 
 #: (importer, imported) imports that go up a layer today, each with its reason
 ALLOWED_UPWARD = {
-    # sim -> planning: the loop's reference is planned (Toppra) by loop_reference, which the
-    # station (its initial state) and the loop share; the planning layer sits above sim
-    ("sim.loop_reference", "planning.task_space"),
     # perf -> app: the bench times every subcommand's --help and reads their names from
     # cli.COMMANDS (function-level import in bench.bench_startup)
     ("perf.bench", "app.cli"),

@@ -1,1 +1,1 @@
-"""Layer planning: task space (waypoints -> a joint reference, Toppra) and the pick-and-place cycle."""
+"""Layer planning: task space (waypoints -> a joint reference, IK and Toppra on the robot's model)."""

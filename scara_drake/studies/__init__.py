@@ -1,1 +1,2 @@
-"""Layer studies: many runs: specs, execution, the cache, the sweeps, the paper's tables and claims."""
+"""Layer studies: many runs: specs, execution, the cache, the sweeps, the paper's tables and claims, and
+the pick-and-place cycle."""

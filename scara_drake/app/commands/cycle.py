@@ -40,8 +40,8 @@ def run(args) -> int:
     import sys
 
     from scara_drake.base.io import check_output_dir
-    from scara_drake.planning.cycle import run_cycle
     from scara_drake.sim.scenario import TaskReference, resolve_scenario
+    from scara_drake.studies.cycle import run_cycle
 
     out = check_output_dir(args.out)
     scenario = resolve_scenario(args.scenario or "cycle")
