@@ -81,6 +81,26 @@ def test_bad_controllers_and_cases_are_refused():
         robustness.run_robustness("/nonexistent/never", ["hinf"], cases=["robust_nope"])
 
 
+def test_the_ablations_remove_one_part_each():
+    """Each ablation label is the default with one part removed: its scenario differs from the
+    default's in that part only."""
+    from scara_drake.sim.scenario import Scenario
+
+    base = Scenario()
+    case = robustness.CASES[0]
+    def scenario(label):
+        name, options, fields = robustness.controller_spec(label)
+        return robustness.case_scenario(case, base, "setpoint3", name, options, fields=fields)
+
+    default = scenario("hinf")
+    assert robustness.check_controllers(",".join(robustness.ABLATIONS)) == list(robustness.ABLATIONS)
+    for label in robustness.ABLATIONS:
+        sc = scenario(label)
+        a, b = sc.to_dict(), default.to_dict()
+        changed = {k for k in set(a) | set(b) if a.get(k) != b.get(k)}
+        assert len(changed) == 1, (label, changed)
+
+
 def test_the_command_writes_the_table(tmp_path, cli_process):
     """Two cases, two controllers, --quick, no Monte Carlo: the files, the table, the verdicts."""
     out = tmp_path / "r"

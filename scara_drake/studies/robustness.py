@@ -97,9 +97,21 @@ CONTROLLERS = {
 }
 
 
+#: what each part of the default buys: the default with one part removed (not in the default
+#: table; ``--controllers`` takes these labels too, e.g. ``--controllers hinf,hinf-no-forces``)
+ABLATIONS = {
+    "hinf-random-walk-forces": ("hinf", {}, {"estimator": {"force_model": "random-walk"}}),
+    "hinf-noise-stated": ("hinf", {}, {"estimator": {"noise": "stated"}}),
+    "hinf-fixed-gate": ("hinf", {}, {"estimator": {"gate_mode": "fixed"}}),
+    "hinf-no-forces": ("hinf", {}, {"estimator": {"disturbance": "none"}}),
+    "hinf-no-shaped-start": ("hinf", {}, {"start_wn": 0.0}),
+    "hinf-10-rad-s": ("hinf", {"bandwidth": 10.0}, {}),
+}
+
+
 def controller_spec(label: str) -> tuple[str, dict, dict]:
-    """(registry name, options, scenario fields) of a table label or a registry name."""
-    return CONTROLLERS.get(label, (label, {}, {}))
+    """(registry name, options, scenario fields) of a table label, an ablation or a registry name."""
+    return CONTROLLERS.get(label) or ABLATIONS.get(label) or (label, {}, {})
 DEFAULT_CONTROLLER = "hinf"
 
 
@@ -355,11 +367,12 @@ def quick_duration(case: Case) -> float:
 
 
 def check_controllers(text: str) -> list[str]:
-    """``--controllers`` as a list: labels of :data:`CONTROLLERS` or registry names."""
+    """``--controllers`` as a list: labels of :data:`CONTROLLERS` or :data:`ABLATIONS`, or
+    registry names."""
     labels = [c.strip() for c in text.split(",") if c.strip()]
     if not labels:
         raise ConfigError(f"--controllers {text!r}: give one or more controllers, separated by commas")
     for label in labels:
-        if label not in CONTROLLERS:
+        if label not in CONTROLLERS and label not in ABLATIONS:
             registry.get(label)
     return labels
