@@ -89,3 +89,19 @@ def test_agreement_cells_and_moves():
     assert _moves({"0": {"x1": 1.0, "x2": 2.0}, "60": {"x1": 1.047, "x2": 3.0}, "30": {"x1": 9.0, "x2": 9.0}}) \
         == pytest.approx((0.047, 0.5))
     assert _moves({"0": {"x1": 1.0}}) is None
+
+
+def test_the_claims_table_keeps_its_columns_when_a_cell_has_a_bar():
+    """A norm (||T||_inf) or an absolute value (|u4|) in a cell is escaped: every row of the
+    Markdown table has its 6 (paper) or 4 (project) cells."""
+    import re
+
+    from scara_drake.studies.claims import claims_markdown
+
+    rows = _judge(underactuated=_under(), bench=_bench(10.0))
+    project = [{"claim": "a |b|", "criterion": "||T||", "measured": "|x|", "verdict": "yes"}]
+    text = claims_markdown(rows, project)
+    for line in text.splitlines():
+        if line.startswith("| ") and not line.startswith("|---"):
+            cells = re.split(r"(?<!\\)\|", line)[1:-1]
+            assert len(cells) in (4, 6), line

@@ -303,17 +303,24 @@ def project_claims(lookup, tests, m2_changes, m2_test, compare=None, rho_rows=No
     return rows
 
 
+def _cell(text) -> str:
+    """A table cell's text: a '|' in it (a norm, an absolute value) escaped."""
+    return str(text).replace("|", "\\|")
+
+
 def claims_markdown(rows, project=None) -> str:
     lines = ["| the paper's claim | quoted | where | criterion (fixed before the runs) | "
              + " | ".join(f"`{v}`" for v in JUDGED) + " |",
              "|---|---|---|---|" + "---|" * len(JUDGED)]
     for r in rows:
-        cells = " | ".join(f"**{r['verdicts'][v]}** ({r['measured'][v]})" for v in JUDGED)
-        lines.append(f"| {r['claim']} | \"{r['quote']}\" | {r['where']} | {r['criterion']} | {cells} |")
+        cells = " | ".join(f"**{r['verdicts'][v]}** ({_cell(r['measured'][v])})" for v in JUDGED)
+        lines.append(f"| {_cell(r['claim'])} | \"{_cell(r['quote'])}\" | {_cell(r['where'])} | "
+                     f"{_cell(r['criterion'])} | {cells} |")
     if project:
         lines += ["", "This project's claims (not the paper's):", "",
                   "| claim | criterion | measured | verdict |", "|---|---|---|---|"]
-        lines += [f"| {r['claim']} | {r['criterion']} | {r['measured']} | **{r['verdict']}** |" for r in project]
+        lines += [f"| {_cell(r['claim'])} | {_cell(r['criterion'])} | {_cell(r['measured'])} | **{r['verdict']}** |"
+                  for r in project]
     lines += ["", "Flatness-based control in successive loops (eq. 107-119, corrected: ERRATA) is computed "
               "torque here, with Kp = K1 K2 and Kd = K1 + K2 (tests/test_flatness_controller.py, "
               "test_equals_computed_torque_with_kp_k1k2_kd_k1_plus_k2): their rows differ by the gains only."]
