@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.linalg
 from pydrake.systems.framework import Diagram, DiagramBuilder
-from pydrake.systems.primitives import Adder, Demultiplexer, LinearSystem
+from pydrake.systems.primitives import LinearSystem
 
 from scara_drake.base.errors import ConfigError
 
@@ -26,11 +26,13 @@ from scara_drake.base.errors import ConfigError
 class StartShaping(Diagram):
     """Inputs ``x_ref`` (8, [q; v]) and ``a_ref`` (4); outputs the same plus the free response
     E of the offset (e0 positions, e0' velocities: the robot's start minus the reference's)
-    at ``start_wn``: C++ systems only. The pair itself is a discrete ``LinearSystem`` of
-    period ``Ts`` (state [E; E'], the exact discretization expm(A Ts); output [E; E'; E''],
-    held over each period: the controllers sample it at the periods), a Demultiplexer and two
-    Adders. (A TrajectorySource of the response sampled as a cubic Hermite spline did the
-    same with ~30 MiB of polynomial segments per run at start_wn = 8.)"""
+    at ``start_wn``: two discrete ``LinearSystem`` of period ``Ts`` (C++), each with the
+    pair's state [E; E'] (the exact discretization expm(A Ts), the same evolution) and its
+    input fed through: ``shaped_x_ref`` outputs x_ref + [E; E'], ``shaped_a_ref`` a_ref + E'',
+    held over each period (the controllers sample them at the periods). Two leaf systems, as
+    each costs every sample (a TrajectorySource of the response as a cubic Hermite spline took
+    ~30 MiB of polynomial segments per run; a source, a Demultiplexer and two Adders, 4
+    systems)."""
 
     def __init__(self, e0, de0, start_wn: float, Ts: float = 1e-3, name: str = "start_shaping"):
         super().__init__()
@@ -42,20 +44,13 @@ class StartShaping(Diagram):
         self.start_wn, self.e0, self.de0 = float(start_wn), e0, de0
         w, eye, zero = self.start_wn, np.eye(4), np.zeros((4, 4))
         A = np.block([[zero, eye], [-w * w * eye, -2.0 * w * eye]])  # E'' + 2 w E' + w^2 E = 0
-        C = np.vstack([np.hstack([eye, zero]), np.hstack([zero, eye]), A[4:]])  # [E; E'; E'']
-        pair = LinearSystem(scipy.linalg.expm(A * Ts), np.zeros((8, 0)), C, np.zeros((12, 0)), Ts)
-        pair.configure_default_state(np.concatenate([e0, de0]))
+        Ad, x0 = scipy.linalg.expm(A * Ts), np.concatenate([e0, de0])
         builder = DiagramBuilder()
-        source = builder.AddNamedSystem("start_offset", pair)
-        split = builder.AddNamedSystem("split_offset", Demultiplexer([8, 4]))
-        add_x = builder.AddNamedSystem("shaped_x_ref", Adder(2, 8))
-        add_a = builder.AddNamedSystem("shaped_a_ref", Adder(2, 4))
-        builder.Connect(source.get_output_port(), split.get_input_port())
-        builder.Connect(split.get_output_port(0), add_x.get_input_port(1))
-        builder.Connect(split.get_output_port(1), add_a.get_input_port(1))
-        builder.ExportInput(add_x.get_input_port(0), "x_ref")
-        builder.ExportInput(add_a.get_input_port(0), "a_ref")
-        builder.ExportOutput(add_x.get_output_port(), "x_ref")
-        builder.ExportOutput(add_a.get_output_port(), "a_ref")
+        for name_, C, n in (("shaped_x_ref", np.eye(8), 8), ("shaped_a_ref", A[4:], 4)):  # [E; E'], E''
+            pair = builder.AddNamedSystem(name_, LinearSystem(Ad, np.zeros((8, n)), C, np.eye(n), Ts))
+            pair.configure_default_state(x0)
+            port = name_[len("shaped_"):]
+            builder.ExportInput(pair.get_input_port(), port)
+            builder.ExportOutput(pair.get_output_port(), port)
         builder.BuildInto(self)
         self.set_name(name)
