@@ -104,8 +104,9 @@ def test_rerun_uses_the_cache_and_progress_lines(quick):
     out, proc = quick
     total = int(re.search(r"0/(\d+) runs already in the cache, (\d+) to run", proc.stdout).group(1))
     # 10 table runs per controller, 16 comparison runs, 6 rho x 3 robots, 2 x 8 x 3 random starts,
-    # the trade-off's 13 points x 5 cases + 13 noise-free twins (identical scenarios run once)
-    studies = 16 + 18 + 48 + 78
+    # the trade-off's 13 points x 5 cases + 13 noise-free twins (identical scenarios run once),
+    # 2 x 8 runs without the wrist motor (the fewer-inputs claim)
+    studies = 16 + 18 + 48 + 78 + 16
     assert 10 * len(VARIANTS) + studies - 6 <= total <= 10 * len(VARIANTS) + studies
     assert proc.stdout.count("] ") == total  # one progress line per finished run
     again = subprocess.run([sys.executable, "-m", "scara_drake", "reproduce", "--out", str(out), "--quick",
