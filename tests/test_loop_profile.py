@@ -91,4 +91,4 @@ def test_profile_rows_add_up_and_count_one_call_per_sample(controller):
     # plant, SceneGraph, sensor, command, 5 joint-stop primitives; filter,
     # controller, trajectory source, 2 gains, the estimate's Demultiplexer, the log's Multiplexer and sink
     # + the shaped start's 4 (offset source, its split, two adders) where the controller has one
-    assert r["leaf_systems"] == (21 if controller == "hinf" else 17)
+    assert r["leaf_systems"] == (19 if controller == "hinf" else 17)  # + the shaped start's 2

@@ -91,7 +91,7 @@ def test_bench_quick_reports_figures_and_ratios_of_the_same_run(tmp_path, cli_pr
     assert set(breakdown["loops"]) == {name for name, _ in LOOPS}
     for name, row in breakdown["loops"].items():  # the parts of one run add up to its total
         assert sum(row["us_per_sample"].values()) == pytest.approx(row["total_us_per_sample"])
-        assert row["leaf_systems"] == (21 if name == "H-inf + KF" else 17)  # + the shaped start's 4
+        assert row["leaf_systems"] == (19 if name == "H-inf + KF" else 17)  # + the shaped start's 2
     # the plant alone: plant, SceneGraph, sensor, effort limits, 5 stops; torque source, hold
     assert breakdown["plant_alone_leaf_systems"] == 11
     assert proc.out.startswith(f"machine: {results['machine']['cpu']}, ")
