@@ -163,3 +163,37 @@ def test_a_source_change_during_a_sweep_does_not_lose_results(tmp_path, monkeypa
     specs = [Run.of(Scenario(reference=r, duration_s=0.1)) for r in ("setpoint1", "setpoint2")]
     results = run_all(specs, cache=ResultCache(tmp_path))
     assert [r["spec"]["reference"] for r in results] == ["setpoint1", "setpoint2"]
+
+
+#: modules a run imports whose code decides no number of it (so no cached run goes stale when
+#: they change): errors, process set-up, file writing, number parsing and YAML shapes, the
+#: kernels' provider (the same machine code either way), the LCM link, the figures
+NOT_RESULT_CODE = {"base/errors.py", "base/interrupts.py", "base/io.py", "base/jit.py", "base/numbers.py",
+                   "base/release.py", "base/yamlshape.py", "kernels/compiled.py", "sim/lcm_interface.py",
+                   "sim/lcmtypes/__init__.py", "sim/plots.py", "sim/replay.py"}
+
+
+def test_the_cache_key_hashes_every_module_a_run_imports():
+    """The result code of the cache key (experiments._RESULT_CODE) covers every module that
+    simulate() imports, at any depth (the import graph of tests/test_layers.py), but those of
+    NOT_RESULT_CODE, and every controller and estimator (the registry loads them from strings).
+    Before, sim/loop_reference.py (the loop's reference and initial state) was not hashed."""
+    import fnmatch
+
+    from test_layers import PACKAGE_DIR, import_graph, package_modules
+
+    from scara_drake.studies import experiments
+
+    edges, modules = import_graph(), package_modules()
+    seen, todo = set(), ["sim.simulate"]
+    while todo:
+        name = todo.pop()
+        if name not in seen:
+            seen.add(name)
+            todo += [b for a, b in edges if a == name]
+    files = {modules[name].relative_to(PACKAGE_DIR).as_posix() for name in seen}
+    files |= {p.relative_to(PACKAGE_DIR).as_posix() for layer in ("control", "estimation")
+              for p in (PACKAGE_DIR / layer).glob("*.py")}
+    hashed = {f for f in files if any(fnmatch.fnmatch(f, pattern) for pattern in experiments._RESULT_CODE)}
+    assert files - NOT_RESULT_CODE == hashed, sorted(files - NOT_RESULT_CODE - hashed)
+    assert "sim/loop_reference.py" in hashed

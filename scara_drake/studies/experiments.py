@@ -24,16 +24,15 @@ from scara_drake.sim.faults import check_within
 from scara_drake.sim.scenario import Scenario, load_scenario
 from scara_drake.sim.simulate import SimulationResult, simulate
 
-#: the modules whose code decides a run's numbers (tables, plots, the CLI and the executor do not)
-_RESULT_CODE = ("robot/model.py", "robot/parameters.py", "robot/plant.py", "base/state.py", "control/riccati.py",
-                "robot/reference.py", "sim/scenario.py", "control/registry.py", "sim/station.py",
-                "sim/closed_loop.py", "sim/simulate.py", "sim/metrics.py", "sim/faults.py", "studies/experiments.py",
-                "control/tuning.py", "sim/attenuation.py", "sim/health.py", "kernels/dynamics.py",
-                "kernels/newton_kleinman.py", "kernels/hinf_filter.py", "kernels/laws.py", "sim/perturbations.py",
-                "planning/task_space.py", "control/baselines.py", "control/drake_idc.py",
-                "control/flatness_controller.py", "control/held_torque.py", "control/hinf_controller.py",
-                "estimation/hinf_kalman_filter.py", "sim/actuator.py", "sim/joint_limits.py",
-                "sim/reference_source.py", "sim/sensor.py", "sim/start_shaping.py", "sim/teleop_reference.py",
+#: the modules whose code decides a run's numbers (tables, plots, the CLI and the executor do not):
+#: whole layers where every module does (a controller or an estimator added there is hashed
+#: without being listed), else by name
+_RESULT_CODE = ("base/state.py", "kernels/dynamics.py", "kernels/newton_kleinman.py", "kernels/hinf_filter.py",
+                "kernels/laws.py", "robot/*.py", "planning/*.py", "control/*.py", "estimation/*.py",
+                "sim/scenario.py", "sim/faults.py", "sim/perturbations.py", "sim/station.py", "sim/sensor.py",
+                "sim/actuator.py", "sim/joint_limits.py", "sim/reference_source.py", "sim/start_shaping.py",
+                "sim/teleop_reference.py", "sim/loop_reference.py", "sim/closed_loop.py", "sim/simulate.py",
+                "sim/metrics.py", "sim/attenuation.py", "sim/health.py", "studies/experiments.py",
                 "data/*.json", "data/*.yaml", "models/*")
 
 _FINGERPRINT: dict = {}
