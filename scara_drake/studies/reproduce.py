@@ -221,21 +221,33 @@ PRINTED_LAW = "hinf-printed"
 REPRODUCE_OUTPUTS = ("tables", "figures", "REPRODUCTION.md")
 
 
+def table_readings(results, plan: Plan, number: int, variant: str) -> dict:
+    """Our readings of printed table ``number`` for ``variant``: {"": rows} (:func:`table_rows`),
+    or for an RMSE table {"whole run": rows, "second half": rows}: the printed values look like
+    post-transient errors, so both readings are shown beside them."""
+    _, _, kind, scale, _ = PAPER_TABLES[number]
+    if kind not in ("rmse", "rmse_m2"):
+        return {"": table_rows(results, plan, variant, kind, scale)}
+    second = "rmse_second_half" if kind == "rmse" else "rmse_m2_second_half"
+    return {"whole run": table_rows(results, plan, variant, kind, scale),
+            "second half": table_rows(results, plan, variant, second, scale)}
+
+
 def _paper_table(results, plan, tables_dir, number, variant, reference_dir, stem_prefix=""):
     """{number: markdown, number + 0.5: the 2nd-half reading} of one paper table for ``variant``."""
-    fname, _, kind, scale, caption = PAPER_TABLES[number]
+    fname, _, kind, _, caption = PAPER_TABLES[number]
     paper = read_paper_table(fname, reference_dir)
     stem = stem_prefix + Path(fname).stem.replace("paper_", "")
     who = f" - {variant}" if stem_prefix else ""
     row_title = "m2 change %" if kind == "rmse_m2" else "test"
+    readings = list(table_readings(results, plan, number, variant).values())
     out = {number: write_table(tables_dir, stem, f"Table {ROMAN[number]}{who}: {caption} (ours / paper (ratio))",
-                               table_rows(results, plan, variant, kind, scale), paper, row_title)}
-    if kind in ("rmse", "rmse_m2"):  # the printed values look like post-transient errors: show that reading too
-        second = "rmse_second_half" if kind == "rmse" else "rmse_m2_second_half"
+                               readings[0], paper, row_title)}
+    if len(readings) > 1:
         out[number + 0.5] = write_table(
             tables_dir, stem + "_second_half",
             f"Table {ROMAN[number]}{who}, our RMSE over the second half of each run (ours / paper (ratio))",
-            table_rows(results, plan, variant, second, scale), paper, row_title)
+            readings[1], paper, row_title)
     return out
 
 
@@ -298,23 +310,20 @@ def _moves(rows: dict) -> tuple[float, float] | None:
     return (min(moves), max(moves)) if moves else None
 
 
-def agreement(results, plan: Plan, reference_dir=None) -> list[dict]:
-    """Per printed table of a reproduced controller: how ours compare with the paper's cells
-    (the median of ours / printed, the share within :data:`AGREE_FACTOR`; for RMSE tables also
-    our second-half reading), the trend of the m2 tables (how far their cells move from 0 to the
-    largest change) and the energy shares' ranges per actuator. Every number from the runs and
-    the packaged CSVs."""
+def agreement(results, plan: Plan, reference_dir=None) -> dict:
+    """{"factor", "trend_rule", "tables"}: the rules (:data:`AGREE_FACTOR`, :data:`TREND_FACTOR`,
+    :data:`TREND_POINTS`) and per printed table of a reproduced controller how ours compare
+    with the paper's cells (the median of ours / printed, the share within the factor, for each
+    of :func:`table_readings`), the trend of the m2 tables (how far their cells move from 0 to
+    the largest change) and the energy shares' ranges per actuator. Every number from the runs
+    and the packaged CSVs."""
     out = []
-    for number, (fname, variant, kind, scale, caption) in PAPER_TABLES.items():
+    for number, (fname, variant, kind, _, caption) in PAPER_TABLES.items():
         paper = read_paper_table(fname, reference_dir)
         if variant not in plan.variants or not paper:
             continue
-        readings = {"whole run" if kind.startswith("rmse") else "": table_rows(results, plan, variant, kind, scale)}
-        if kind in ("rmse", "rmse_m2"):
-            second = "rmse_second_half" if kind == "rmse" else "rmse_m2_second_half"
-            readings["second half"] = table_rows(results, plan, variant, second, scale)
-        row = {"table": ROMAN[number], "variant": variant, "kind": kind, "caption": caption, "readings": {},
-               "factor": AGREE_FACTOR, "trend_rule": (TREND_FACTOR, TREND_POINTS)}
+        readings = table_readings(results, plan, number, variant)
+        row = {"table": ROMAN[number], "variant": variant, "kind": kind, "caption": caption, "readings": {}}
         for name, rows in readings.items():
             ratios = _cells(rows, paper)
             if ratios:
@@ -334,7 +343,7 @@ def agreement(results, plan: Plan, reference_dir=None) -> list[dict]:
                                  (min(r[c] for r in ours.values()), max(r[c] for r in ours.values())) if ours else None)
                              for c in next(iter(paper.values()))}
         out.append(row)
-    return out
+    return {"factor": AGREE_FACTOR, "trend_rule": (TREND_FACTOR, TREND_POINTS), "tables": out}
 
 
 def _max_or_unsettled(rows):

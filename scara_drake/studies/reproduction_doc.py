@@ -134,15 +134,17 @@ def _span(pair, percent=True) -> str:
     return f"{lo:.1%}-{hi:.1%}" if percent else f"{lo:.3g}-{hi:.3g} %"
 
 
-def agreement_lines(rows, noise_std: float) -> list[str]:
+def agreement_lines(agreement, noise_std: float) -> list[str]:
     """The agreement summary: one line per printed table (``reproduce.agreement``)."""
+    rows = (agreement or {}).get("tables")
     if not rows:
         return []
+    factor, (trend_factor, trend_points) = agreement["factor"], agreement["trend_rule"]
     lines = ["## Agreement with the printed tables, in one line each", "",
              f"Ours and the paper's agree on a table when the median of ours / printed over its cells is within "
-             f"{rows[0]['factor']:g}x either way, and an m2 table's trend when our largest move from 0 to the "
-             f"largest change is at most {rows[0]['trend_rule'][0]:g}x the printed one plus "
-             f"{100 * rows[0]['trend_rule'][1]:g} points (both fixed in scara_drake/studies/reproduce.py "
+             f"{factor:g}x either way, and an m2 table's trend when our largest move from 0 to the "
+             f"largest change is at most {trend_factor:g}x the printed one plus "
+             f"{100 * trend_points:g} points (both fixed in scara_drake/studies/reproduce.py "
              "before the runs). Every number below comes from the runs and the packaged CSVs of the paper's "
              "tables.", ""]
     for r in rows:
@@ -156,7 +158,7 @@ def agreement_lines(rows, noise_std: float) -> list[str]:
             shares=", ".join(f"{c} {_span(p, False)} against {_span(o, False)}" for c, (p, o) in
                              r.get("shares", {}).items()))
         lines.append(f"* **Table {r['table']}** ({r['variant']}, {r['caption']}): **{verdict}**; "
-                     + "; ".join(_reading(n, x, r["factor"]) for n, x in readings.items()) + f". Why: {why}.")
+                     + "; ".join(_reading(n, x, factor) for n, x in readings.items()) + f". Why: {why}.")
     lines.append("")
     return lines
 
