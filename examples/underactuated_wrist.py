@@ -39,9 +39,9 @@ import numpy as np
 
 from scara_drake.base.state import STATE_NAMES
 from scara_drake.sim.simulate import simulate
+from scara_drake.studies.claims import TRACKED_WITHOUT_X7 as ALL_BUT_X7  # the fewer-inputs claim's runs
+from scara_drake.studies.claims import WRIST_MOTOR_REMOVED
 
-WRIST_MOTOR_REMOVED = (True, True, True, False)
-ALL_BUT_X7 = (True,) * 6 + (False, True)
 ARM_ONLY = (True,) * 6 + (False, False)
 
 
