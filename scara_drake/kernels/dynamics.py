@@ -272,6 +272,16 @@ def all_finite(A):
 
 
 @njit
+def symmetrize_into(M, out):
+    """out = (M + M^T) / 2 (``out`` may be ``M``: each pair is read before it is written)."""
+    n = M.shape[0]
+    for i in range(n):
+        out[i, i] = M[i, i]
+        for j in range(i + 1, n):
+            out[i, j] = out[j, i] = 0.5 * (M[i, j] + M[j, i])
+
+
+@njit
 def lu_solve_into(A, B):
     """X with A X = B, in place (A becomes its LU factors, B the solution), by Gaussian
     elimination with partial pivoting as LAPACK's getrf/getrs, without numba's call overhead

@@ -39,6 +39,7 @@ from scara_drake.kernels.dynamics import (
     mm,
     plausible,
     rk4_step,
+    symmetrize_into,
 )
 
 N_DIST = 4
@@ -430,9 +431,7 @@ def step(cfg, mem, y, u, out):
                     if k != P4:
                         K[t0 + k] = 0.0
         z = zp + K @ nu_u
-        for i in range(n):  # P = (P + P^T) / 2, in place (P is this step's)
-            for j in range(i + 1, n):
-                P[i, j] = P[j, i] = 0.5 * (P[i, j] + P[j, i])
+        symmetrize_into(P, P)  # in place: P is this step's
         if npar and not reset:  # bounds and plausibility, else the prior's theta
             tc = np.minimum(np.maximum(z[t0:t0 + 9], lo), hi)
             if np.isnan(tc[0]) or np.isnan(tc[1]) or np.isnan(tc[2]) or np.isnan(tc[4]):

@@ -24,7 +24,7 @@ from __future__ import annotations
 import numpy as np
 
 from scara_drake.base.jit import njit
-from scara_drake.kernels.dynamics import accelerations, inverse_dynamics, jacobians, mass_matrix, mm
+from scara_drake.kernels.dynamics import accelerations, all_finite, inverse_dynamics, jacobians, mass_matrix, mm
 from scara_drake.kernels.newton_kleinman import ACCEPTED, FALLBACK, riccati_warm
 
 #: hinf_solve's verdict beside newton_kleinman's ACCEPTED, VALIDATE, FALLBACK
@@ -219,7 +219,7 @@ def _hinf_solve(cfg, x_hat, x_ref, a_ref, theta, d_hat, u, mem, scratch):
             A[a, b] = A8[tracked[a], tracked[b]]
         for b in range(m):
             B[a, b] = B8[tracked[a], actuated[b]]
-    if not (cfg[8] != 0.0 and np.any(P != 0.0) and np.all(np.isfinite(P))):
+    if not (cfg[8] != 0.0 and np.any(P != 0.0) and all_finite(P)):
         return FALLBACK
     Pn = scratch[n * n + n * m:2 * n * n + n * m].reshape((n, n))
     Kn = np.empty((m, n))

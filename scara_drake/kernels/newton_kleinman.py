@@ -16,7 +16,7 @@ objects, float64 arrays in and out.
 import numpy as np
 
 from scara_drake.base.jit import njit
-from scara_drake.kernels.dynamics import cholesky_into, lu_solve_into, mm
+from scara_drake.kernels.dynamics import all_finite, cholesky_into, lu_solve_into, mm, symmetrize_into
 
 #: riccati_warm's verdicts
 ACCEPTED, VALIDATE, FALLBACK = 0, 1, 2
@@ -138,9 +138,7 @@ def newton_kleinman(A, S, Q, Q_norm, P0, tol, max_iter):
         for b in range(count):
             if not _lyapunov_into(F, C, X, order[start[b]:start[b + 1]]):
                 return P, False, it, False
-        for i in range(n):
-            for j in range(n):
-                P[i, j] = 0.5 * (X[i, j] + X[j, i])
+        symmetrize_into(X, P)
         PSP = mm(mm(P, S), P)
         AtP = mm(A.T, P)
         r = 0.0
@@ -158,9 +156,7 @@ def _positive_definite(M):
     """The Cholesky factorization of (M + M^T) / 2 exists."""
     n = M.shape[0]
     Ms, L = np.empty((n, n)), np.empty((n, n))
-    for i in range(n):
-        for j in range(n):
-            Ms[i, j] = 0.5 * (M[i, j] + M[j, i])
+    symmetrize_into(M, Ms)
     return cholesky_into(Ms, L)
 
 
@@ -186,6 +182,6 @@ def riccati_warm(A, B, Rinv, LLt_rho2, Q, P_guess, settings, P, K):
     settings[4] = iterations
     P[:, :] = Pn
     K[:, :] = mm(Rinv, mm(B.T, Pn))
-    if not (ok and converged and np.all(np.isfinite(Pn))) or not certified(A, B, K, Pn):
+    if not (ok and converged and all_finite(Pn)) or not certified(A, B, K, Pn):
         return FALLBACK
     return ACCEPTED if np.max(np.abs(Pn - P_guess)) <= 0.1 * np.max(np.abs(Pn)) else VALIDATE
