@@ -260,16 +260,6 @@ def add_loggers(builder, Ts: float, ports: dict) -> dict:
 FREEZE_AFTER = 20
 
 
-def estimator_disturbance(scenario: Scenario) -> str:
-    """The scenario's ``estimator.disturbance``, or its controller's default (the registry)."""
-    return estimator_setting(scenario, "disturbance")
-
-
-def estimator_kind(scenario: Scenario) -> str:
-    """The scenario's ``estimator.kind``, or its controller's default (the registry)."""
-    return estimator_setting(scenario, "kind")
-
-
 #: the estimator fields whose None means "the controller's default" (the registry), with the
 #: default of a controller that names none
 ESTIMATOR_DEFAULTS = {"kind": "hinf-kf", "disturbance": "none", "force_model": "random-walk", "noise": "stated",
