@@ -95,66 +95,95 @@ def bias(q, v, th, g):
 
 
 @njit
+def inverse_dynamics_into(q, v, a, th, g, tau):
+    """tau = M(q) a + C(q, v) + G + d~(v) (4), eq. (1) solved for the torque, into ``tau``
+    (which may be ``a``): h of :func:`bias` plus the rows of :func:`mass_matrix` by element,
+    its zeros skipped (the same sums: a zero term adds exactly 0), no temporary."""
+    p1, p2, p3, p4, p5 = th[0], th[1], th[2], th[3], th[4]
+    c2, s2 = math.cos(q[1]), math.sin(q[1])
+    m11, m12 = p1 + p2 * c2, p3 + 0.5 * p2 * c2
+    a1, a2, a3, a4 = a[0], a[1], a[2], a[3]
+    tau[0] = (-p2 * s2 * (v[0] * v[1] + 0.5 * v[1] * v[1]) + th[5] * v[0]) + ((m11 * a1 + m12 * a2) + -p5 * a4)
+    tau[1] = (0.5 * p2 * s2 * v[0] * v[0] + th[6] * v[1]) + ((m12 * a1 + p3 * a2) + -p5 * a4)
+    tau[2] = (p4 * g + th[7] * v[2]) + p4 * a3
+    tau[3] = th[8] * v[3] + ((-p5 * a1 + -p5 * a2) + p5 * a4)
+
+
+@njit
 def inverse_dynamics(q, v, a, th, g):
     """tau = M(q) a + C(q, v) + G + d~(v) (4), eq. (1) solved for the torque."""
-    M, tau = mass_matrix(q, th), bias(q, v, th, g)
-    for i in range(4):
-        tau[i] += M[i, 0] * a[0] + M[i, 1] * a[1] + M[i, 2] * a[2] + M[i, 3] * a[3]
+    tau = np.empty(4)
+    inverse_dynamics_into(q, v, a, th, g, tau)
     return tau
 
 
 @njit
-def accelerations(x, force, th, g):
-    """q'' = M^-1 (force - h) (4) at the state x (8), eq. (8); ``force`` is the generalized
-    force the joints feel (the torque plus any disturbance)."""
-    p2, s2 = th[1], math.sin(x[2])
-    i11, i12, i14, i22, i24, i44 = minv_block(math.cos(x[2]), th)
-    # force - h (bias), by element: no temporaries, and M^-1's zeros skipped
-    r1 = force[0] - (-p2 * s2 * (x[1] * x[3] + 0.5 * x[3] * x[3]) + th[5] * x[1])
-    r2 = force[1] - (0.5 * p2 * s2 * x[1] * x[1] + th[6] * x[3])
-    r4 = force[3] - th[8] * x[7]
-    a = np.empty(4)
+def accelerations_into(q2, v, force, th, g, a):
+    """q'' = M^-1 (force - h) (4) into ``a`` at q2 and the velocities v (4), eq. (8); ``force``
+    is the generalized force the joints feel (the torque plus any disturbance). By element:
+    no temporaries, and M^-1's zeros skipped."""
+    p2, s2 = th[1], math.sin(q2)
+    i11, i12, i14, i22, i24, i44 = minv_block(math.cos(q2), th)
+    r1 = force[0] - (-p2 * s2 * (v[0] * v[1] + 0.5 * v[1] * v[1]) + th[5] * v[0])
+    r2 = force[1] - (0.5 * p2 * s2 * v[0] * v[0] + th[6] * v[1])
+    r4 = force[3] - th[8] * v[3]
     a[0] = i11 * r1 + i12 * r2 + i14 * r4
     a[1] = i12 * r1 + i22 * r2 + i24 * r4
-    a[2] = (1.0 / th[3]) * (force[2] - (th[3] * g + th[7] * x[5]))
+    a[2] = (1.0 / th[3]) * (force[2] - (th[3] * g + th[7] * v[2]))
     a[3] = i14 * r1 + i24 * r2 + i44 * r4
+
+
+@njit
+def accelerations(x, force, th, g):
+    """q'' = M^-1 (force - h) (4) at the state x (8, the paper's order), eq. (8)."""
+    a = np.empty(4)
+    accelerations_into(x[2], x[1::2], force, th, g, a)
     return a
 
 
 @njit
-def xdot(x, force, th, g):
-    """x' = f(x) + g(x) force (8), eq. (12)-(13): the velocities, then the accelerations."""
-    a = accelerations(x, force, th, g)
-    out = np.empty(8)
+def xdot_into(x, force, th, g, out):
+    """x' = f(x) + g(x) force (8) into ``out``, eq. (12)-(13): the velocities, then the
+    accelerations (:func:`accelerations_into` into out's odd entries)."""
     for i in range(4):
         out[2 * i] = x[2 * i + 1]
-        out[2 * i + 1] = a[i]
+    accelerations_into(x[2], x[1::2], force, th, g, out[1::2])
+
+
+@njit
+def xdot(x, force, th, g):
+    """x' = f(x) + g(x) force (8), eq. (12)-(13)."""
+    out = np.empty(8)
+    xdot_into(x, force, th, g, out)
     return out
 
 
 @njit
 def rk4_step(x, force, th, g, h):
-    """x after one classical Runge-Kutta step of length h of eq. (13), ``force`` held."""
-    xt, out = np.empty(8), np.empty(8)  # the stages' states (no temporaries: same arithmetic)
-    k1 = xdot(x, force, th, g)
+    """x after one classical Runge-Kutta step of length h of eq. (13), ``force`` held (the
+    stages in one scratch array: the filter runs it every sample)."""
+    k = np.empty((5, 8))  # k1..k4, then the stages' state
+    xt, out = k[4], np.empty(8)
+    xdot_into(x, force, th, g, k[0])
     for i in range(8):
-        xt[i] = x[i] + 0.5 * h * k1[i]
-    k2 = xdot(xt, force, th, g)
+        xt[i] = x[i] + 0.5 * h * k[0, i]
+    xdot_into(xt, force, th, g, k[1])
     for i in range(8):
-        xt[i] = x[i] + 0.5 * h * k2[i]
-    k3 = xdot(xt, force, th, g)
+        xt[i] = x[i] + 0.5 * h * k[1, i]
+    xdot_into(xt, force, th, g, k[2])
     for i in range(8):
-        xt[i] = x[i] + h * k3[i]
-    k4 = xdot(xt, force, th, g)
+        xt[i] = x[i] + h * k[2, i]
+    xdot_into(xt, force, th, g, k[3])
     for i in range(8):
-        out[i] = x[i] + (h / 6.0) * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+        out[i] = x[i] + (h / 6.0) * (k[0, i] + 2.0 * k[1, i] + 2.0 * k[2, i] + k[3, i])
     return out
 
 
 # ----------------------------------------------------------------------- eq. (16)-(70)
 @njit
-def jacobians(x, force, th, g):
-    """(A (8, 8), B (8, 4)) = (d/dx [f + g force], g(x)) at (x, force), eq. (16)-(17).
+def jacobians_into(x, force, th, g, A, B):
+    """A (8, 8) = d/dx [f + g force] and B (8, 4) = g(x) at (x, force), eq. (16)-(17), into
+    A and B (views of a larger matrix allowed), whose zeros they must already hold.
 
     Only q2 enters M and only q2 and the velocities enter C, so with q'' = M^-1 (force - h):
 
@@ -165,18 +194,17 @@ def jacobians(x, force, th, g):
     q2, v1, v2 = x[2], x[1], x[3]
     p2, s2, c2 = th[1], math.sin(q2), math.cos(q2)
     Mi = _minv4(c2, th)
-    a = accelerations(x, force, th, g)
+    w = np.zeros((5, 4))  # q'' (row 0), then dh/dv
+    a, dh_dv = w[0], w[1:]
+    accelerations_into(q2, x[1::2], force, th, g, a)
     cv = v1 * v2 + 0.5 * v2 * v2
     w0 = -p2 * s2 * (a[0] + 0.5 * a[1]) - p2 * c2 * cv  # dM/dq2 q'' + dh/dq2 (rows 1, 2; 0 below)
     w1 = -0.5 * p2 * s2 * a[0] + 0.5 * p2 * c2 * v1 * v1
-    dh_dv = np.zeros((4, 4))
     dh_dv[0, 0] = -p2 * s2 * v2
     dh_dv[0, 1] = -p2 * s2 * (v1 + v2)
     dh_dv[1, 0] = p2 * s2 * v1
     for i in range(4):
         dh_dv[i, i] += th[5 + i]
-    A = np.zeros((8, 8))
-    B = np.zeros((8, 4))
     for i in range(4):  # d q''/d q2 = -M^-1 w, d q''/d v = -M^-1 dh/dv
         A[2 * i, 2 * i + 1] = 1.0
         A[2 * i + 1, 2] = -(Mi[i, 0] * w0 + Mi[i, 1] * w1)
@@ -186,6 +214,13 @@ def jacobians(x, force, th, g):
                 s += Mi[i, k] * dh_dv[k, j]
             A[2 * i + 1, 2 * j + 1] = -s
             B[2 * i + 1, j] = Mi[i, j]
+
+
+@njit
+def jacobians(x, force, th, g):
+    """(A (8, 8), B (8, 4)) = (d/dx [f + g force], g(x)) at (x, force): :func:`jacobians_into`."""
+    A, B = np.zeros((8, 8)), np.zeros((8, 4))
+    jacobians_into(x, force, th, g, A, B)
     return A, B
 
 

@@ -34,7 +34,7 @@ from scara_drake.kernels.dynamics import (
     accelerations_theta_jacobian,
     all_finite,
     cholesky_into,
-    jacobians,
+    jacobians_into,
     lu_solve_into,
     mm,
     plausible,
@@ -119,14 +119,14 @@ def _jacobian(z, force, th, g, n, nd, irw, npar, t0):
     """F = dz'/dz (n, n) at z: the physical block (eq. 16), the d columns g(x), d' = dd with
     ``irw``, the theta columns -M^-1 Y(q, v, q'')."""
     x = z[:8]
-    A, B = jacobians(x, force, th, g)
     F = np.zeros((n, n))
-    F[:8, :8] = A
-    if nd:
-        F[:8, 8:12] = B
+    if nd:  # A and B straight into their blocks of F
+        jacobians_into(x, force, th, g, F[:8, :8], F[:8, 8:12])
         if irw:
             for j in range(4):
                 F[8 + j, 12 + j] = 1.0
+    else:
+        jacobians_into(x, force, th, g, F[:8, :8], np.zeros((8, 4)))
     if npar:
         J = accelerations_theta_jacobian(x, force, th, g)
         for i in range(4):
@@ -258,12 +258,18 @@ def step(cfg, mem, y, u, out):
     counters, grun, blind = mem[c0:c0 + 10], mem[c0 + 10:c0 + 14], mem[c0 + 14]
     frun, y_last = mem[c0 + 15:c0 + 19], mem[c0 + 19:c0 + 23]
     a0 = c0 + 23
-    lam, adapt_m, s2 = mem[a0:a0 + 4].copy(), mem[a0 + 4:a0 + 8].copy(), mem[a0 + 8:a0 + 12].copy()
-    Rv, R_count, y_hist = mem[a0 + 12:a0 + 16].copy(), mem[a0 + 16:a0 + 20].copy(), mem[a0 + 20:a0 + 32]
+    # the adaptive parts' memory is updated where it will be stored (out: no copies)
+    out[a0:a0 + 20] = mem[a0:a0 + 20]
+    lam, adapt_m, s2, Rv, R_count = (out[a0:a0 + 4], out[a0 + 4:a0 + 8], out[a0 + 8:a0 + 12], out[a0 + 12:a0 + 16],
+                                     out[a0 + 16:a0 + 20])
+    y_hist = mem[a0 + 20:a0 + 32]
     first = counters[0] == 0.0
 
-    frun_new = np.zeros(4)
-    frozen = np.zeros(4, np.bool_)
+    # the per-channel scratch in two allocations: runs, innovations, history, lambda before
+    scratch = np.zeros(24)
+    frun_new, nu, hist_new, lam_prev = scratch[0:4], scratch[4:8], scratch[8:20], scratch[20:24]
+    flags = np.zeros((4, 4), np.bool_)
+    frozen, fin, use, gated = flags[0], flags[1], flags[2], flags[3]
     for c in range(4):
         if np.isfinite(y[c]) and y[c] == y_last[c]:
             frun_new[c] = frun[c] + 1.0
@@ -287,27 +293,34 @@ def step(cfg, mem, y, u, out):
         # P^- = Phi P Phi^T (+ Qn), Phi = I + D: F is zero below row r (the random walks), so is
         # D, and Phi P Phi^T = P + D P + (D P)^T + D P D^T (P symmetric) needs r-row products only
         r = 12 if irw else 8
-        D = FT[:r] + 0.5 * (np.ascontiguousarray(FT[:r, :r]) @ FT[:r])
-        DP = D @ P_last
+        D = mm(FT[:r, :r], FT[:r])  # the products by mm: F's zeros skipped, no BLAS dispatch
+        for i in range(r):
+            for j in range(n):
+                D[i, j] = FT[i, j] + 0.5 * D[i, j]
+        DP = mm(D, P_last)
+        DPDt = mm(DP, D.T)
         Pp = P_last.copy()
-        Pp[:r] += DP
-        Pp[:, :r] += DP.T
-        Pp[:r, :r] += DP @ D.T
+        for i in range(r):
+            for j in range(n):
+                Pp[i, j] += DP[i, j]
+        for i in range(n):
+            for j in range(r):
+                Pp[i, j] += DP[j, i]
+        for i in range(r):
+            for j in range(r):
+                Pp[i, j] += DPDt[i, j]
         zp = z_last.copy()
         zp[:8] = rk4_step(z_last[:8].copy(), force, th, g, Ts)
         if irw:
             zp[8:12] = z_last[8:12] + Ts * z_last[12:16]
 
     # ---- the screen's first part: finite and not frozen
-    fin = np.zeros(4, np.bool_)
-    nu = np.zeros(4)
     for c in range(4):
         fin[c] = np.isfinite(y[c]) and not frozen[c]
         if fin[c]:
             nu[c] = y[c] - zp[2 * c]
 
     # ---- the noise variance, online (before the gate, which uses it)
-    hist_new = np.empty(12)
     for c in range(4):
         if adapt_R and fin[c] and np.isfinite(y_hist[c]) and np.isfinite(y_hist[4 + c]) \
                 and np.isfinite(y_hist[8 + c]):
@@ -324,7 +337,7 @@ def step(cfg, mem, y, u, out):
             R[c, c] = Rv[c]
 
     # ---- the force intensity (from this sample's innovation, before its noise is chosen)
-    lam_prev = lam.copy()
+    lam_prev[:] = lam
     if adapt:
         for c in range(4):
             z2 = 0.0
@@ -354,7 +367,6 @@ def step(cfg, mem, y, u, out):
                 _window_noise(Pp, qj, rise, window, irw)
 
     # ---- the gate (or resync)
-    use, gated = np.zeros(4, np.bool_), np.zeros(4, np.bool_)
     resync = False
     for c in range(4):
         if fin[c]:
@@ -369,9 +381,15 @@ def step(cfg, mem, y, u, out):
                 excess = max(min(nu[c] ** 2, 9.0 * scale) / kappa_g - S_c, 0.0)
                 s2[c] += gate_rate * (excess - s2[c])
         use[c] = fin[c] and not gated[c]
-    ch = np.array([c for c in range(4) if use[c]], np.int64)
-    m = ch.shape[0]
-    rows = 2 * ch
+    m = 0
+    for c in range(4):
+        m += 1 if use[c] else 0
+    ch, rows = np.empty(m, np.int64), np.empty(m, np.int64)  # the channels used and their rows of z
+    m = 0
+    for c in range(4):
+        if use[c]:
+            ch[m], rows[m] = c, 2 * c
+            m += 1
     S = np.empty((m, m))                                                     # S = C P^- C^T + R
     for a in range(m):
         for b in range(m):
@@ -468,12 +486,7 @@ def step(cfg, mem, y, u, out):
         out[c0 + 15 + c] = frun_new[c]
         out[c0 + 19 + c] = y[c]
     out[c0 + 14] = blind + 1.0 if m == 0 else 0.0
-    out[a0:a0 + 4] = lam
-    out[a0 + 4:a0 + 8] = adapt_m
-    out[a0 + 8:a0 + 12] = s2
-    out[a0 + 12:a0 + 16] = Rv
-    out[a0 + 16:a0 + 20] = R_count
-    out[a0 + 20:a0 + 32] = hist_new
+    out[a0 + 20:a0 + 32] = hist_new  # lam, adapt_m, s2, Rv, R_count: updated in place above
     msize = a0 + 32
     if npar:
         out[msize:msize + 9] = garrote(z[t0:t0 + 9], P, t0, th_nom, k_sig)

@@ -24,7 +24,16 @@ from __future__ import annotations
 import numpy as np
 
 from scara_drake.base.jit import njit
-from scara_drake.kernels.dynamics import accelerations, all_finite, inverse_dynamics, jacobians, mass_matrix, mm
+from scara_drake.kernels.dynamics import (
+    accelerations,
+    accelerations_into,
+    all_finite,
+    inverse_dynamics,
+    inverse_dynamics_into,
+    jacobians,
+    mass_matrix,
+    mm,
+)
 from scara_drake.kernels.newton_kleinman import ACCEPTED, FALLBACK, riccati_warm
 
 #: hinf_solve's verdict beside newton_kleinman's ACCEPTED, VALIDATE, FALLBACK
@@ -49,22 +58,33 @@ def paper_order(x_qv):
 @njit
 def guard(un, Vn, u_lim, actuated, a_ref, u, V, mem):
     """The end of every update, in place: the law's torque ``un`` (4, d_hat already taken
-    off) with the absent actuators at 0; a non-finite torque becomes the held one ``u`` (or 0)
-    and is counted; the clamp to +-u_lim is counted; a non-finite V keeps the last. Writes u,
-    V and mem[0:4] = a_ref (the next update's a_prev)."""
-    cmd = np.where(actuated != 0.0, un, 0.0)
-    if not np.all(np.isfinite(cmd)):
+    off; overwritten) with the absent actuators at 0; a non-finite torque becomes the held
+    one ``u`` (or 0) and is counted; the clamp to +-u_lim is counted; a non-finite V keeps the
+    last. Writes u, V and mem[0:4] = a_ref (the next update's a_prev). By element: no
+    temporaries (it runs in every update of every controller)."""
+    finite = True
+    for i in range(4):
+        if actuated[i] == 0.0:
+            un[i] = 0.0
+        finite = finite and np.isfinite(un[i])
+    if not finite:
         mem[NONFINITE] += 1.0
-        cmd = u.copy() if np.all(np.isfinite(u)) else np.zeros(4)
-    clipped = np.minimum(np.maximum(cmd, -u_lim), u_lim)
-    if np.any(clipped != cmd):
+        held = np.isfinite(u[0]) and np.isfinite(u[1]) and np.isfinite(u[2]) and np.isfinite(u[3])
+        for i in range(4):
+            un[i] = u[i] if held else 0.0
+    saturated = False
+    for i in range(4):
+        clipped = min(max(un[i], -u_lim[i]), u_lim[i])
+        saturated = saturated or clipped != un[i]
+        u[i] = clipped
+    if saturated:
         mem[SATURATED] += 1.0
-    u[:] = clipped
     if np.isfinite(Vn):
         V[0] = Vn
     elif not np.isfinite(V[0]):
         V[0] = 0.0
-    mem[0:4] = a_ref
+    for i in range(4):
+        mem[i] = a_ref[i]
 
 
 @njit
@@ -126,22 +146,37 @@ def feedforward(x_ref, a_ref, a_prev, th, g, Ts, at_midpoint):
 
 # ----------------------------------------------------------------------- computed torque, flatness
 @njit
+def _acceleration_law_into(cfg, w, theta):
+    """The law on the scratch ``w`` (24: q, v, q_d, v_d, a, then the torque out): writes
+    u = M(q) a_cmd + C + G + d~ at ``theta`` into w[20:24] and returns V (see
+    :func:`acceleration_law`). By element: no temporaries."""
+    g1, g2 = cfg[4:8], cfg[8:12]
+    q, v, qd, vd, a, cmd = w[0:4], w[4:8], w[8:12], w[12:16], w[16:20], w[20:24]
+    sq, sdq = 0.0, 0.0  # the two sums of V, each in the order of the joints
+    for i in range(4):
+        e, de = q[i] - qd[i], v[i] - vd[i]
+        if cfg[0] == COMPUTED_TORQUE:
+            cmd[i] = a[i] - g2[i] * de - g1[i] * e
+            sq, sdq = sq + de * de, sdq + e * (g1[i] * e)
+        else:
+            e58 = v[i] - (vd[i] - g1[i] * e)
+            cmd[i] = (a[i] - g1[i] * de) - g2[i] * e58
+            sq, sdq = sq + e * e, sdq + e58 * e58
+    inverse_dynamics_into(q, v, cmd, theta, cfg[2], cmd)
+    return 0.5 * (sq + sdq)
+
+
+@njit
 def acceleration_law(cfg, x, x_d, a, theta):
     """(u, V) of computed torque (a_cmd = a - Kd e' - Kp e; V = 1/2 (e'^T e' + e^T Kp e)) or
     the flatness controller (eq. 114-115 corrected: a_cmd = z58_d' - K2 (v - z58_d),
     z58_d = v_d - K1 e, z58_d' = a - K1 e'; V = eq. 120): u = M(q) a_cmd + C + G + d~ at
     ``theta``. cfg = [law, Ts, g, midpoint, gain1 (4), gain2 (4), u_limit (4), actuated (4)]."""
-    g1, g2 = cfg[4:8], cfg[8:12]
-    q, v = x[0::2].copy(), x[1::2].copy()
-    e, de = q - x_d[0::2], v - x_d[1::2]
-    if cfg[0] == COMPUTED_TORQUE:
-        cmd = a - g2 * de - g1 * e
-        V = 0.5 * (de @ de + e @ (g1 * e))
-    else:
-        e58 = v - (x_d[1::2] - g1 * e)
-        cmd = (a - g1 * de) - g2 * e58
-        V = 0.5 * (e @ e + e58 @ e58)
-    return inverse_dynamics(q, v, cmd, theta, cfg[2]), V
+    w = np.empty(24)
+    for i in range(4):
+        w[i], w[4 + i], w[8 + i], w[12 + i], w[16 + i] = x[2 * i], x[2 * i + 1], x_d[2 * i], x_d[2 * i + 1], a[i]
+    V = _acceleration_law_into(cfg, w, theta)
+    return w[20:24].copy(), V
 
 
 @njit
@@ -155,16 +190,33 @@ def acceleration_law_into(cfg, x, x_d, a, theta, out):
 @njit
 def acceleration_law_step(cfg, x_hat_qv, x_ref_qv, a_ref, theta, d_hat, u, V, mem):
     """One update of :func:`acceleration_law` (x_hat, x_ref in [q; v]): from the second update
-    on at the midpoint of the hold interval (the model at ``theta``), then u - d_hat and
-    :func:`guard`."""
-    x_hat, x_ref = paper_order(x_hat_qv), paper_order(x_ref_qv)
+    on at the midpoint of the hold interval (:func:`midpoint`: the model at ``theta``), then
+    u - d_hat and :func:`guard`. The same arithmetic as those, by element in one scratch
+    vector: every update of computed torque and flatness runs it (the array form allocated
+    ~30 temporaries, half its time)."""
     mem[UPDATES] += 1.0
+    w = np.empty(28)  # q, v, q_d, v_d, a, the torque, then the force u + d_hat
     if cfg[3] != 0.0 and mem[UPDATES] != 1.0:
-        x, x_d, a = midpoint(x_hat, x_ref, a_ref, mem[0:4].copy(), u + d_hat, theta, cfg[2], cfg[1])
+        h = 0.5 * cfg[1]
+        force, acc = w[24:28], w[20:24]
+        for i in range(4):
+            force[i] = u[i] + d_hat[i]
+        accelerations_into(x_hat_qv[1], x_hat_qv[4:8], force, theta, cfg[2], acc)
+        for i in range(4):  # midpoint(): x_hat + h x'; reference_ahead(): the reference h ahead
+            w[i] = x_hat_qv[i] + h * x_hat_qv[4 + i]
+            w[4 + i] = x_hat_qv[4 + i] + h * acc[i]
+            w[8 + i] = x_ref_qv[i] + h * x_ref_qv[4 + i] + 0.5 * h * h * a_ref[i]
+            w[12 + i] = x_ref_qv[4 + i] + h * a_ref[i]
+            w[16 + i] = a_ref[i] + 0.5 * (a_ref[i] - mem[i])
     else:
-        x, x_d, a = x_hat.copy(), x_ref.copy(), a_ref.copy()
-    un, Vn = acceleration_law(cfg, x, x_d, a, theta)
-    guard(un - d_hat, Vn, cfg[12:16], cfg[16:20], a_ref, u, V, mem)
+        for i in range(4):
+            w[i], w[4 + i], w[8 + i], w[12 + i], w[16 + i] = (x_hat_qv[i], x_hat_qv[4 + i], x_ref_qv[i],
+                                                              x_ref_qv[4 + i], a_ref[i])
+    Vn = _acceleration_law_into(cfg, w, theta)
+    un = w[20:24]
+    for i in range(4):
+        un[i] -= d_hat[i]
+    guard(un, Vn, cfg[12:16], cfg[16:20], a_ref, u, V, mem)
 
 
 # ----------------------------------------------------------------------- the H-infinity controller
