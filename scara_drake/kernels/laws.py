@@ -296,18 +296,28 @@ def _hinf_output(cfg, x_hat, x_ref, a_ref, theta, d_hat, u, V, mem):
     e = np.empty(n)
     for a in range(n):
         e[a] = x_hat[tracked[a]] - x_ref[tracked[a]]
-    gain = mm(mass_matrix(x_hat[0::2].copy(), theta), K) if cfg[0] != 0.0 else K.copy()
+    gain = mm(mass_matrix(x_hat[0::2].copy(), theta), K) if cfg[0] != 0.0 else K
     un = np.zeros(4)
-    fb = gain @ e
-    for b in range(m):
-        un[actuated[b]] = -fb[b]
+    for b in range(m):  # -K e and e^T P e by element (numba's @ is a BLAS call with its dispatch)
+        fb = 0.0
+        for a in range(n):
+            fb += gain[b, a] * e[a]
+        un[actuated[b]] = -fb
+    ePe = 0.0
+    for a in range(n):
+        Pe = 0.0
+        for b in range(n):
+            Pe += P[a, b] * e[b]
+        ePe += e[a] * Pe
     if cfg[2] != 0.0:
         first = mem[UPDATES] == 1.0  # no previous sample: a constant acceleration
         a_prev = a_ref if first else mem[0:4].copy()
         ff = feedforward(x_ref, a_ref, a_prev, theta, g, Ts, cfg[3] != 0.0)
         for b in range(m):
             un[actuated[b]] += ff[actuated[b]]
-    guard(un - d_hat, 0.5 * (e @ (P @ e)), cfg[29:33], cfg[25:29], a_ref, u, V, mem)
+    for i in range(4):
+        un[i] -= d_hat[i]
+    guard(un, 0.5 * ePe, cfg[29:33], cfg[25:29], a_ref, u, V, mem)
 
 
 @njit
