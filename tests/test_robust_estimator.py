@@ -97,8 +97,7 @@ def test_the_shaping_is_the_free_response_of_the_damped_pair_at_every_period():
     e0, de0, w = np.array([0.1, -0.2, 0.01, 0.3]), np.array([0.0, 0.5, 0.0, -1.0]), 8.0
     shaping = StartShaping(e0, de0, w, 1e-3)
     context = shaping.CreateDefaultContext()
-    shaping.GetInputPort("x_ref").FixValue(context, np.zeros(8))
-    shaping.GetInputPort("a_ref").FixValue(context, np.zeros(4))
+    shaping.GetInputPort("reference").FixValue(context, np.zeros(12))
     sim = Simulator(shaping, context)
     times = np.arange(0, 2001) * 1e-3
     E, dE, ddE = _free_response(e0, de0, w, times)

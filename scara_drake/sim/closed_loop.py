@@ -431,8 +431,7 @@ def build_closed_loop(scenario=None, *, controller=None, reference=None, referen
         offset = x0 - np.asarray(x_start, float)
         if np.any(offset != 0.0):
             source = builder.AddSystem(StartShaping(offset[0::2], offset[1::2], scenario.start_wn, scenario.Ts))
-            builder.Connect(logged_reference.GetOutputPort("x_ref"), source.GetInputPort("x_ref"))
-            builder.Connect(logged_reference.GetOutputPort("a_ref"), source.GetInputPort("a_ref"))
+            builder.Connect(logged_reference.GetOutputPort("reference"), source.GetInputPort("reference"))
     if estimator is None:  # the controller reads the true state
         estimate = {"x_hat": station.GetOutputPort("x")}
         builder.Connect(estimate["x_hat"], controller.GetInputPort("x_hat"))

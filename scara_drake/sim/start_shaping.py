@@ -18,21 +18,21 @@ from __future__ import annotations
 import numpy as np
 import scipy.linalg
 from pydrake.systems.framework import Diagram, DiagramBuilder
-from pydrake.systems.primitives import LinearSystem
+from pydrake.systems.primitives import Demultiplexer, LinearSystem
 
 from scara_drake.base.errors import ConfigError
 
 
 class StartShaping(Diagram):
-    """Inputs ``x_ref`` (8, [q; v]) and ``a_ref`` (4); outputs the same plus the free response
-    E of the offset (e0 positions, e0' velocities: the robot's start minus the reference's)
-    at ``start_wn``: two discrete ``LinearSystem`` of period ``Ts`` (C++), each with the
-    pair's state [E; E'] (the exact discretization expm(A Ts), the same evolution) and its
-    input fed through: ``shaped_x_ref`` outputs x_ref + [E; E'], ``shaped_a_ref`` a_ref + E'',
-    held over each period (the controllers sample them at the periods). Two leaf systems, as
-    each costs every sample (a TrajectorySource of the response as a cubic Hermite spline took
-    ~30 MiB of polynomial segments per run; a source, a Demultiplexer and two Adders, 4
-    systems)."""
+    """Input ``reference`` (12: q, qd, qdd, a ReferenceSource's); outputs ``x_ref`` (8, [q; v])
+    and ``a_ref`` (4) plus the free response E of the offset (e0 positions, e0' velocities:
+    the robot's start minus the reference's) at ``start_wn``: one discrete ``LinearSystem`` of
+    period ``Ts`` (C++) with the pair's state [E; E'] (the exact discretization expm(A Ts), the
+    same evolution) and its input fed through, [q + E, qd + E', qdd + E''] held over each
+    period (the controllers sample it at the periods), split by a ``Demultiplexer``. One
+    state, as each costs every sample (a TrajectorySource of the response as a cubic Hermite
+    spline took ~30 MiB of polynomial segments per run; a pair of LinearSystems, one for x_ref
+    and one for a_ref, two discrete updates a period: 3 % of the default loop's time)."""
 
     def __init__(self, e0, de0, start_wn: float, Ts: float = 1e-3, name: str = "start_shaping"):
         super().__init__()
@@ -45,12 +45,14 @@ class StartShaping(Diagram):
         w, eye, zero = self.start_wn, np.eye(4), np.zeros((4, 4))
         A = np.block([[zero, eye], [-w * w * eye, -2.0 * w * eye]])  # E'' + 2 w E' + w^2 E = 0
         Ad, x0 = scipy.linalg.expm(A * Ts), np.concatenate([e0, de0])
+        C = np.vstack([np.eye(8), A[4:]])  # [E; E'; E'']
         builder = DiagramBuilder()
-        for name_, C, n in (("shaped_x_ref", np.eye(8), 8), ("shaped_a_ref", A[4:], 4)):  # [E; E'], E''
-            pair = builder.AddNamedSystem(name_, LinearSystem(Ad, np.zeros((8, n)), C, np.eye(n), Ts))
-            pair.configure_default_state(x0)
-            port = name_[len("shaped_"):]
-            builder.ExportInput(pair.get_input_port(), port)
-            builder.ExportOutput(pair.get_output_port(), port)
+        pair = builder.AddNamedSystem("shaped_reference", LinearSystem(Ad, np.zeros((8, 12)), C, np.eye(12), Ts))
+        pair.configure_default_state(x0)
+        split = builder.AddNamedSystem("shaped_split", Demultiplexer([8, 4]))
+        builder.Connect(pair.get_output_port(), split.get_input_port())
+        builder.ExportInput(pair.get_input_port(), "reference")
+        builder.ExportOutput(split.get_output_port(0), "x_ref")
+        builder.ExportOutput(split.get_output_port(1), "a_ref")
         builder.BuildInto(self)
         self.set_name(name)
