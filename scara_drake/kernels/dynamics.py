@@ -283,16 +283,24 @@ def cholesky_into(M, L):
 
 
 @njit
-def mm(A, B):
-    """A @ B for the kernels' small matrices (up to ~8 x 8 twice as fast as numba's BLAS call,
-    which allocates and dispatches; any layout, transposed views included)."""
-    C = np.zeros((A.shape[0], B.shape[1]))
+def mm_into(A, B, C):
+    """C = A @ B into C (not A or B) for the kernels' small matrices (up to ~8 x 8 twice as
+    fast as numba's BLAS call, which allocates and dispatches; any layout, transposed views
+    included)."""
+    C[:, :] = 0.0
     for i in range(A.shape[0]):
         for k in range(A.shape[1]):
             a = A[i, k]
             if a != 0.0:  # the Jacobians' and the gains' zeros
                 for j in range(B.shape[1]):
                     C[i, j] += a * B[k, j]
+
+
+@njit
+def mm(A, B):
+    """A @ B (a new matrix): :func:`mm_into`."""
+    C = np.empty((A.shape[0], B.shape[1]))
+    mm_into(A, B, C)
     return C
 
 

@@ -16,7 +16,7 @@ objects, float64 arrays in and out.
 import numpy as np
 
 from scara_drake.base.jit import njit
-from scara_drake.kernels.dynamics import all_finite, cholesky_into, lu_solve_into, mm, symmetrize_into
+from scara_drake.kernels.dynamics import all_finite, cholesky_into, lu_solve_into, mm, mm_into, symmetrize_into
 
 #: riccati_warm's verdicts
 ACCEPTED, VALIDATE, FALLBACK = 0, 1, 2
@@ -25,7 +25,18 @@ ACCEPTED, VALIDATE, FALLBACK = 0, 1, 2
 @njit
 def quadratic_term(B, Rinv, LLt_rho2, factor):
     """S = c B R^-1 B^T - L L^T / rho^2 (the bracket of eq. 82/90)."""
-    return factor * mm(mm(B, Rinv), B.T) - LLt_rho2
+    S = mm(mm(B, Rinv), B.T)
+    for i in range(S.shape[0]):
+        for j in range(S.shape[1]):
+            S[i, j] = factor * S[i, j] - LLt_rho2[i, j]
+    return S
+
+
+@njit
+def _root(label, i):
+    while label[i] != i:
+        i = label[i]
+    return i
 
 
 @njit
@@ -33,28 +44,28 @@ def components(A, S, Q):
     """(label (n,), count): the connected components of the coupling graph of (A, S, Q), i ~ j
     when any of A, S, Q couples them (NaN counts), labelled in order of their smallest index.
     A^T P + P A + Q - P S P = 0 then splits into one equation per component and the
-    stabilizing P is zero between them; the SCARA's quill decouples (8 = 6 + 2 states)."""
+    stabilizing P is zero between them; the SCARA's quill decouples (8 = 6 + 2 states).
+    One pass over the pairs, joining each pair's trees under the smaller root (union-find)."""
     n = A.shape[0]
-    label = np.arange(n)
-    changed = True
-    while changed:  # propagate the smallest index along every coupling until nothing moves
-        changed = False
-        for i in range(n):
-            for j in range(n):
-                if i != j and (A[i, j] != 0.0 or S[i, j] != 0.0 or Q[i, j] != 0.0) and label[j] < label[i]:
-                    label[i] = label[j]
-                    changed = True
-                if i != j and (A[j, i] != 0.0 or S[j, i] != 0.0 or Q[j, i] != 0.0) and label[j] < label[i]:
-                    label[i] = label[j]
-                    changed = True
+    root = np.arange(n)
+    for i in range(n):
+        for j in range(i + 1, n):
+            if A[i, j] != 0.0 or S[i, j] != 0.0 or Q[i, j] != 0.0 or A[j, i] != 0.0 or S[j, i] != 0.0 \
+                    or Q[j, i] != 0.0:
+                a, b = _root(root, i), _root(root, j)
+                if a < b:
+                    root[b] = a
+                elif b < a:
+                    root[a] = b
     count = 0
     out = np.empty(n, np.int64)
     for i in range(n):
-        if label[i] == i:
+        r = _root(root, i)
+        if r == i:
             out[i] = count
             count += 1
         else:
-            out[i] = out[label[i]]
+            out[i] = out[r]  # r < i: labelled already
     return out, count
 
 
@@ -128,19 +139,23 @@ def newton_kleinman(A, S, Q, Q_norm, P0, tol, max_iter):
                 order[k] = i
                 k += 1
         start[b + 1] = k
-    X, C = np.zeros((n, n)), np.empty((n, n))
-    PSP = mm(mm(P, S), P)
+    X, C, F, T, PSP, AtP = (np.zeros((n, n)), np.empty((n, n)), np.empty((n, n)), np.empty((n, n)),
+                            np.empty((n, n)), np.empty((n, n)))  # the iterations' matrices, reused
+    mm_into(P, S, T)
+    mm_into(T, P, PSP)
     for it in range(max_iter):
-        F = A - mm(S, P)
+        mm_into(S, P, F)
         for i in range(n):
             for j in range(n):
+                F[i, j] = A[i, j] - F[i, j]  # F = A - S P
                 C[i, j] = -Q[i, j] - PSP[i, j]
         for b in range(count):
             if not _lyapunov_into(F, C, X, order[start[b]:start[b + 1]]):
                 return P, False, it, False
         symmetrize_into(X, P)
-        PSP = mm(mm(P, S), P)
-        AtP = mm(A.T, P)
+        mm_into(P, S, T)
+        mm_into(T, P, PSP)
+        mm_into(A.T, P, AtP)
         r = 0.0
         for i in range(n):
             for j in range(n):
@@ -166,8 +181,15 @@ def certified(A, B, K, P):
     A - B K is Hurwitz (Lyapunov), and so is A - 2 B K, whose W is larger by 2 P B R^-1 B^T P."""
     if not _positive_definite(P):
         return False
-    AclP = mm((A - mm(B, K)).T, P)
-    return _positive_definite(-(AclP + AclP.T))
+    Acl = mm(B, K)
+    for i in range(Acl.shape[0]):
+        for j in range(Acl.shape[1]):
+            Acl[i, j] = A[i, j] - Acl[i, j]
+    AclP = mm(Acl.T, P)
+    for i in range(AclP.shape[0]):  # W = -(AclP + AclP^T), in place
+        for j in range(i, AclP.shape[1]):
+            AclP[i, j] = AclP[j, i] = -(AclP[i, j] + AclP[j, i])
+    return _positive_definite(AclP)
 
 
 @njit
@@ -184,4 +206,8 @@ def riccati_warm(A, B, Rinv, LLt_rho2, Q, P_guess, settings, P, K):
     K[:, :] = mm(Rinv, mm(B.T, Pn))
     if not (ok and converged and all_finite(Pn)) or not certified(A, B, K, Pn):
         return FALLBACK
-    return ACCEPTED if np.max(np.abs(Pn - P_guess)) <= 0.1 * np.max(np.abs(Pn)) else VALIDATE
+    change, size = 0.0, 0.0
+    for i in range(Pn.shape[0]):
+        for j in range(Pn.shape[1]):
+            change, size = max(change, abs(Pn[i, j] - P_guess[i, j])), max(size, abs(Pn[i, j]))
+    return ACCEPTED if change <= 0.1 * size else VALIDATE
