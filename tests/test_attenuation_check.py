@@ -47,16 +47,17 @@ def test_the_sampled_norm_tends_to_the_continuous_one():
                                    rel=3e-3)
 
 
-def test_the_check_on_hinf_holds_with_the_true_state_and_not_through_the_filter():
+def test_the_check_on_hinf_holds_with_the_true_state_and_through_the_filter():
     """The default at 30 rad/s, 4 points per reference (32 points): the design channel's norm
-    is at most 64.5 with the true state against rho = 81.18 (the design's guarantee), but 95.3
-    through the filter (setpoint6 at 3.3 s; 87.3 with 12 points, 90.1 with 24): the loop the
-    robot runs exceeds rho by up to 17 %. The force channel enters the linearization at its
-    quiet intensity (lambda = 1)."""
+    is at most 64.5 with the true state against rho = 81.18 (the design's guarantee), and 73.8
+    through the filter (73.0 with 12 points): the filter's process noise was chosen for it
+    (make_estimator; the previous (1e-10, 1e-6) gave 95.3, 17 % over rho). Bound 0.95 rho =
+    77.1: 4 % above the measured value. The force channel enters the linearization at its quiet
+    intensity (lambda = 1)."""
     r = check(Scenario(), "hinf", points=4, sine=False)
     assert r["holds_state_feedback"] and not r["failed_points"]
     assert r["hinf_norm_design_channel_state_feedback"] < 0.8 * r["rho"]
-    assert not r["holds"] and r["rho"] < r["hinf_norm_design_channel"] < 1.2 * r["rho"]
+    assert r["holds"] and r["hinf_norm_design_channel"] < 0.95 * r["rho"]
 
 
 def test_the_check_fails_on_a_slow_filter_and_below_rho_min():

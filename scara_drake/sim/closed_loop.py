@@ -318,9 +318,17 @@ def start_wn(scenario: Scenario) -> float:
 def make_estimator(scenario: Scenario, model: ScaraModel, x0) -> HinfKalmanFilter:
     """The H-infinity Kalman filter of ``scenario.estimator``, starting at ``x0``.
 
-    With ``force_model: adaptive`` the forces carry what the model lacks, so the state's own
-    process noise (unmodelled accelerations) drops from 1e-4 to 1e-6 (rad/s^2)^2 s per step
-    and its prior to (1e-10, 1e-8): the nominal run keeps the torque noise of a quiet filter."""
+    With ``force_model: adaptive`` the forces carry what the model lacks (every unmodelled
+    acceleration, through g(x)), so the state's own white process noise is small: (3e-9, 1e-8)
+    (rad^2, (rad/s)^2 per second, times Ts per step) for each (position, velocity) pair (the
+    paper's 8-state filter: 1e-4 on the velocities), and the prior (1e-10, 1e-8). The pair was chosen on a half-decade grid
+    (positions 1e-10..3e-8, velocities 0..1e-6) by the attenuation of the loop linearized through
+    the filter (:func:`scara_drake.studies.hinf_norms.check`, 4 points per reference): 73.8
+    against the design's rho = 81.18 (73.0 at 12 points), where the previous (1e-10, 1e-6) gave 95.3 and
+    velocities at 0 up to 109.8; larger position noise weakens the force estimate (m2 +5 %:
+    1.3e-4 at (3e-8, 1e-7)). A velocity noise of 1e-6 had also set the nominal run's floor:
+    ~98 % of its torque noise was K on v_hat (issue #22: nominal worst second-half RMSE over
+    seeds 0-31 of setpoint3 and setpoint5 2.06e-6 before, 1.38e-6 now)"""
     e = scenario.estimator
     disturbance = estimator_setting(scenario, "disturbance")
     force_model = estimator_setting(scenario, "force_model")
@@ -329,7 +337,7 @@ def make_estimator(scenario: Scenario, model: ScaraModel, x0) -> HinfKalmanFilte
     # user knows the true noise), else the simulation's own noise (at least 1e-10)
     R = e.R if e.R is not None else (1e-10 if noise == "estimated" else max(scenario.noise_std**2, 1e-10))
     quiet = "forces" in disturbance and force_model == "adaptive"
-    Q = np.tile([1e-10, 1e-6], 4) * scenario.Ts if quiet else None
+    Q = np.tile([3e-9, 1e-8], 4) * scenario.Ts if quiet else None
     P0 = np.tile([1e-10, 1e-8], 4) if quiet else None
     return HinfKalmanFilter(model, Ts=scenario.Ts, x0=x0, R=R, theta=e.theta, gate=e.gate, Q=Q, P0=P0,
                             resync_after=e.resync_after, parameters="parameters" in disturbance,
