@@ -51,6 +51,17 @@ class Fault:
         return ":".join(parts)
 
 
+def _field(text: str, kind: str, args: dict, key: str, convert, *, needs: str, what: str):
+    """``convert(args[key])`` for a kind that needs the field: FaultError when it is missing
+    (``'KIND' needs KEY=NEEDS``) or does not convert (``KEY='...' is not WHAT``)."""
+    if key not in args:
+        raise FaultError(f"fault {text!r}: '{kind}' needs {key}={needs}")
+    try:
+        return convert(args[key])
+    except ValueError:
+        raise FaultError(f"fault {text!r}: {key}={args[key]!r} is not {what}") from None
+
+
 def parse_fault(text: str) -> Fault:
     """Parse one fault description (see the module docstring)."""
     if isinstance(text, Fault):
@@ -69,12 +80,7 @@ def parse_fault(text: str) -> Fault:
         args[key] = value
     joint = None
     if kind in _NEEDS_JOINT:
-        if "joint" not in args:
-            raise FaultError(f"fault {text!r}: '{kind}' needs joint=1..4")
-        try:
-            joint = int(args["joint"])
-        except ValueError:
-            raise FaultError(f"fault {text!r}: joint={args['joint']!r} is not an integer") from None
+        joint = _field(text, kind, args, "joint", int, needs="1..4", what="an integer")
         if not 1 <= joint <= 4:
             raise FaultError(f"fault {text!r}: joint={joint} must be 1..4")
         joint -= 1
@@ -98,12 +104,7 @@ def parse_fault(text: str) -> Fault:
         raise FaultError(f"fault {text!r}: '{kind}' needs t=T or t=T0..T1")
     value = 0.0
     if kind in _NEEDS_VALUE:
-        if "value" not in args:
-            raise FaultError(f"fault {text!r}: '{kind}' needs value=V")
-        try:
-            value = float(args["value"])
-        except ValueError:
-            raise FaultError(f"fault {text!r}: value={args['value']!r} is not a number") from None
+        value = _field(text, kind, args, "value", float, needs="V", what="a number")
         if not np.isfinite(value) or abs(value) > MAX_MAGNITUDE or (kind == "torque-limit" and value < 0):
             raise FaultError(f"fault {text!r}: value={value} must be finite" +
                              (" and >= 0" if kind == "torque-limit" else "") + f", within +-{MAX_MAGNITUDE:g}")
