@@ -4,20 +4,9 @@ shared flags onto scenario fields (:func:`scenario_overrides`)."""
 
 import argparse
 
+from scara_drake.base import numbers
 from scara_drake.base.errors import ConfigError, ScenarioError
-from scara_drake.base.numbers import (
-    MAX_CYCLES,
-    MAX_DURATION_S,
-    MAX_LOG_EVERY,
-    MAX_MAGNITUDE,
-    MAX_PAYLOAD_KG,
-    MAX_SCALE,
-    MAX_SEED,
-    SCALE_KEYS,
-    TS_RANGE,
-    check_number,
-    parse_number,
-)
+from scara_drake.base.numbers import check_number, parse_number
 
 #: the ranges of the flags that map to no scenario field (those that do use the scenario's
 #: bounds, from scara_drake.base.numbers); sweeps: runs of one study and local worker processes
@@ -45,17 +34,17 @@ def number(lo=None, hi=None, *, integer: bool = False, open_lo: bool = False, na
 
 
 positive_int = number(1, MAX_RUNS * 100, integer=True, name="positive_int")
-seed_int = number(0, MAX_SEED, integer=True, name="seed")
-log_every_int = number(1, MAX_LOG_EVERY, integer=True, name="log-every")
-cycles_int = number(1, MAX_CYCLES, integer=True, name="cycles")
+seed_int = number(0, numbers.MAX_SEED, integer=True, name="seed")
+log_every_int = number(1, numbers.MAX_LOG_EVERY, integer=True, name="log-every")
+cycles_int = number(1, numbers.MAX_CYCLES, integer=True, name="cycles")
 runs_int = number(1, MAX_RUNS, integer=True, name="runs")
 jobs_int = number(1, MAX_JOBS, integer=True, name="jobs")
-duration_float = number(0.0, MAX_DURATION_S, open_lo=True, name="duration", unit="s")
+duration_float = number(0.0, numbers.MAX_DURATION_S, open_lo=True, name="duration", unit="s")
 noise_float = number(0.0, 1.0, name="noise", unit="rad or m")
-payload_float = number(0.0, MAX_PAYLOAD_KG, name="payload", unit="kg")
-m2_change_float = number(-1.0, MAX_SCALE - 1.0, open_lo=True, name="m2_change",
-                         why=f"the real m2 must stay > 0 and within {MAX_SCALE:g} x the scenario's")
-ts_float = number(*TS_RANGE, name="ts", unit="s")
+payload_float = number(0.0, numbers.MAX_PAYLOAD_KG, name="payload", unit="kg")
+m2_change_float = number(-1.0, numbers.MAX_SCALE - 1.0, open_lo=True, name="m2_change",
+                         why=f"the real m2 must stay > 0 and within {numbers.MAX_SCALE:g} x the scenario's")
+ts_float = number(*numbers.TS_RANGE, name="ts", unit="s")
 rho_float = number(0.0, MAX_RHO, open_lo=True, name="rho",
                    why="beyond 1e5 the Riccati weight is numerically singular")
 r_float = number(*R_RANGE, name="r")
@@ -70,11 +59,11 @@ def scale_item(text: str) -> tuple[str, float]:
     if not sep or not key or not value.strip():
         raise argparse.ArgumentTypeError(f"{text!r}: write KEY=FACTOR, e.g. m2=1.6 (the real m2 is 1.6 x the "
                                          "URDF's)")
-    if key not in SCALE_KEYS:
-        raise argparse.ArgumentTypeError(f"{text!r}: unknown parameter {key!r}; scale one of {', '.join(SCALE_KEYS)} "
-                                         "(geometry and gravity are the URDF's)")
+    if key not in numbers.SCALE_KEYS:
+        raise argparse.ArgumentTypeError(f"{text!r}: unknown parameter {key!r}; scale one of "
+                                         f"{', '.join(numbers.SCALE_KEYS)} (geometry and gravity are the URDF's)")
     try:
-        factor = parse_number(value, None, 0.0, MAX_SCALE, open_lo=True, why="a factor on the URDF's value")
+        factor = parse_number(value, None, 0.0, numbers.MAX_SCALE, open_lo=True, why="a factor on the URDF's value")
     except ConfigError as err:
         raise argparse.ArgumentTypeError(f"{key}: {err}") from None
     return key, factor
@@ -88,7 +77,7 @@ def add_scale_arguments(p) -> None:
     m2=1+F``), beside a command's ``--payload``."""
     p.add_argument("--scale", type=scale_item, action="append", default=None, metavar="KEY=FACTOR",
                    help="the real robot's parameter KEY = FACTOR x the URDF's, the model stays nominal "
-                        f"(repeatable; KEY: {', '.join(SCALE_KEYS)}; FACTOR in (0, {MAX_SCALE:g}]), "
+                        f"(repeatable; KEY: {', '.join(numbers.SCALE_KEYS)}; FACTOR in (0, {numbers.MAX_SCALE:g}]), "
                         "e.g. --scale m2=1.6 --scale b3=1.5")
     p.add_argument("--m2-change", type=m2_change_float, default=None, metavar="F",
                    help="shorthand for --scale m2=1+F (0.6: the real m2 60 %% heavier)")
@@ -114,12 +103,12 @@ def lcm_url_text(text: str) -> str:
 
 def nonnegative_float(text: str) -> float:
     """A number >= 0 (and <= 1e12: no quantity of a run is larger)."""
-    return number(0.0, MAX_MAGNITUDE)(text)
+    return number(0.0, numbers.MAX_MAGNITUDE)(text)
 
 
 def positive_float(text: str) -> float:
     """A number > 0 (and <= 1e12)."""
-    return number(0.0, MAX_MAGNITUDE, open_lo=True)(text)
+    return number(0.0, numbers.MAX_MAGNITUDE, open_lo=True)(text)
 
 
 def _option_value(text: str, key: str):
@@ -129,7 +118,7 @@ def _option_value(text: str, key: str):
     if stripped.lower() in ("true", "false"):
         return stripped.lower() == "true"
     what = f"--option {key}"
-    limit = int(MAX_MAGNITUDE)
+    limit = int(numbers.MAX_MAGNITUDE)
     try:
         value = int(stripped)
     except ValueError:
@@ -175,9 +164,9 @@ def scenario_overrides(args, scenario) -> dict:
         robot["payload_kg"] = args.payload
     scale = dict(scenario.robot.scale)
     for key, factor in getattr(args, "scale", None) or ():
-        scale[key] = check_number(factor, f"--scale {key}", 0.0, MAX_SCALE, open_lo=True, error=ScenarioError)
+        scale[key] = check_number(factor, f"--scale {key}", 0.0, numbers.MAX_SCALE, open_lo=True, error=ScenarioError)
     if given("m2_change"):
-        check_number(args.m2_change, "--m2-change", -1.0, MAX_SCALE - 1.0, open_lo=True, error=ScenarioError,
+        check_number(args.m2_change, "--m2-change", -1.0, numbers.MAX_SCALE - 1.0, open_lo=True, error=ScenarioError,
                      why="the real m2 must stay > 0")
         if any(key == "m2" for key, _ in getattr(args, "scale", None) or ()):
             raise ScenarioError("--m2-change F is --scale m2=1+F: give one of them")
