@@ -15,27 +15,23 @@ from pathlib import Path
 
 from scara_drake.base.errors import ScenarioError
 
-#: the paper's tables: number -> (file, controller, kind, printed unit scale, caption)
+#: the five tables the paper prints for each controller: (file stem, kind, printed unit scale,
+#: caption after the controller's label)
+_KINDS = (
+    ("rmse_nominal", "rmse", 1e-3, " tracking RMSE x 1e-3, disturbance-free"),
+    ("rmse_m2_change", "rmse_m2", 1e-3, " tracking RMSE x 1e-3, m2 changed"),
+    ("kf_rmse", "estimation_rmse", 1e-5, ": H-inf KF estimation RMSE x 1e-5"),
+    ("convergence_time", "convergence_time_s", 1.0, " convergence time [s]"),
+    ("power_distribution", "energy_share_percent", 1.0, " distribution of actuator energy [%]"),
+)
+#: Tables I-V are the H-inf controller's, VI-X the flatness controller's: (file tag, controller, label)
+_CONTROLLERS = (("hinf", "hinf", "H-inf"), ("flat", "flatness", "flatness"))
+#: the paper's tables: number -> (file, controller, kind, printed unit scale, caption), e.g.
+#: 1: ("paper_table01_hinf_rmse_nominal.csv", "hinf", "rmse", 1e-3, "H-inf tracking RMSE x 1e-3, disturbance-free")
 PAPER_TABLES = {
-    1: ("paper_table01_hinf_rmse_nominal.csv", "hinf", "rmse", 1e-3,
-        "H-inf tracking RMSE x 1e-3, disturbance-free"),
-    2: ("paper_table02_hinf_rmse_m2_change.csv", "hinf", "rmse_m2", 1e-3,
-        "H-inf tracking RMSE x 1e-3, m2 changed"),
-    3: ("paper_table03_hinf_kf_rmse.csv", "hinf", "estimation_rmse", 1e-5,
-        "H-inf: H-inf KF estimation RMSE x 1e-5"),
-    4: ("paper_table04_hinf_convergence_time.csv", "hinf", "convergence_time_s", 1.0, "H-inf convergence time [s]"),
-    5: ("paper_table05_hinf_power_distribution.csv", "hinf", "energy_share_percent", 1.0,
-        "H-inf distribution of actuator energy [%]"),
-    6: ("paper_table06_flat_rmse_nominal.csv", "flatness", "rmse", 1e-3,
-        "flatness tracking RMSE x 1e-3, disturbance-free"),
-    7: ("paper_table07_flat_rmse_m2_change.csv", "flatness", "rmse_m2", 1e-3,
-        "flatness tracking RMSE x 1e-3, m2 changed"),
-    8: ("paper_table08_flat_kf_rmse.csv", "flatness", "estimation_rmse", 1e-5,
-        "flatness: H-inf KF estimation RMSE x 1e-5"),
-    9: ("paper_table09_flat_convergence_time.csv", "flatness", "convergence_time_s", 1.0,
-        "flatness convergence time [s]"),
-    10: ("paper_table10_flat_power_distribution.csv", "flatness", "energy_share_percent", 1.0,
-         "flatness distribution of actuator energy [%]"),
+    n: (f"paper_table{n:02d}_{tag}_{stem}.csv", controller, kind, scale, label + caption)
+    for c, (tag, controller, label) in enumerate(_CONTROLLERS)
+    for n, (stem, kind, scale, caption) in enumerate(_KINDS, start=1 + len(_KINDS) * c)
 }
 ROMAN = {1: "I", 2: "II", 3: "III", 4: "IV", 5: "V", 6: "VI", 7: "VII", 8: "VIII", 9: "IX", 10: "X"}
 PACKAGED_DIR = Path(__file__).resolve().parents[1] / "data" / "paper_tables"
