@@ -36,6 +36,15 @@ def _rows(*arrays):
     return rows, lead
 
 
+def _batched(kernel, shape: tuple, inputs, *params) -> np.ndarray:
+    """``kernel(*rows, *params, out)`` (a ``kernels().*_many``) on the inputs broadcast to rows
+    (:func:`_rows`), its output of ``shape`` per row, shaped back to the inputs' leading shape."""
+    rows, lead = _rows(*inputs)
+    out = np.empty((rows[0].shape[0],) + shape)
+    kernel(*rows, *params, out)
+    return out.reshape(lead + shape)
+
+
 #: the parameters the dynamics are linear in (eq. 1-3): p1..p5 and the friction b1..b4
 THETA_NAMES = ("p1", "p2", "p3", "p4", "p5", "b1", "b2", "b3", "b4")
 
@@ -67,10 +76,8 @@ class ScaraModel:
     def regressor(self, q, v, a) -> np.ndarray:
         """Y (..., 4, 9) with Y @ theta_params = M(q) a + C(q, v) + G + d~(v): the dynamics of
         eq. (1)-(3) written linear in (p1..p5, b1..b4)."""
-        (q, v, a), lead = _rows(_vec(q, 4, "q"), _vec(v, 4, "v"), _vec(a, 4, "a"))
-        out = np.empty((q.shape[0], 4, 9))
-        kernels().regressor_many(q, v, a, self._g, out)
-        return out.reshape(lead + (4, 9))
+        return _batched(kernels().regressor_many, (4, 9), (_vec(q, 4, "q"), _vec(v, 4, "v"), _vec(a, 4, "a")),
+                        self._g)
 
     def plausible(self) -> bool:
         """p1..p5 > 0, b >= 0 and M positive definite at every theta2 (checked at cos(theta2)
@@ -82,27 +89,18 @@ class ScaraModel:
     # ------------------------------------------------------------------ eq. (2)-(4)
     def mass_matrix(self, q) -> np.ndarray:
         """Inertia matrix M(theta) of eq. (2), corrected (ERRATA E2, E3: m21, m22 use p3)."""
-        (q,), lead = _rows(_vec(q, 4, "q"))
-        out = np.empty((q.shape[0], 4, 4))
-        kernels().mass_matrix_many(q, self.theta_params, out)
-        return out.reshape(lead + (4, 4))
+        return _batched(kernels().mass_matrix_many, (4, 4), (_vec(q, 4, "q"),), self.theta_params)
 
     def mass_matrix_inverse(self, q) -> np.ndarray:
         """M(theta)^-1 by cofactors over the determinant, eq. (4), corrected (ERRATA E6): with
         m13 = m23 = m34 = 0 the quill decouples (M^-1_33 = 1/p4) and the cofactors of eq. (4)
         reduce to those of the 3x3 block on (theta1, theta2, theta4)."""
-        (q,), lead = _rows(_vec(q, 4, "q"))
-        out = np.empty((q.shape[0], 4, 4))
-        kernels().mass_matrix_inverse_many(q, self.theta_params, out)
-        return out.reshape(lead + (4, 4))
+        return _batched(kernels().mass_matrix_inverse_many, (4, 4), (_vec(q, 4, "q"),), self.theta_params)
 
     # ------------------------------------------------------------------ eq. (3), (6)-(7)
     def bias(self, q, v) -> np.ndarray:
         """h = C(theta, theta') + G(theta) + d~(theta'): everything in eq. (8) but M and tau."""
-        (q, v), lead = _rows(_vec(q, 4, "q"), _vec(v, 4, "v"))
-        out = np.empty((q.shape[0], 4))
-        kernels().bias_many(q, v, self.theta_params, self._g, out)
-        return out.reshape(lead + (4,))
+        return _batched(kernels().bias_many, (4,), (_vec(q, 4, "q"), _vec(v, 4, "v")), self.theta_params, self._g)
 
     def gravity(self, q) -> np.ndarray:
         """G(theta) = [0, 0, p4 g, 0] of eq. (3): the bias at rest."""
@@ -127,17 +125,12 @@ class ScaraModel:
 
     def inverse_dynamics(self, q, v, a) -> np.ndarray:
         """tau = M theta'' + C + G + d~ (eq. 1 solved for the torque)."""
-        (q, v, a), lead = _rows(_vec(q, 4, "q"), _vec(v, 4, "v"), _vec(a, 4, "a"))
-        out = np.empty((q.shape[0], 4))
-        kernels().inverse_dynamics_many(q, v, a, self.theta_params, self._g, out)
-        return out.reshape(lead + (4,))
+        return _batched(kernels().inverse_dynamics_many, (4,), (_vec(q, 4, "q"), _vec(v, 4, "v"), _vec(a, 4, "a")),
+                        self.theta_params, self._g)
 
     def xdot(self, x, u) -> np.ndarray:
         """x' = f(x) + g(x) u, eq. (13)."""
-        (x, u), lead = _rows(_vec(x, 8, "x"), _vec(u, 4, "u"))
-        out = np.empty((x.shape[0], 8))
-        kernels().xdot_many(x, u, self.theta_params, self._g, out)
-        return out.reshape(lead + (8,))
+        return _batched(kernels().xdot_many, (8,), (_vec(x, 8, "x"), _vec(u, 4, "u")), self.theta_params, self._g)
 
     def f(self, x) -> np.ndarray:
         """Drift f(x) of eq. (12)-(13): f_odd = velocities, f_even = -M^-1 (C + G + d~)."""
