@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import textwrap
 from dataclasses import dataclass, field
+from operator import attrgetter
 
 import numpy as np
 from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
@@ -73,26 +74,12 @@ class ClosedLoop:
     #: registry did not create (:func:`record_controller`)
     unrecorded: str = ""
 
-    # the station's parts, for scripts that reach into the plant
-    @property
-    def plant(self):
-        return self.station.plant
-
-    @property
-    def scene_graph(self):
-        return self.station.scene_graph
-
-    @property
-    def sensor(self):
-        return self.station.sensor
-
-    @property
-    def visualizer(self):
-        return self.station.visualizer
-
-    @property
-    def true_params(self) -> ScaraParameters:
-        return self.station.true_params
+    # the station's parts, for scripts that reach into the plant (read-only, as the station's)
+    plant = property(attrgetter("station.plant"))
+    scene_graph = property(attrgetter("station.scene_graph"))
+    sensor = property(attrgetter("station.sensor"))
+    visualizer = property(attrgetter("station.visualizer"))
+    true_params = property(attrgetter("station.true_params"))  # the real robot's ScaraParameters
 
     @property
     def Ts(self) -> float:  # noqa: N802 - the paper's symbol
