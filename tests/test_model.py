@@ -15,6 +15,7 @@ from scara_drake.robot.crosscheck import (
     TOLERANCES,
     DrakeReference,
     finite_difference_jacobians,
+    model_terms,
     random_states,
     run_checks,
 )
@@ -49,13 +50,7 @@ def test_random_states_cover_the_ranges(model, samples):
 @pytest.mark.parametrize("quantity", ["mass_matrix", "coriolis", "gravity", "friction"])
 def test_model_terms_equal_drake(model, ref, samples, quantity):
     xs, _ = samples
-    q, v = split(xs)
-    ours = {
-        "mass_matrix": model.mass_matrix(q),
-        "coriolis": model.coriolis(q, v),
-        "gravity": model.gravity(q),
-        "friction": model.friction(v),
-    }[quantity]
+    ours = model_terms(model, xs)[quantity]  # the model's side; Drake's below is the oracle
     for x, o in zip(xs, ours):
         theirs = getattr(ref, quantity)(x)
         assert _rel(o, theirs) <= 1e-12, (quantity, x)

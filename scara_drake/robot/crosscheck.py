@@ -152,6 +152,18 @@ TOLERANCES = {
 }
 
 
+def model_terms(model: ScaraModel, xs) -> dict:
+    """The analytic model's terms of eq. (1)-(3) at the states ``xs`` (N, 8), by the names of
+    :class:`DrakeReference`'s methods that compute them from the plant."""
+    q, v = split(xs)
+    return {
+        "mass_matrix": model.mass_matrix(q),
+        "coriolis": model.coriolis(q, v),
+        "gravity": model.gravity(q),
+        "friction": model.friction(v),
+    }
+
+
 def run_checks(n: int = 200, seed: int = 0, urdf=None, params=None) -> list[CheckResult]:
     """All cross-checks at ``n`` random states; returns one :class:`CheckResult` per quantity."""
     nominal = ScaraParameters.from_urdf(urdf)
@@ -159,14 +171,7 @@ def run_checks(n: int = 200, seed: int = 0, urdf=None, params=None) -> list[Chec
     model = ScaraModel(params)
     ref = DrakeReference(urdf, params if params is not nominal else None)
     xs, us = random_states(params, n, seed)
-    q, v = split(xs)
-    ours = {
-        "mass_matrix": model.mass_matrix(q),
-        "coriolis": model.coriolis(q, v),
-        "gravity": model.gravity(q),
-        "friction": model.friction(v),
-        "xdot": model.xdot(xs, us),
-    }
+    ours = {**model_terms(model, xs), "xdot": model.xdot(xs, us)}
     a, b = model.jacobians(xs, us)
     theirs = {k: [] for k in TOLERANCES}
     fd = [finite_difference_jacobians(model, x, u) for x, u in zip(xs, us)]
