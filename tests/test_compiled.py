@@ -161,23 +161,29 @@ def test_a_damaged_module_is_refused_before_it_is_mapped(module, tmp_path, monke
     assert check.returncode == 1 and "Traceback" not in check.stderr, check.stderr
 
 
+def _first_use_in_child(setup: str, folder):
+    """A fresh interpreter's first ``compiled.kernels()`` with the module folder ``folder``,
+    after ``setup`` (code that stands in for part of the build): its CompletedProcess, which
+    printed the kernels' origin and exited 0."""
+    code = "from scara_drake.kernels import compiled\n" + setup + "print(compiled.kernels().origin)\n"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         env=_env(**{compiled.DIR_ENV: str(folder)}))
+    assert out.returncode == 0, out.stderr
+    return out
+
+
 def test_a_missing_module_is_built_on_first_use_and_said(module, tmp_path):
     """A pip user's first run: one line saying what happens and how long it takes, before the
     build, then the compiled module (here copied in by a stand-in for the build, so that the
     test does not compile for minutes)."""
-    code = ("import shutil, subprocess\n"
-            "from scara_drake.kernels import compiled\n"
-            f"src = compiled.Path({module.__file__!r})\n"
-            "def child(folder):\n"
-            "    path = compiled.module_path(folder)\n"
-            "    shutil.copy(src, path)\n"
-            "    shutil.copy(compiled._digest_path(src), compiled._digest_path(path))\n"
-            "    return subprocess.CompletedProcess([], 0, '', '')\n"
-            "compiled._build_child = child\n"
-            "print(compiled.kernels().origin)\n")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         env=_env(**{compiled.DIR_ENV: str(tmp_path)}))
-    assert out.returncode == 0, out.stderr
+    out = _first_use_in_child("import shutil, subprocess\n"
+                              f"src = compiled.Path({module.__file__!r})\n"
+                              "def child(folder):\n"
+                              "    path = compiled.module_path(folder)\n"
+                              "    shutil.copy(src, path)\n"
+                              "    shutil.copy(compiled._digest_path(src), compiled._digest_path(path))\n"
+                              "    return subprocess.CompletedProcess([], 0, '', '')\n"
+                              "compiled._build_child = child\n", tmp_path)
     assert out.stdout.startswith("compiled")
     first = out.stderr.strip().splitlines()[0]
     assert first.startswith("scara_drake: compiling the per-sample kernels once, about ") and "s (cached in" in first
@@ -198,15 +204,10 @@ def test_the_estimate_is_the_last_build_on_this_cpu(tmp_path):
 
 
 def test_without_a_compiler_the_jit_kernels_run_and_it_is_said(module, tmp_path):
-    code = ("from scara_drake.kernels import compiled\n"
-            "from scara_drake.base.errors import ConfigError\n"
-            "def no_build(folder=None):\n"
-            "    raise ConfigError('build-kernels: compiling failed (no gcc)')\n"
-            "compiled.build_in_subprocess = no_build\n"
-            "print(compiled.kernels().origin)\n")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         env=_env(**{compiled.DIR_ENV: str(tmp_path)}))
-    assert out.returncode == 0, out.stderr
+    out = _first_use_in_child("from scara_drake.base.errors import ConfigError\n"
+                              "def no_build(folder=None):\n"
+                              "    raise ConfigError('build-kernels: compiling failed (no gcc)')\n"
+                              "compiled.build_in_subprocess = no_build\n", tmp_path)
     assert out.stdout.strip() == "jit (numba)"
     assert "using numba's JIT kernels instead" in out.stderr
 
