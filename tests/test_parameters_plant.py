@@ -211,26 +211,21 @@ def test_urdf_without_four_joints(tmp_path):
         ScaraParameters.from_urdf(_write(tmp_path, text))
 
 
-def test_urdf_with_wrong_wrist_axis(tmp_path):
-    text = default_urdf_path().read_text().replace(
-        '<origin xyz="0 0 -0.16" rpy="0 0 0"/>\n    <axis xyz="0 0 -1"/>',
-        '<origin xyz="0 0 -0.16" rpy="0 0 0"/>\n    <axis xyz="0 0 1"/>')
-    with pytest.raises(ModelStructureError, match="joint 4 'wrist' axis must be"):
-        ScaraParameters.from_urdf(_write(tmp_path, text))
-
-
-def test_urdf_with_off_axis_tool_mass(tmp_path):
-    text = default_urdf_path().read_text().replace(
-        '<origin xyz="0 0 0" rpy="0 0 0"/>\n      <mass value="1.0"/>',
-        '<origin xyz="0.01 0 0" rpy="0 0 0"/>\n      <mass value="1.0"/>')
-    with pytest.raises(ModelStructureError, match="link 'tool' is 0.01 m off"):
-        ScaraParameters.from_urdf(_write(tmp_path, text))
-
-
-def test_urdf_with_non_physical_inertia(tmp_path):
-    text = default_urdf_path().read_text().replace('izz="0.00125"', 'izz="-0.00125"')
-    with pytest.raises(ModelStructureError):
-        ScaraParameters.from_urdf(_write(tmp_path, text))
+@pytest.mark.parametrize("packaged,edited,match", [
+    pytest.param('<origin xyz="0 0 -0.16" rpy="0 0 0"/>\n    <axis xyz="0 0 -1"/>',
+                 '<origin xyz="0 0 -0.16" rpy="0 0 0"/>\n    <axis xyz="0 0 1"/>',
+                 "joint 4 'wrist' axis must be", id="wrong_wrist_axis"),
+    pytest.param('<origin xyz="0 0 0" rpy="0 0 0"/>\n      <mass value="1.0"/>',
+                 '<origin xyz="0.01 0 0" rpy="0 0 0"/>\n      <mass value="1.0"/>',
+                 "link 'tool' is 0.01 m off", id="off_axis_tool_mass"),
+    pytest.param('izz="0.00125"', 'izz="-0.00125"', None, id="non_physical_inertia"),
+])
+def test_edited_packaged_urdf_is_refused(tmp_path, packaged, edited, match):
+    """The packaged URDF with one edit: ``packaged`` (which it holds) becomes ``edited``."""
+    text = default_urdf_path().read_text()
+    assert packaged in text
+    with pytest.raises(ModelStructureError, match=match):
+        ScaraParameters.from_urdf(_write(tmp_path, text.replace(packaged, edited)))
 
 
 def test_mid_range_positions():
