@@ -8,6 +8,7 @@ load; the latencies of a real-time run are measured by ``scara-drake control`` a
 the README, not tested.
 """
 
+import contextlib
 import json
 import os
 import random
@@ -16,6 +17,7 @@ import subprocess
 import sys
 import threading
 import time
+import types
 
 import numpy as np
 import pytest
@@ -441,15 +443,28 @@ class _Listener(threading.Thread):
         return False
 
 
+@contextlib.contextmanager
+def _driver_on_setpoint3():
+    """``scara-drake driver --scenario setpoint3`` on a fresh multicast URL with a
+    :class:`_Listener` there, entered once the driver's first status arrived; leaving stops
+    the driver with Ctrl-C (``link.stopped``: its code, stdout and stderr) and the listener."""
+    url = _multicast_url()
+    link = types.SimpleNamespace(url=url, listener=_Listener(url), stopped=None)
+    link.driver = _start("driver", "--scenario", "setpoint3", "--lcm", url)
+    try:
+        assert link.listener.wait_for(lambda s: s is not None, 120), "the driver sent no status"
+        yield link
+    finally:
+        link.stopped = _stop(link.driver)
+        link.listener.stop = True
+
+
 def test_two_processes_control_ctrl_c_on_each_side(tmp_path):
     """A driver and a controller as two processes: a run completes; Ctrl-C on the controller
     writes its results (exit 130) and the driver holds; Ctrl-C on the driver ends it after a
     last status saying so."""
-    url = _multicast_url()
-    listener = _Listener(url)
-    driver = _start("driver", "--scenario", "setpoint3", "--lcm", url)
-    try:
-        assert listener.wait_for(lambda s: s is not None, 120), "the driver sent no status"
+    with _driver_on_setpoint3() as link:
+        url, listener = link.url, link.listener
         out = tmp_path / "run"
         done = subprocess.run([sys.executable, "-m", "scara_drake", "control", "--scenario", "setpoint3", "--lcm", url,
                                "--duration", "1.0", "--out", out, "--driver-timeout-ms", "5000"],
@@ -477,9 +492,7 @@ def test_two_processes_control_ctrl_c_on_each_side(tmp_path):
         assert "interrupted (Ctrl-C): the driver holds" in stderr and "Traceback" not in stderr
         assert json.loads((out2 / "metrics.json").read_text())["timing"]["stop_reason"] == "interrupted"
         assert listener.wait_for(lambda s: int(s[H["state"]]) & HOLD, 10)
-    finally:
-        code, stdout, stderr = _stop(driver)
-        listener.stop = True
+    code, stdout, stderr = link.stopped
     assert code == 0, stderr[-3000:]
     assert "stopped (Ctrl-C)" in stdout and "Traceback" not in stderr
     assert int(listener.statuses[-1][1][H["state"]]) & STOPPING
@@ -488,26 +501,23 @@ def test_two_processes_control_ctrl_c_on_each_side(tmp_path):
 def test_two_processes_the_watchdog_holds_when_the_controller_is_killed(tmp_path):
     """kill -9 the controller mid-run: the driver holds 10 ms after the last command, on its
     own clock (+ the period that reports it); the wall-clock delay is printed, not asserted."""
-    url = _multicast_url()
-    listener = _Listener(url)
-    driver = _start("driver", "--scenario", "setpoint3", "--lcm", url)
     control = None
-    try:
-        assert listener.wait_for(lambda s: s is not None, 120), "the driver sent no status"
-        control = _start("control", "--scenario", "setpoint3", "--lcm", url, "--duration", "60", "--out",
-                         tmp_path / "killed", "--driver-timeout-ms", "5000")
-        assert listener.wait_for(lambda s: not int(s[H["state"]]) & HOLD, 300), "the controller never ran the robot"
-        time.sleep(1.0)
-        control.kill()
-        control.wait(timeout=30)
-        killed_at = len(listener.commands)
-        assert listener.wait_for(lambda s: int(s[H["state"]]) & WATCHDOG, 10), "no watchdog hold"
-        time.sleep(0.1)
-    finally:
-        if control is not None and control.poll() is None:
+    with _driver_on_setpoint3() as link:
+        url, listener = link.url, link.listener
+        try:
+            control = _start("control", "--scenario", "setpoint3", "--lcm", url, "--duration", "60", "--out",
+                             tmp_path / "killed", "--driver-timeout-ms", "5000")
+            assert listener.wait_for(lambda s: not int(s[H["state"]]) & HOLD, 300), \
+                "the controller never ran the robot"
+            time.sleep(1.0)
             control.kill()
-        _stop(driver)
-        listener.stop = True
+            control.wait(timeout=30)
+            killed_at = len(listener.commands)
+            assert listener.wait_for(lambda s: int(s[H["state"]]) & WATCHDOG, 10), "no watchdog hold"
+            time.sleep(0.1)
+        finally:
+            if control is not None and control.poll() is None:
+                control.kill()
     last_time, last = listener.commands[killed_at - 1]
     held_time, held = next((t, s) for t, s in listener.statuses if int(s[H["state"]]) & WATCHDOG and t >= last_time)
     assert last[1] == 0 and not int(last[3]) & RELEASE  # killed: no release came
@@ -520,20 +530,14 @@ def test_two_processes_the_watchdog_holds_when_the_controller_is_killed(tmp_path
 
 
 def test_two_processes_the_controller_stops_when_the_driver_disappears(tmp_path):
-    url = _multicast_url()
-    listener = _Listener(url)
-    driver = _start("driver", "--scenario", "setpoint3", "--lcm", url)
-    try:
-        assert listener.wait_for(lambda s: s is not None, 120), "the driver sent no status"
+    with _driver_on_setpoint3() as link:
+        url, listener = link.url, link.listener
         out = tmp_path / "lost"
         control = _start("control", "--scenario", "setpoint3", "--lcm", url, "--duration", "60", "--out", out)
         assert listener.wait_for(lambda s: not int(s[H["state"]]) & HOLD, 300), "the controller never ran the robot"
         time.sleep(0.5)
-        driver.kill()
+        link.driver.kill()
         code, stdout, stderr = _stop(control, sig=0, timeout=120)
-    finally:
-        _stop(driver)
-        listener.stop = True
     assert code == 1, stderr[-3000:]
     assert "the driver fell silent" in stderr and "Traceback" not in stderr
     metrics = json.loads((out / "metrics.json").read_text())
