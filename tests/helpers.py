@@ -1,7 +1,7 @@
-"""Helpers shared by the controller tests (imported as ``helpers``: pytest puts tests/ on
-sys.path)."""
+"""Helpers shared by the tests (imported as ``helpers``: pytest puts tests/ on sys.path)."""
 
 import numpy as np
+import pytest
 
 from scara_drake.base.state import drake_from_paper
 
@@ -34,3 +34,14 @@ def one_update(controller, context):
     after = after_update(controller, context)
     return (controller.GetOutputPort("u").Eval(after).copy(), controller.GetOutputPort("V").Eval(after)[0],
             controller.counters(after))
+
+
+def scenario_error(text: str, error=None) -> str:
+    """The message of the error (``error``, default ScaraError) that ``load_scenario(data=text)``
+    raises; the test fails if the text loads."""
+    from scara_drake.base.errors import ScaraError
+    from scara_drake.sim.scenario import load_scenario
+
+    with pytest.raises(error or ScaraError) as info:
+        load_scenario(data=text)
+    return str(info.value)

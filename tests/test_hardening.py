@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import scenario_error
 
 from scara_drake import __version__
 from scara_drake.base.errors import ModelStructureError, ScaraError, SchedulerError, SweepError, TrajectoryError
@@ -1486,11 +1487,9 @@ def test_a_killed_worker_is_replaced_and_its_run_rerun(tmp_path):
 ])
 def test_scenario_shapes_are_named_with_their_path(text, words):
     from scara_drake.base.errors import ScenarioError
-    from scara_drake.sim.scenario import load_scenario
 
-    with pytest.raises(ScenarioError) as info:
-        load_scenario(data=text)
-    assert words in str(info.value) and "'_'" not in str(info.value) and len(str(info.value)) < 400
+    message = scenario_error(text, ScenarioError)
+    assert words in message and "'_'" not in message and len(message) < 400
 
 
 def test_nested_yaml_is_refused_not_a_recursion_error(tmp_path, cli):
@@ -1661,12 +1660,7 @@ def _with_func(add_parser, func):
     ("faults: ['dropout:t=0..1..2']", "must be T or T0..T1 (two dots)"),
 ])
 def test_values_that_were_silently_accepted_are_refused(text, words):
-    from scara_drake.base.errors import ScaraError
-    from scara_drake.sim.scenario import load_scenario
-
-    with pytest.raises(ScaraError) as info:
-        load_scenario(data=text)
-    assert words in str(info.value)
+    assert words in scenario_error(text)
 
 
 def test_yaml_merge_keys_are_not_duplicates():

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from helpers import scenario_error
 from pydrake.systems.analysis import Simulator, SimulatorConfig
 from pydrake.systems.framework import DiagramBuilder, LeafSystem
 
@@ -118,9 +119,7 @@ def test_scenarios_are_frozen():
     ("{simulator_config: {max_step_size: 0}}", "scenario field simulator_config.max_step_size = 0.0: must be > 0"),
 ])
 def test_bad_scenarios_name_the_field_and_the_rule(text, message):
-    with pytest.raises(ScaraError) as err:
-        load_scenario(data=text)
-    assert message in str(err.value)
+    assert message in scenario_error(text)
 
 
 def test_simulator_on_the_bare_diagram_simulates_the_scenario_robot():
