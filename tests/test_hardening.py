@@ -56,6 +56,13 @@ def refused(result, *words, out=None, tmp=None):
     return result.message
 
 
+def simulate_refused(cli, tmp_path, args, *words):
+    """``scara-drake simulate --out TMP/out --duration 0.2 ARGS`` is :func:`refused` (naming
+    ``words``) and leaves no TMP/out behind."""
+    out = tmp_path / "out"
+    refused(cli("simulate", "--out", out, "--duration", "0.2", *args), *words, out=out)
+
+
 # ---------------------------------------------------------------------------- numbers
 @pytest.mark.parametrize("flag,value,rule", [
     ("--duration", "1e308", "(0, 86400] s"),
@@ -83,9 +90,7 @@ def test_huge_or_odd_numbers_in_flags_are_refused_naming_value_and_rule(tmp_path
 
 def test_controller_option_overflow_is_refused(tmp_path, cli):
     """--option rho=1e300 ended in an OverflowError traceback inside the controller."""
-    out = tmp_path / "out"
-    refused(cli("simulate", "--out", out, "--duration", "0.2", "--option", "rho=1e300"),
-            "--option rho = '1e300'", "within [-1e+12, 1e+12]", out=out)
+    simulate_refused(cli, tmp_path, ["--option", "rho=1e300"], "--option rho = '1e300'", "within [-1e+12, 1e+12]")
 
 
 def test_scenario_file_controller_option_overflow_is_refused(tmp_path, cli):
@@ -100,8 +105,7 @@ def test_scenario_file_controller_option_overflow_is_refused(tmp_path, cli):
     ("dropout:t=0..1e308", "times must be <= 1e+12 s"),
 ])
 def test_fault_with_huge_numbers_is_refused(tmp_path, cli, fault, words):
-    out = tmp_path / "out"
-    refused(cli("simulate", "--out", out, "--duration", "0.2", "--fault", fault), words, out=out)
+    simulate_refused(cli, tmp_path, ["--fault", fault], words)
 
 
 @pytest.mark.parametrize("args,words", [
@@ -203,8 +207,7 @@ def test_csv_spline_starts_at_rest(tmp_path, cli):
 def test_csv_directory_and_negative_zero(tmp_path, cli):
     folder = tmp_path / "dir.csv"
     folder.mkdir()
-    out = tmp_path / "out"
-    refused(cli("simulate", "--out", out, "--duration", "0.2", "--reference", folder), "is a directory", out=out)
+    simulate_refused(cli, tmp_path, ["--reference", folder], "is a directory")
     from scara_drake.robot.reference import load_csv
 
     path = tmp_path / "z.csv"
@@ -242,9 +245,7 @@ def test_urdf_lower_above_upper_is_exit_2_and_catchable_from_the_api(tmp_path, c
     from scara_drake.robot.parameters import ScaraParameters
 
     path = _urdf(tmp_path, LIMITS, 'lower="1.8325957145940461" upper="-1.8325957145940461"')
-    out = tmp_path / "out"
-    refused(cli("simulate", "--out", out, "--duration", "0.2", "--urdf", path),
-            "joint 'shoulder'", "the lower limit must be below the upper one", out=out)
+    simulate_refused(cli, tmp_path, ["--urdf", path], "joint 'shoulder'", "the lower limit must be below the upper one")
     with pytest.raises(ModelStructureError, match="lower limit must be below"):
         ScaraParameters.from_urdf(path)
     proc = cli("check-model", "--states", "2", "--timing-repeats", "2", "--urdf", path)
@@ -263,8 +264,7 @@ def test_urdf_lower_above_upper_is_exit_2_and_catchable_from_the_api(tmp_path, c
 def test_urdf_numbers_are_checked_by_element_and_attribute(tmp_path, cli, old, new, words):
     """A mass of 1e30 was reported as 'I[1] = 0.0' (the inertia lost to the shift)."""
     path = _urdf(tmp_path, old, new)
-    out = tmp_path / "out"
-    refused(cli("simulate", "--out", out, "--duration", "0.2", "--urdf", path), words, out=out)
+    simulate_refused(cli, tmp_path, ["--urdf", path], words)
 
 
 def test_urdf_file_problems(tmp_path, cli):
@@ -272,14 +272,13 @@ def test_urdf_file_problems(tmp_path, cli):
 
     folder = tmp_path / "d.urdf"
     folder.mkdir()
-    out = tmp_path / "out"
-    refused(cli("simulate", "--out", out, "--duration", "0.2", "--urdf", folder), "is a directory", out=out)
+    simulate_refused(cli, tmp_path, ["--urdf", folder], "is a directory")
     bad = tmp_path / "bad.urdf"
     bad.write_bytes(URDF.encode().replace(b"<robot", b"<!-- \xff --><robot", 1))
-    refused(cli("simulate", "--out", out, "--duration", "0.2", "--urdf", bad), "is not UTF-8 text", out=out)
+    simulate_refused(cli, tmp_path, ["--urdf", bad], "is not UTF-8 text")
     empty = tmp_path / "empty.urdf"
     empty.write_text("")
-    refused(cli("simulate", "--out", out, "--duration", "0.2", "--urdf", empty), "not well-formed XML", out=out)
+    simulate_refused(cli, tmp_path, ["--urdf", empty], "not well-formed XML")
     bom = tmp_path / "bom.urdf"
     bom.write_text("\ufeff" + URDF)
     assert ScaraParameters.from_urdf(bom).m == ScaraParameters.from_urdf().m  # a BOM is not an error
