@@ -162,10 +162,22 @@ def test_cli_simulate(tmp_path, cli_process):
     (["--reference", "missing.csv"], "reference file not found"),
     (["--ts", "0.5"], "'0.5': must be a finite number within [1e-05, 0.1] s"),
     (["--ts", "0.05", "--duration", "0.01"], "scenario field Ts = 0.05: must not exceed duration_s = 0.01 s"),
+    # the controller's, the filter's and the robot's configuration
+    (["--fault", "sensor-nan:joint=9:t=1"], "joint=9 must be 1..4"),
+    (["--rho", "-1"], "'-1': must be a finite number within (0, 100000]"),
+    (["--rho", "1"], "the smallest feasible rho at the initial state is"),
+    (["--r", "0"], "'0': must be a finite number within [1e-06, 1e+06]"),
+    (["--r", "0.01"], "fastest closed-loop pole"),
+    (["--kf-theta", "1e6"], "theta = 1e+06 is too large"),
+    (["--kf-theta", "-1"], "'-1': must be a finite number within [0, 1e+06]"),
+    (["--controller", "pd", "--rho", "3"], "controller 'pd': unknown option(s) rho"),
+    (["--urdf", "/nonexistent.urdf"], "URDF file not found"),
+    (["--controller", "nope"], "invalid choice: 'nope'"),
+    (["--ts", "0"], "'0': must be a finite number within [1e-05, 0.1] s"),
 ])
 def test_cli_bad_input_exits_2_without_traceback(tmp_path, args, message, cli):
     proc = cli("simulate", "--out", tmp_path / "o", "--duration", "1", *args)
-    assert proc.code == 2
+    assert proc.code == 2, proc.out + proc.err
     assert message in proc.err
     assert "Traceback" not in proc.err
 

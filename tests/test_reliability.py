@@ -150,26 +150,6 @@ def test_riccati_failure_mid_run_keeps_the_last_gain(monkeypatch):
     assert np.abs(r.x - r.x_ref)[-100:, ::2].max() < 3e-5
 
 
-@pytest.mark.parametrize("args,message", [
-    (["--fault", "sensor-nan:joint=9:t=1"], "joint=9 must be 1..4"),
-    (["--rho", "-1"], "'-1': must be a finite number within (0, 100000]"),
-    (["--rho", "1"], "the smallest feasible rho at the initial state is"),
-    (["--r", "0"], "'0': must be a finite number within [1e-06, 1e+06]"),
-    (["--r", "0.01"], "fastest closed-loop pole"),
-    (["--kf-theta", "1e6"], "theta = 1e+06 is too large"),
-    (["--kf-theta", "-1"], "'-1': must be a finite number within [0, 1e+06]"),
-    (["--controller", "pd", "--rho", "3"], "controller 'pd': unknown option(s) rho"),
-    (["--urdf", "/nonexistent.urdf"], "URDF file not found"),
-    (["--controller", "nope"], "invalid choice: 'nope'"),
-    (["--ts", "0"], "'0': must be a finite number within [1e-05, 0.1] s"),
-])
-def test_cli_configuration_errors(tmp_path, args, message, cli):
-    proc = cli("simulate", "--out", tmp_path / "o", "--duration", "0.5", *args)
-    assert proc.code == 2, proc.out + proc.err
-    assert message in proc.err
-    assert "Traceback" not in proc.err
-
-
 def test_cli_malformed_urdf(tmp_path, cli):
     bad = tmp_path / "bad.urdf"
     bad.write_text("<robot><link")
