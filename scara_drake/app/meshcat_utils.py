@@ -86,6 +86,16 @@ def session_url(meshcat) -> str:
     return gate.url if gate is not None else meshcat.web_url()
 
 
+def replay_written(meshcat, out) -> None:
+    """The end of a command's run shown in ``meshcat``: says where its replay.html (in ``out``)
+    is and, on a terminal, keeps the page live until Enter."""
+    import sys
+
+    print(f"wrote {out / 'replay.html'} (opens offline in any browser)")
+    if sys.stdin.isatty():
+        input(f"Meshcat is live at {session_url(meshcat)}; press Enter to quit ")
+
+
 def session_gate(meshcat) -> "MeshcatGate | None":
     return _SESSIONS.get(meshcat)
 

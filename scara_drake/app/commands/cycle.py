@@ -37,7 +37,6 @@ def add_parser(sub):
 
 
 def run(args) -> int:
-    import sys
 
     from scara_drake.base.io import check_output_dir
     from scara_drake.sim.scenario import TaskReference, resolve_scenario
@@ -55,7 +54,7 @@ def run(args) -> int:
     scenario = scenario.replace(reference=task, **scenario_overrides(args, scenario)).validate()
     meshcat = None
     if args.meshcat:
-        from scara_drake.app.meshcat_utils import session_url, start_meshcat
+        from scara_drake.app.meshcat_utils import replay_written, session_url, start_meshcat
 
         meshcat = start_meshcat()
         print(f"Meshcat: {session_url(meshcat)}", flush=True)
@@ -72,7 +71,5 @@ def run(args) -> int:
                   f"{row['rms_tool_error_mm']:.4f} mm, at the place points {row['max_place_error_mm']:.4f} mm")
     print(f"wrote {out / 'cycle.json'}, {out / 'cycle.png'} and the results in {out}")
     if meshcat is not None:
-        print(f"wrote {out / 'replay.html'} (opens offline in any browser)")
-        if sys.stdin.isatty():
-            input(f"Meshcat is live at {session_url(meshcat)}; press Enter to quit ")
+        replay_written(meshcat, out)
     return 0

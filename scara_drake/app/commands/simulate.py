@@ -105,7 +105,7 @@ def run(args) -> int:
     scenario = scenario.replace(**scenario_overrides(args, scenario)).validate()
     meshcat = None
     if args.meshcat:
-        from scara_drake.app.meshcat_utils import session_url, start_meshcat
+        from scara_drake.app.meshcat_utils import replay_written, session_url, start_meshcat
 
         meshcat = start_meshcat(host=args.meshcat_host)
         print(f"Meshcat: {session_url(meshcat)}")
@@ -132,7 +132,5 @@ def run(args) -> int:
     print_metrics(metrics)
     print(f"wrote {out / 'result.npz'}, {out / 'metrics.json'}, {out / 'scenario.yaml'} and figures in {out}")
     if meshcat is not None:
-        print(f"wrote {out / 'replay.html'} (opens offline in any browser)")
-        if sys.stdin.isatty():
-            input(f"Meshcat is live at {session_url(meshcat)}; press Enter to quit ")
+        replay_written(meshcat, out)
     return 0
