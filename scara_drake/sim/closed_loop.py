@@ -308,14 +308,15 @@ def make_estimator(scenario: Scenario, model: ScaraModel, x0) -> HinfKalmanFilte
     With ``force_model: adaptive`` the forces carry what the model lacks (every unmodelled
     acceleration, through g(x)), so the state's own white process noise is small: (3e-9, 1e-8)
     (rad^2, (rad/s)^2 per second, times Ts per step) for each (position, velocity) pair (the
-    paper's 8-state filter: 1e-4 on the velocities), and the prior (1e-10, 1e-8). The pair was chosen on a half-decade grid
-    (positions 1e-10..3e-8, velocities 0..1e-6) by the attenuation of the loop linearized through
-    the filter (:func:`scara_drake.studies.hinf_norms.check`, 4 points per reference): 73.8
-    against the design's rho = 81.18 (73.0 at 12 points), where the previous (1e-10, 1e-6) gave 95.3 and
-    velocities at 0 up to 109.8; larger position noise weakens the force estimate (m2 +5 %:
-    1.3e-4 at (3e-8, 1e-7)). A velocity noise of 1e-6 had also set the nominal run's floor:
-    ~98 % of its torque noise was K on v_hat (issue #22: nominal worst second-half RMSE over
-    seeds 0-31 of setpoint3 and setpoint5 2.06e-6 before, 1.38e-6 now)"""
+    paper's 8-state filter: 1e-4 on the velocities), and the prior (1e-10, 1e-8). The pair was
+    chosen on a half-decade grid (positions 1e-10..3e-8, velocities 0..1e-6) by the attenuation
+    of the loop linearized through the filter (:func:`scara_drake.studies.hinf_norms.check`, 4
+    points per reference): 73.8 against the design's rho = 81.18 (73.0 at 12 points), where
+    the previous (1e-10, 1e-6) gave 95.3 and velocities at 0 up to 109.8; larger position noise
+    weakens the force estimate (m2 +5 %: 1.3e-4 at (3e-8, 1e-7)). A velocity noise of 1e-6 had
+    also set the nominal run's floor: ~98 % of its torque noise was K on v_hat (issue #22:
+    nominal worst second-half RMSE over seeds 0-31 of setpoint3 and setpoint5 2.06e-6 before,
+    1.38e-6 now)"""
     e = scenario.estimator
     disturbance = estimator_setting(scenario, "disturbance")
     force_model = estimator_setting(scenario, "force_model")
