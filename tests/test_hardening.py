@@ -462,9 +462,12 @@ def test_meshcat_empty_host_is_refused(cli):
 
 # ---------------------------------------------------------------------------- interrupts
 def _start_montecarlo(out, runs=16):
+    # SIGINT back to its default in the child: a test run started in the background by a
+    # non-interactive shell inherits it ignored, and Python then installs no Ctrl-C handler
     return subprocess.Popen([sys.executable, "-m", "scara_drake", "montecarlo", "--runs", str(runs), "--jobs", "2",
                              "--duration", "0.3", "--out", str(out)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env=ENV, start_new_session=True)
+                            stderr=subprocess.PIPE, text=True, env=ENV, start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
 
 
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
