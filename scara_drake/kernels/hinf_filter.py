@@ -51,11 +51,11 @@ COUNTERS = ("updates", "rejected_measurements", "theta_violations", "gated_measu
 HEAD = ("n", "forces", "parameters", "g", "Ts", "theta", "gate", "resync_after", "hold_nis", "partial",
         "significance", "freeze_after", "rest_speed", "irw", "adapt", "adapt_alpha", "adapt_z0", "adapt_attack",
         "adapt_release", "adapt_max", "adapt_window", "gate_rate", "adapt_R", "R_rate", "R_clip", "R_floor",
-        "kappa_R", "kappa_gate", "adapt_after")
+        "kappa_R", "kappa_gate", "adapt_after", "adapt_alpha_slow")
 #: the adaptive parts' defaults (HinfKalmanFilter's keywords of the same names)
 ADAPTIVE_DEFAULTS = {"adapt_alpha": 0.05, "adapt_z0": 3.0, "adapt_attack": 0.5, "adapt_release": 2.0,
                      "adapt_max": 1e12, "adapt_window": 0.02, "gate_rate": 0.3, "R_rate": 2e-3, "R_clip": 3.0,
-                     "R_floor": 1e-14, "adapt_after": 200.0}
+                     "R_floor": 1e-14, "adapt_after": 200.0, "adapt_alpha_slow": 0.005}
 
 
 def winsorized_moment(c: float) -> float:
@@ -71,9 +71,10 @@ def memory_layout(n: int) -> dict:
     """The filter's memory (its discrete state): name -> size, in order. ``lam``: the force
     channel's intensity factor per joint; ``adapt_m``: the EWMA of the innovations it follows;
     ``s2``: the innovation power beyond S (the adaptive gate); ``R``, ``R_count``: the noise
-    variance estimated online and its sample count; ``y_hist``: y(k-1), y(k-2), y(k-3)."""
+    variance estimated online and its sample count; ``y_hist``: y(k-1), y(k-2), y(k-3);
+    ``adapt_ms``: the slow EWMA of the innovations."""
     return {"z": n, "P": n * n, "counters": len(COUNTERS), "gated_run": 4, "blind": 1, "frozen_run": 4, "y_last": 4,
-            "lam": 4, "adapt_m": 4, "s2": 4, "R": 4, "R_count": 4, "y_hist": 12}
+            "lam": 4, "adapt_m": 4, "s2": 4, "R": 4, "R_count": 4, "y_hist": 12, "adapt_ms": 4}
 
 
 def memory_size(n: int) -> int:
@@ -96,7 +97,7 @@ def config(n, forces, parameters, g, Ts, theta, gate, resync_after, hold_nis, pa
             freeze_after, rest_speed, float(irw), float(adapt), a["adapt_alpha"], a["adapt_z0"], a["adapt_attack"],
             a["adapt_release"], a["adapt_max"], a["adapt_window"], a["gate_rate"] if gate_adaptive else 0.0,
             float(adapt_R), a["R_rate"], a["R_clip"], a["R_floor"], winsorized_moment(a["R_clip"]),
-            winsorized_moment(3.0), a["adapt_after"]]
+            winsorized_moment(3.0), a["adapt_after"], a["adapt_alpha_slow"]]
     parts = [np.array(head, float), theta_nominal, lower, upper, np.asarray(force_intensity, float), Qn, R, W, P0]
     return np.ascontiguousarray(np.concatenate([np.asarray(p, float).ravel() for p in parts]))
 
@@ -220,7 +221,11 @@ def step(cfg, mem, y, u, out):
       EWMA (weight alpha) of joint j's innovation (clipped at the gate) and
       z_j^2 = m_j^2 (2 - alpha) / (alpha S_jj) (~chi^2_1 for white innovations), log lambda_j
       rises by attack (z_j^2 - z0^2) / z0^2 while z_j > z0 and falls by Ts / release
-      otherwise, within [0, log adapt_max]: quiet (the nominal run's low torque noise) until
+      otherwise, within [0, log adapt_max]; z_j^2 is the larger of that of the fast EWMA and
+      of a slow one (weight ``adapt_alpha_slow``, 0: none), which finds the small persistent
+      bias of a mismatch just above what the fast one's noise hides (m2 +1 % to +3 %, seeds
+      0-3 of setpoint3/5: at most 1.2e-5 against 2.9e-5 with the fast EWMA alone, which
+      opened late); quiet (the nominal run's low torque noise) until
       the innovations show a force the model lacks, then fast; a rise also adds the force
       noise of ``adapt_window`` seconds at the new intensity to P; with ``adapt_R`` it rises
       only once the noise estimate has ``adapt_after`` samples;
@@ -240,7 +245,7 @@ def step(cfg, mem, y, u, out):
     alpha, z0, attack, release, lmax, window = cfg[15], cfg[16], cfg[17], cfg[18], math.log(cfg[19]), cfg[20]
     gate_rate, adapt_R, R_rate, R_clip, R_floor, kappa_R, kappa_g = (cfg[21], cfg[22] != 0.0, cfg[23], cfg[24],
                                                                       cfg[25], cfg[26], cfg[27])
-    adapt_after = cfg[28]
+    adapt_after, alpha_s = cfg[28], cfg[29]
     o, nn = len(HEAD), n * n
     th_nom, lo, hi = cfg[o:o + 9], cfg[o + 9:o + 18], cfg[o + 18:o + 27]
     qj = cfg[o + 27:o + 31]
@@ -263,6 +268,8 @@ def step(cfg, mem, y, u, out):
     lam, adapt_m, s2, Rv, R_count = (out[a0:a0 + 4], out[a0 + 4:a0 + 8], out[a0 + 8:a0 + 12], out[a0 + 12:a0 + 16],
                                      out[a0 + 16:a0 + 20])
     y_hist = mem[a0 + 20:a0 + 32]
+    out[a0 + 32:a0 + 36] = mem[a0 + 32:a0 + 36]
+    adapt_ms = out[a0 + 32:a0 + 36]
     first = counters[0] == 0.0
 
     # the per-channel scratch in two allocations: runs, innovations, history, lambda before
@@ -346,8 +353,12 @@ def step(cfg, mem, y, u, out):
                 # is P^- + Qn there whatever lambda is (no copy of P with the noise added)
                 S0 = Pp[2 * c, 2 * c] + (0.0 if first else Qn[2 * c, 2 * c]) + R[c, c]
                 cap = gate * math.sqrt(S0)
-                adapt_m[c] += alpha * (min(max(nu[c], -cap), cap) - adapt_m[c])
+                clipped = min(max(nu[c], -cap), cap)
+                adapt_m[c] += alpha * (clipped - adapt_m[c])
                 z2 = adapt_m[c] ** 2 * (2.0 - alpha) / (alpha * S0)
+                if alpha_s > 0.0:  # the slow EWMA: a small persistent bias the fast one's noise hides
+                    adapt_ms[c] += alpha_s * (clipped - adapt_ms[c])
+                    z2 = max(z2, adapt_ms[c] ** 2 * (2.0 - alpha_s) / (alpha_s * S0))
             ell = math.log(lam[c])
             # z2 is calibrated by S, so by the noise estimate: the intensity waits for its first
             # adapt_after samples (their sd ~ sqrt(2 / N): 10 % at 200), else one low early
@@ -487,7 +498,7 @@ def step(cfg, mem, y, u, out):
         out[c0 + 19 + c] = y[c]
     out[c0 + 14] = blind + 1.0 if m == 0 else 0.0
     out[a0 + 20:a0 + 32] = hist_new  # lam, adapt_m, s2, Rv, R_count: updated in place above
-    msize = a0 + 32
+    msize = a0 + 36
     if npar:
         out[msize:msize + 9] = garrote(z[t0:t0 + 9], P, t0, th_nom, k_sig)
     else:
