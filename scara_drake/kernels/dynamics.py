@@ -35,12 +35,18 @@ N_THETA = 9
 
 # ----------------------------------------------------------------------- eq. (2)-(4)
 @njit
+def mass_entries(c2, th):
+    """(m11, m12): the entries of M that move with q2, at cos q2 = c2 (eq. 2 corrected,
+    ERRATA E2, E3); the rest of M is constant (m22 = p3, m33 = p4, m44 = p5, m14 = m24 = -p5)."""
+    return th[0] + th[1] * c2, th[2] + 0.5 * th[1] * c2
+
+
+@njit
 def minv_block(c2, th):
     """(i11, i12, i14, i22, i24, i44): M^-1 of the (q1, q2, q4) block at cos q2 = c2, by
     cofactors over the determinant (eq. 4, corrected: ERRATA E6)."""
-    p1, p2, p3, p5 = th[0], th[1], th[2], th[4]
-    a = p1 + p2 * c2
-    b = p3 + 0.5 * p2 * c2
+    p3, p5 = th[2], th[4]
+    a, b = mass_entries(c2, th)
     co11 = p3 * p5 - p5 * p5
     co12 = -(b * p5 - p5 * p5)
     co13 = -b * p5 + p3 * p5
@@ -52,11 +58,10 @@ def minv_block(c2, th):
 @njit
 def mass_matrix(q, th):
     """M(q) (4, 4), eq. (2) corrected (ERRATA E2, E3: m21, m22 use p3)."""
-    p1, p2, p3, p4, p5 = th[0], th[1], th[2], th[3], th[4]
-    c2 = math.cos(q[1])
+    p3, p4, p5 = th[2], th[3], th[4]
     M = np.zeros((4, 4))
-    M[0, 0] = p1 + p2 * c2
-    M[0, 1] = M[1, 0] = p3 + 0.5 * p2 * c2
+    M[0, 0], M[0, 1] = mass_entries(math.cos(q[1]), th)
+    M[1, 0] = M[0, 1]
     M[1, 1] = p3
     M[2, 2] = p4
     M[0, 3] = M[3, 0] = M[1, 3] = M[3, 1] = -p5
@@ -83,30 +88,38 @@ def _minv4(c2, th):
 
 # ----------------------------------------------------------------------- eq. (1), (3), (8)
 @njit
+def bias_entries(q2, v, th, g):
+    """(h1, h2, h3, h4) = C(q, v) + G + d~(v) at q2 and the velocities v (4): everything in
+    eq. (1) but M a and tau (ERRATA E4, E5), by element (the one formula of :func:`bias`,
+    :func:`inverse_dynamics_into` and :func:`accelerations_into`)."""
+    p2, s2 = th[1], math.sin(q2)
+    return (-p2 * s2 * (v[0] * v[1] + 0.5 * v[1] * v[1]) + th[5] * v[0],
+            0.5 * p2 * s2 * v[0] * v[0] + th[6] * v[1],
+            th[3] * g + th[7] * v[2],
+            th[8] * v[3])
+
+
+@njit
 def bias(q, v, th, g):
-    """h = C(q, v) + G + d~(v) (4): everything in eq. (1) but M a and tau (ERRATA E4, E5)."""
-    p2, p4, s2 = th[1], th[3], math.sin(q[1])
+    """h = C(q, v) + G + d~(v) (4): :func:`bias_entries`."""
     h = np.empty(4)
-    h[0] = -p2 * s2 * (v[0] * v[1] + 0.5 * v[1] * v[1]) + th[5] * v[0]
-    h[1] = 0.5 * p2 * s2 * v[0] * v[0] + th[6] * v[1]
-    h[2] = p4 * g + th[7] * v[2]
-    h[3] = th[8] * v[3]
+    h[0], h[1], h[2], h[3] = bias_entries(q[1], v, th, g)
     return h
 
 
 @njit
 def inverse_dynamics_into(q, v, a, th, g, tau):
     """tau = M(q) a + C(q, v) + G + d~(v) (4), eq. (1) solved for the torque, into ``tau``
-    (which may be ``a``): h of :func:`bias` plus the rows of :func:`mass_matrix` by element,
+    (which may be ``a``): :func:`bias_entries` plus the rows of :func:`mass_matrix` by element,
     its zeros skipped (the same sums: a zero term adds exactly 0), no temporary."""
-    p1, p2, p3, p4, p5 = th[0], th[1], th[2], th[3], th[4]
-    c2, s2 = math.cos(q[1]), math.sin(q[1])
-    m11, m12 = p1 + p2 * c2, p3 + 0.5 * p2 * c2
+    p3, p4, p5 = th[2], th[3], th[4]
+    m11, m12 = mass_entries(math.cos(q[1]), th)
+    h1, h2, h3, h4 = bias_entries(q[1], v, th, g)
     a1, a2, a3, a4 = a[0], a[1], a[2], a[3]
-    tau[0] = (-p2 * s2 * (v[0] * v[1] + 0.5 * v[1] * v[1]) + th[5] * v[0]) + ((m11 * a1 + m12 * a2) + -p5 * a4)
-    tau[1] = (0.5 * p2 * s2 * v[0] * v[0] + th[6] * v[1]) + ((m12 * a1 + p3 * a2) + -p5 * a4)
-    tau[2] = (p4 * g + th[7] * v[2]) + p4 * a3
-    tau[3] = th[8] * v[3] + ((-p5 * a1 + -p5 * a2) + p5 * a4)
+    tau[0] = h1 + ((m11 * a1 + m12 * a2) + -p5 * a4)
+    tau[1] = h2 + ((m12 * a1 + p3 * a2) + -p5 * a4)
+    tau[2] = h3 + p4 * a3
+    tau[3] = h4 + ((-p5 * a1 + -p5 * a2) + p5 * a4)
 
 
 @njit
@@ -122,14 +135,12 @@ def accelerations_into(q2, v, force, th, g, a):
     """q'' = M^-1 (force - h) (4) into ``a`` at q2 and the velocities v (4), eq. (8); ``force``
     is the generalized force the joints feel (the torque plus any disturbance). By element:
     no temporaries, and M^-1's zeros skipped."""
-    p2, s2 = th[1], math.sin(q2)
     i11, i12, i14, i22, i24, i44 = minv_block(math.cos(q2), th)
-    r1 = force[0] - (-p2 * s2 * (v[0] * v[1] + 0.5 * v[1] * v[1]) + th[5] * v[0])
-    r2 = force[1] - (0.5 * p2 * s2 * v[0] * v[0] + th[6] * v[1])
-    r4 = force[3] - th[8] * v[3]
+    h1, h2, h3, h4 = bias_entries(q2, v, th, g)
+    r1, r2, r4 = force[0] - h1, force[1] - h2, force[3] - h4
     a[0] = i11 * r1 + i12 * r2 + i14 * r4
     a[1] = i12 * r1 + i22 * r2 + i24 * r4
-    a[2] = (1.0 / th[3]) * (force[2] - (th[3] * g + th[7] * v[2]))
+    a[2] = (1.0 / th[3]) * (force[2] - h3)
     a[3] = i14 * r1 + i24 * r2 + i44 * r4
 
 
@@ -375,10 +386,11 @@ def plausible(th):
     for i in range(5, 9):
         if th[i] < 0.0:
             return False
-    p1, p2, p3, p5 = th[0], th[1], th[2], th[4]
+    p3, p5 = th[2], th[4]
     M, L = np.empty((3, 3)), np.empty((3, 3))
     for c2 in (-1.0, 1.0):
-        M[0, 0], M[1, 0], M[1, 1], M[2, 0], M[2, 1], M[2, 2] = p1 + p2 * c2, p3 + 0.5 * p2 * c2, p3, -p5, -p5, p5
+        M[0, 0], M[1, 0] = mass_entries(c2, th)
+        M[1, 1], M[2, 0], M[2, 1], M[2, 2] = p3, -p5, -p5, p5
         if not cholesky_into(M, L):
             return False
     return True

@@ -25,7 +25,6 @@ import numpy as np
 
 from scara_drake.base.jit import njit
 from scara_drake.kernels.dynamics import (
-    accelerations,
     accelerations_into,
     all_finite,
     inverse_dynamics,
@@ -88,33 +87,51 @@ def guard(un, Vn, u_lim, actuated, a_ref, u, V, mem):
 
 
 @njit
-def reference_ahead(x_ref, a_ref, a_prev, h):
-    """(q_d, v_d, a_d) h ahead: the reference by its Taylor expansion, its acceleration
-    extrapolated linearly from the last sample, a_ref + (a_ref - a_prev) h / Ts (h = Ts / 2)."""
-    q = np.empty(4)
-    v = np.empty(4)
+def reference_ahead_into(q_ref, v_ref, a_ref, a_prev, h, out):
+    """out (12) = (q_d, v_d, a_d) h ahead: the reference by its Taylor expansion, its
+    acceleration extrapolated linearly from the last sample, a_ref + (a_ref - a_prev) h / Ts
+    (h = Ts / 2)."""
     for i in range(4):
-        q[i] = x_ref[2 * i] + h * x_ref[2 * i + 1] + 0.5 * h * h * a_ref[i]
-        v[i] = x_ref[2 * i + 1] + h * a_ref[i]
-    return q, v, a_ref + 0.5 * (a_ref - a_prev)
+        out[i] = q_ref[i] + h * v_ref[i] + 0.5 * h * h * a_ref[i]
+        out[4 + i] = v_ref[i] + h * a_ref[i]
+        out[8 + i] = a_ref[i] + 0.5 * (a_ref[i] - a_prev[i])
+
+
+@njit
+def reference_ahead(x_ref, a_ref, a_prev, h):
+    """(q_d, v_d, a_d) h ahead of x_ref (the paper's order): :func:`reference_ahead_into`."""
+    w = np.empty(12)
+    reference_ahead_into(x_ref[0::2], x_ref[1::2], a_ref, a_prev, h, w)
+    return w[0:4], w[4:8], w[8:12]
+
+
+@njit
+def midpoint_scratch(q, v, q_ref, v_ref, a_ref, a_prev, force, th, g, Ts, w):
+    """w[0:20] = (q, v, q_d, v_d, a) at t_k + Ts / 2, the middle of the interval the torque is
+    held on: (q, v) + Ts / 2 x'(q, v, force) on the model, the reference by
+    :func:`reference_ahead_into`; w[20:24] is its scratch (the layout of
+    :func:`acceleration_law_step`). (Evaluated at t_k the sampled loop lags by half a sample:
+    measured on setpoint3 without noise, computed torque, 2nd-half RMSE of theta1 5.2e-5 rad
+    at t_k, 8.3e-7 at the midpoint.)"""
+    h = 0.5 * Ts
+    acc = w[20:24]
+    accelerations_into(q[1], v, force, th, g, acc)
+    for i in range(4):
+        w[i] = q[i] + h * v[i]
+        w[4 + i] = v[i] + h * acc[i]
+    reference_ahead_into(q_ref, v_ref, a_ref, a_prev, h, w[8:20])
 
 
 @njit
 def midpoint(x_hat, x_ref, a_ref, a_prev, force, th, g, Ts):
-    """(x, x_ref, a_ref) at t_k + Ts / 2, the middle of the interval the torque is held on:
-    x_hat + Ts / 2 x'(x_hat, force) on the model, the reference by :func:`reference_ahead`.
-    (Evaluated at t_k the sampled loop lags by half a sample: measured on setpoint3 without
-    noise, computed torque, 2nd-half RMSE of theta1 5.2e-5 rad at t_k, 8.3e-7 at the midpoint.)"""
-    h = 0.5 * Ts
-    acc = accelerations(x_hat, force, th, g)
-    x_mid = x_hat.copy()
-    x_ref_mid = np.empty(8)
-    q, v, a = reference_ahead(x_ref, a_ref, a_prev, h)
+    """(x, x_ref, a_ref) at t_k + Ts / 2 in the paper's order: :func:`midpoint_scratch`."""
+    w = np.empty(24)
+    midpoint_scratch(x_hat[0::2], x_hat[1::2], x_ref[0::2], x_ref[1::2], a_ref, a_prev, force, th, g, Ts, w)
+    x_mid, x_ref_mid = np.empty(8), np.empty(8)
     for i in range(4):
-        x_mid[2 * i] += h * x_hat[2 * i + 1]
-        x_mid[2 * i + 1] += h * acc[i]
-        x_ref_mid[2 * i], x_ref_mid[2 * i + 1] = q[i], v[i]
-    return x_mid, x_ref_mid, a
+        x_mid[2 * i], x_mid[2 * i + 1] = w[i], w[4 + i]
+        x_ref_mid[2 * i], x_ref_mid[2 * i + 1] = w[8 + i], w[12 + i]
+    return x_mid, x_ref_mid, w[16:20].copy()
 
 
 @njit
@@ -190,24 +207,18 @@ def acceleration_law_into(cfg, x, x_d, a, theta, out):
 @njit
 def acceleration_law_step(cfg, x_hat_qv, x_ref_qv, a_ref, theta, d_hat, u, V, mem):
     """One update of :func:`acceleration_law` (x_hat, x_ref in [q; v]): from the second update
-    on at the midpoint of the hold interval (:func:`midpoint`: the model at ``theta``), then
-    u - d_hat and :func:`guard`. The same arithmetic as those, by element in one scratch
-    vector: every update of computed torque and flatness runs it (the array form allocated
-    ~30 temporaries, half its time)."""
+    on at the midpoint of the hold interval (:func:`midpoint_scratch`: the model at ``theta``),
+    then u - d_hat and :func:`guard`, by element in one scratch vector: every update of
+    computed torque and flatness runs it (the array form allocated ~30 temporaries, half its
+    time)."""
     mem[UPDATES] += 1.0
     w = np.empty(28)  # q, v, q_d, v_d, a, the torque, then the force u + d_hat
     if cfg[3] != 0.0 and mem[UPDATES] != 1.0:
-        h = 0.5 * cfg[1]
-        force, acc = w[24:28], w[20:24]
+        force = w[24:28]
         for i in range(4):
             force[i] = u[i] + d_hat[i]
-        accelerations_into(x_hat_qv[1], x_hat_qv[4:8], force, theta, cfg[2], acc)
-        for i in range(4):  # midpoint(): x_hat + h x'; reference_ahead(): the reference h ahead
-            w[i] = x_hat_qv[i] + h * x_hat_qv[4 + i]
-            w[4 + i] = x_hat_qv[4 + i] + h * acc[i]
-            w[8 + i] = x_ref_qv[i] + h * x_ref_qv[4 + i] + 0.5 * h * h * a_ref[i]
-            w[12 + i] = x_ref_qv[4 + i] + h * a_ref[i]
-            w[16 + i] = a_ref[i] + 0.5 * (a_ref[i] - mem[i])
+        midpoint_scratch(x_hat_qv[0:4], x_hat_qv[4:8], x_ref_qv[0:4], x_ref_qv[4:8], a_ref, mem[0:4], force, theta,
+                         cfg[2], cfg[1], w)
     else:
         for i in range(4):
             w[i], w[4 + i], w[8 + i], w[12 + i], w[16 + i] = (x_hat_qv[i], x_hat_qv[4 + i], x_ref_qv[i],
