@@ -37,7 +37,6 @@ def add_parser(sub):
 
 
 def run(args) -> int:
-
     from scara_drake.base.io import check_output_dir
     from scara_drake.sim.scenario import TaskReference, resolve_scenario
     from scara_drake.studies.cycle import run_cycle
