@@ -130,7 +130,6 @@ class HeldTorqueController(LeafSystem):
         self.DeclareStateOutputPort("V", self._V)
         self.DeclarePeriodicDiscreteUpdateEvent(period_sec=self.Ts, offset_sec=0.0, update=self._update)
         self._theta_nominal = np.ascontiguousarray(self.model.theta_params, dtype=float)
-        self._zero4 = np.zeros(4)
         self._kernel_step = None
         self._guard_settings = np.concatenate([self.u_limit, self.actuated.astype(float)])
 
@@ -189,7 +188,7 @@ class HeldTorqueController(LeafSystem):
     def _update(self, context, discrete_state):
         if self._kernel_step is not None:  # the packaged laws: the whole update in one kernel call
             theta = self._theta_hat.Eval(context) if self._theta_hat.HasValue(context) else self._theta_nominal
-            d_hat = self._d_hat.Eval(context) if self._d_hat.HasValue(context) else self._zero4
+            d_hat = self._d_hat.Eval(context) if self._d_hat.HasValue(context) else _ZERO4
             self._kernel_step(self._x_hat.Eval(context), self._x_ref.Eval(context), self._a_ref.Eval(context), theta,
                               d_hat, discrete_state.get_mutable_value(0), discrete_state.get_mutable_value(1),
                               discrete_state.get_mutable_value(2))
