@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import errno
 import fnmatch
-import io
 import json
 import os
 import secrets
@@ -176,6 +175,13 @@ def atomic_write_bytes(path, data: bytes, follow_links: bool = True) -> Path:
     """Write ``data`` to ``path`` through a temporary file and a rename (see the module's
     docstring); returns ``path``. Under an open :func:`results_folder` the file goes to the
     folder's new sibling, never through a link."""
+    return atomic_write_with(path, lambda fh: fh.write(data), follow_links)
+
+
+def atomic_write_with(path, write, follow_links: bool = True) -> Path:
+    """:func:`atomic_write_bytes` for a writer: ``write(fh)`` writes the content into the open
+    temporary file (binary), so a large file is never held whole in memory (a 120 s run's
+    result.npz took 20 MiB more at the process's peak through a buffer)."""
     path = _as_path(path, "output file")
     staged = _staged(path)
     if staged is not None:
@@ -208,7 +214,7 @@ def atomic_write_bytes(path, data: bytes, follow_links: bool = True) -> Path:
                 tmp = None  # another writer's: not ours to remove
         with os.fdopen(fd, "wb") as fh:
             fd = None
-            fh.write(data)
+            write(fh)
             fh.flush()
             os.fsync(fh.fileno())
         os.chmod(tmp, mode)  # created 0600 (as mkstemp does), then the replaced file's mode
@@ -237,18 +243,14 @@ def atomic_write_json(path, data, follow_links: bool = True) -> Path:
 def atomic_savez(path, follow_links: bool = True, **arrays) -> Path:
     import numpy as np  # here: the command line imports this module at start-up
 
-    buffer = io.BytesIO()
-    np.savez_compressed(buffer, **arrays)
-    return atomic_write_bytes(path, buffer.getvalue(), follow_links)
+    return atomic_write_with(path, lambda fh: np.savez_compressed(fh, **arrays), follow_links)
 
 
 def atomic_savefig(fig, path, **kwargs) -> Path:
     """``fig.savefig`` through :func:`atomic_write_bytes` (the format from the suffix): two
     runs writing one folder never share a temporary name."""
     path = Path(path)
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format=path.suffix.lstrip(".") or "png", **kwargs)
-    return atomic_write_bytes(path, buffer.getvalue())
+    return atomic_write_with(path, lambda fh: fig.savefig(fh, format=path.suffix.lstrip(".") or "png", **kwargs))
 
 
 def describe_os_error(err: OSError) -> str:
