@@ -1636,18 +1636,10 @@ def test_the_cli_reports_a_stop_that_died_in_a_callback(tmp_path, cli, monkeypat
         interrupts.request(signal.SIGTERM)
         return 0
 
-    monkeypatch.setattr(scenarios, "add_parser", _with_func(scenarios.add_parser, lost))
+    monkeypatch.setattr(scenarios, "run", lost)
     result = cli("scenarios")
     assert result.code == 130 and result.message == "scara-drake scenarios: interrupted"
     assert interrupts.pending() is None
-
-
-def _with_func(add_parser, func):
-    def add(sub):
-        add_parser(sub)
-        sub.choices["scenarios"].set_defaults(func=func)
-
-    return add
 
 
 # ---------------------------------------------------------------------------- 8. silently accepted

@@ -45,8 +45,11 @@ def build_parser() -> argparse.ArgumentParser:
         description="Nonlinear H-infinity control of a 4-DOF SCARA robot (Rigatos et al. 2023) in Drake")
     parser.add_argument("--version", action="version", version=f"scara-drake {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
-    for name in COMMANDS:
-        importlib.import_module(f"scara_drake.app.commands.{name}").add_parser(sub)
+    for name in COMMANDS:  # each module declares HELP, DESCRIPTION (optional), add_arguments(p) and run(args)
+        command = importlib.import_module(f"scara_drake.app.commands.{name}")
+        p = sub.add_parser(name.replace("_", "-"), help=command.HELP, description=getattr(command, "DESCRIPTION", None))
+        command.add_arguments(p)
+        p.set_defaults(func=command.run)
     return parser
 
 

@@ -72,6 +72,22 @@ def scale_item(text: str) -> tuple[str, float]:
 scale_item.__name__ = "scale"  # argparse names the type on errors
 
 
+def add_controller_argument(p, default=None, help="registry name (default hinf)", listed: bool = False) -> None:
+    """``--controller``, one of the registry's names; ``listed``: the help's epilog lists them,
+    each with its line."""
+    from scara_drake.control import registry  # here: --help of another command needs no controller
+
+    p.add_argument("--controller", default=default, choices=registry.names(), help=help)
+    if listed:
+        p.epilog = "controllers:\n" + registry.describe()
+        p.formatter_class = argparse.RawDescriptionHelpFormatter
+
+
+def add_scenario_argument(p, help: str) -> None:
+    """``--scenario NAME|FILE.yaml[:NAME]``: a packaged scenario or one of a YAML file."""
+    p.add_argument("--scenario", type=name_text, default=None, metavar="NAME|FILE.yaml[:NAME]", help=help)
+
+
 def add_scale_arguments(p) -> None:
     """``--scale KEY=FACTOR`` (repeatable) and its shorthand ``--m2-change F`` (= ``--scale
     m2=1+F``), beside a command's ``--payload``."""

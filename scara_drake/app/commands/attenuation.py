@@ -1,26 +1,25 @@
 """``scara-drake attenuation``: the H-infinity claim of section 4.3 as a check that can fail."""
 
-from scara_drake.app.commands.args import name_text
+from scara_drake.app.commands.args import add_scenario_argument, name_text
+
+HELP = ("the H-infinity norm of the linearized loop (with the filter) along the "
+        "references against rho, and an injected-sine run")
+DESCRIPTION = ("At frozen operating points along each reference: the closed loop's H-infinity "
+               "norm from w to z = [Q^1/2 e; R^1/2 u], with the true state and through the "
+               "filter, for the design channel (w through L) and the torque channel; holds when "
+               "the design channel's norm through the filter stays below rho at every point. "
+               "Then a run from zero initial error with a sine at the torque channel's peak. "
+               "Writes attenuation.json.")
 
 
-def add_parser(sub):
-    p = sub.add_parser("attenuation", help="the H-infinity norm of the linearized loop (with the filter) along the "
-                                           "references against rho, and an injected-sine run",
-                       description="At frozen operating points along each reference: the closed loop's H-infinity "
-                                   "norm from w to z = [Q^1/2 e; R^1/2 u], with the true state and through the "
-                                   "filter, for the design channel (w through L) and the torque channel; holds when "
-                                   "the design channel's norm through the filter stays below rho at every point. "
-                                   "Then a run from zero initial error with a sine at the torque channel's peak. "
-                                   "Writes attenuation.json.")
+def add_arguments(p):
     p.add_argument("--out", required=True)
-    p.add_argument("--scenario", type=name_text, default=None, metavar="NAME|FILE.yaml[:NAME]",
-                   help="the scenario whose filter and robot are used (default: the default Scenario)")
+    add_scenario_argument(p, "the scenario whose filter and robot are used (default: the default Scenario)")
     p.add_argument("--controller", type=name_text, default="hinf", help="an H-infinity controller (default hinf)")
     p.add_argument("--references", type=name_text, default=None,
                    help="comma-separated references (default: setpoint1..setpoint8)")
     p.add_argument("--points", type=int, default=12, help="frozen points per reference, 2..200 (default 12)")
     p.add_argument("--no-sine", action="store_true", help="skip the injected-sine run")
-    p.set_defaults(func=run)
 
 
 def run(args) -> int:

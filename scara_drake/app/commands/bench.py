@@ -4,12 +4,12 @@ import sys
 
 from scara_drake.app.commands.args import name_text
 
+HELP = "benchmark the control step and the closed loop (figures and ratios)"
 
-def add_parser(sub):
-    p = sub.add_parser("bench", help="benchmark the control step and the closed loop (figures and ratios)")
+
+def add_arguments(p):
     p.add_argument("--json", type=name_text, default=None, help="also write the results to this JSON file")
     p.add_argument("--quick", action="store_true", help="fewer updates and 2 s loops (smoke run)")
-    p.set_defaults(func=run)
 
 
 def run(args) -> int:

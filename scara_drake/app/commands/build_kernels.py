@@ -2,19 +2,18 @@
 
 from scara_drake.app.commands.args import name_text
 
+HELP = "compile the per-sample kernels (model, Riccati, filter, laws) ahead of time"
+DESCRIPTION = ("Compile the per-sample kernels (scara_drake.kernels.compiled.ENTRY_POINTS) into a C extension "
+               "with numba.pycc. Simulations then load it instead of numba and LLVM (~120 MiB less memory). "
+               "Needs numba, a C compiler and the Python headers; without the module the JIT kernels run.")
 
-def add_parser(sub):
-    p = sub.add_parser(
-        "build-kernels", help="compile the per-sample kernels (model, Riccati, filter, laws) ahead of time",
-        description="Compile the per-sample kernels (scara_drake.kernels.compiled.ENTRY_POINTS) into a C extension "
-                    "with numba.pycc. Simulations then load it instead of numba and LLVM (~120 MiB less memory). "
-                    "Needs numba, a C compiler and the Python headers; without the module the JIT kernels run.")
+
+def add_arguments(p):
     p.add_argument("--dir", type=name_text, default=None,
                    help="folder for the module (default: $SCARA_DRAKE_COMPILED_DIR, else the package's __pycache__)")
     p.add_argument("--force", action="store_true", help="rebuild even when the module is up to date")
     p.add_argument("--check", action="store_true",
                    help="build nothing: exit 0 when an up-to-date module exists, else 1")
-    p.set_defaults(func=run)
 
 
 def run(args) -> int:

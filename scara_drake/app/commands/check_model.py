@@ -2,15 +2,15 @@
 
 from scara_drake.app.commands.args import name_text, number, seed_int
 
+HELP = "cross-check the analytic model and Jacobians against Drake"
 
-def add_parser(sub):
-    p = sub.add_parser("check-model", help="cross-check the analytic model and Jacobians against Drake")
+
+def add_arguments(p):
     p.add_argument("--states", type=number(1, 100_000, integer=True), default=200,
                    help="random states, 1..100000 (default 200)")
     p.add_argument("--seed", type=seed_int, default=0)
     p.add_argument("--urdf", type=name_text, default=None, help="URDF to check (default: the packaged one)")
     p.add_argument("--timing-repeats", type=number(1, 1_000_000, integer=True), default=2000)
-    p.set_defaults(func=run)
 
 
 def run(args) -> int:

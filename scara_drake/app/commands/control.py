@@ -1,13 +1,13 @@
 """``scara-drake control``: a scenario's controller against a robot's LCM driver, in real time."""
 
-import argparse
 import sys
 
 from scara_drake.app.commands.args import (
+    add_controller_argument,
+    add_scenario_argument,
     duration_float,
     lcm_url_text,
     log_every_int,
-    name_text,
     number,
     rho_float,
     scenario_overrides,
@@ -18,23 +18,20 @@ from scara_drake.app.commands.args import (
 CUT_SHORT = 1
 
 
-def add_parser(sub):
-    from scara_drake.control import registry
+HELP = "run a controller against a robot's LCM driver (scara-drake driver) in real time"
+DESCRIPTION = ("Run the scenario's filter, controller and reference against a robot behind an LCM driver "
+               "(scara-drake driver, or a real one speaking docs/LCM.md): wait for its first status, start "
+               "from the positions it measures, answer every status with a torque command, and write what "
+               "simulate writes (result.npz, metrics.json, scenario.yaml, figures), with the link's timing "
+               "in metrics.json. Ctrl-C stops it (the driver holds; the results are written; exit 130); a "
+               "driver that stops or falls silent ends the run too (exit 1, results written).")
 
-    p = sub.add_parser(
-        "control", help="run a controller against a robot's LCM driver (scara-drake driver) in real time",
-        description="Run the scenario's filter, controller and reference against a robot behind an LCM driver "
-                    "(scara-drake driver, or a real one speaking docs/LCM.md): wait for its first status, start "
-                    "from the positions it measures, answer every status with a torque command, and write what "
-                    "simulate writes (result.npz, metrics.json, scenario.yaml, figures), with the link's timing "
-                    "in metrics.json. Ctrl-C stops it (the driver holds; the results are written; exit 130); a "
-                    "driver that stops or falls silent ends the run too (exit 1, results written).",
-        epilog="controllers:\n" + registry.describe(), formatter_class=argparse.RawDescriptionHelpFormatter)
+
+def add_arguments(p):
     p.add_argument("--lcm", type=lcm_url_text, default=None, metavar="URL",
                    help="LCM URL of the driver (default udpm://239.255.76.67:7667?ttl=0)")
-    p.add_argument("--scenario", type=name_text, default=None, metavar="NAME|FILE.yaml[:NAME]",
-                   help="the controller, estimator and reference of this scenario (default: the defaults)")
-    p.add_argument("--controller", default=None, choices=registry.names(), help="registry name (default hinf)")
+    add_scenario_argument(p, "the controller, estimator and reference of this scenario (default: the defaults)")
+    add_controller_argument(p, listed=True)
     p.add_argument("--reference", default=None, help="setpoint1..setpoint8, or a CSV file with header t,q1,q2,q3,q4")
     p.add_argument("--duration", type=duration_float, default=None,
                    help="seconds (default: the reference's duration, 10 s for the setpoints)")
@@ -51,7 +48,6 @@ def add_parser(sub):
     p.add_argument("--kf-theta", type=theta_float, default=None, help="H-inf Kalman filter theta")
     p.add_argument("--figure-format", default="png", choices=("png", "svg", "pdf"),
                    help="format of the figures (default png)")
-    p.set_defaults(func=run)
 
 
 def print_timing(timing: dict) -> None:

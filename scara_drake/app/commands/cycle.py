@@ -1,39 +1,37 @@
 """``scara-drake cycle``: a pick-and-place cycle in task space, planned by Toppra and tracked."""
 
 from scara_drake.app.commands.args import (
+    add_controller_argument,
     add_scale_arguments,
+    add_scenario_argument,
     cycles_int,
     nonnegative_float,
     positive_float,
     scenario_overrides,
 )
 
+HELP = "a task-space pick-and-place cycle: plan (IK + Toppra), track, report cycle time and error"
+DESCRIPTION = ("Without --waypoints: the standard SCARA cycle (up 25 mm, across 305 mm, down 25 mm, a "
+               "50 ms place dwell, and back). The path is time-parametrized by Drake's Toppra within --margin "
+               "x the URDF's velocity and effort limits for the nominal model plus the payload, then tracked "
+               "by the controller on a robot that carries --payload (unknown to the controller's model). "
+               "Writes the usual results plus cycle.json and cycle.png.")
 
-def add_parser(sub):
-    from scara_drake.control import registry
 
-    p = sub.add_parser(
-        "cycle", help="a task-space pick-and-place cycle: plan (IK + Toppra), track, report cycle time and error",
-        description="Without --waypoints: the standard SCARA cycle (up 25 mm, across 305 mm, down 25 mm, a "
-                    "50 ms place dwell, and back). The path is time-parametrized by Drake's Toppra within --margin "
-                    "x the URDF's velocity and effort limits for the nominal model plus the payload, then tracked "
-                    "by the controller on a robot that carries --payload (unknown to the controller's model). "
-                    "Writes the usual results plus cycle.json and cycle.png.")
+def add_arguments(p):
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--waypoints", default=None, metavar="FILE.csv",
                    help="tool waypoints, header x,y,z,yaw (m, rad; optional columns move, dwell_s)")
     p.add_argument("--payload", type=nonnegative_float, default=None, help="payload on the tool [kg] (default 0)")
     add_scale_arguments(p)
-    p.add_argument("--controller", default=None, choices=registry.names(), help="registry name (default hinf)")
+    add_controller_argument(p)
     p.add_argument("--margin", type=positive_float, default=None,
                    help="fraction of the velocity and effort limits the plan may use (default 0.8)")
-    p.add_argument("--scenario", default=None, metavar="NAME|FILE.yaml[:NAME]",
-                   help="a scenario to start from (default: the packaged 'cycle')")
+    add_scenario_argument(p, "a scenario to start from (default: the packaged 'cycle')")
     p.add_argument("--noise", type=nonnegative_float, default=None, help="position noise std [rad, m]")
     p.add_argument("--cycles", type=cycles_int, default=None, metavar="N",
                    help="drive the cycle N times in a row (default 1); cycle.json reports each")
     p.add_argument("--meshcat", action="store_true", help="watch in Meshcat (the path as a line) and write replay.html")
-    p.set_defaults(func=run)
 
 
 def run(args) -> int:

@@ -2,10 +2,11 @@
 (:mod:`scara_drake.app.graphviz`)."""
 
 
-def add_parser(sub):
-    p = sub.add_parser("diagrams", help="write the closed-loop diagrams as Graphviz .dot and .svg")
+HELP = "write the closed-loop diagrams as Graphviz .dot and .svg"
+
+
+def add_arguments(p):
     p.add_argument("--out", default="diagrams", help="output directory (default: diagrams)")
-    p.set_defaults(func=run)
 
 
 def run(args) -> int:

@@ -4,6 +4,7 @@ import argparse
 
 from scara_drake.app.commands.args import (
     add_scale_arguments,
+    add_scenario_argument,
     lcm_url_text,
     name_text,
     noise_float,
@@ -27,19 +28,19 @@ def rate_hz(text: str) -> float:
     return value
 
 
-def add_parser(sub):
-    p = sub.add_parser(
-        "driver", help="the simulated robot behind an LCM driver, in real time (for scara-drake control)",
-        description="Simulate the scenario's robot (the station: plant, joint stops, sensor, payload, faults, "
-                    "disturbances) in real time as its own process, behind an LCM driver: it publishes "
-                    "lcmt_scara_status on SCARA_STATUS at --rate-hz and applies the lcmt_scara_command of "
-                    "SCARA_COMMAND that answer them. Without a fresh command for --watchdog-ms it holds (zero "
-                    "torque plus damping, the quill braked); commands of the wrong size, not finite or beyond "
-                    "the effort limits are refused and counted. Until its first command the robot is braked and "
-                    "its clock stands at 0. Ctrl-C or SIGTERM stop it after a last status saying so. "
-                    "docs/LCM.md documents the messages.")
-    p.add_argument("--scenario", type=name_text, default=None, metavar="NAME|FILE.yaml[:NAME]",
-                   help="the robot of this scenario (a packaged one or a YAML file; default: the defaults)")
+HELP = "the simulated robot behind an LCM driver, in real time (for scara-drake control)"
+DESCRIPTION = ("Simulate the scenario's robot (the station: plant, joint stops, sensor, payload, faults, "
+               "disturbances) in real time as its own process, behind an LCM driver: it publishes "
+               "lcmt_scara_status on SCARA_STATUS at --rate-hz and applies the lcmt_scara_command of "
+               "SCARA_COMMAND that answer them. Without a fresh command for --watchdog-ms it holds (zero "
+               "torque plus damping, the quill braked); commands of the wrong size, not finite or beyond "
+               "the effort limits are refused and counted. Until its first command the robot is braked and "
+               "its clock stands at 0. Ctrl-C or SIGTERM stop it after a last status saying so. "
+               "docs/LCM.md documents the messages.")
+
+
+def add_arguments(p):
+    add_scenario_argument(p, "the robot of this scenario (a packaged one or a YAML file; default: the defaults)")
     p.add_argument("--lcm", type=lcm_url_text, default=None, metavar="URL",
                    help="LCM URL (default udpm://239.255.76.67:7667?ttl=0: this machine only)")
     p.add_argument("--rate-hz", type=rate_hz, default=None,
@@ -56,7 +57,6 @@ def add_parser(sub):
                    help="inject a fault (repeatable; see scara-drake simulate --help), timed from the first command")
     p.add_argument("--urdf", type=name_text, default=None, help="robot URDF (default: the packaged one)")
     p.add_argument("--quiet", action="store_true", help="print only the summary at the end")
-    p.set_defaults(func=run)
 
 
 def run(args) -> int:

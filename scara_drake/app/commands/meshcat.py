@@ -2,7 +2,7 @@
 
 import argparse
 
-from scara_drake.app.commands.args import duration_float, noise_float, number, ts_float
+from scara_drake.app.commands.args import add_controller_argument, duration_float, noise_float, number, ts_float
 from scara_drake.base.errors import ConfigError
 
 
@@ -16,16 +16,15 @@ def port_number(text: str) -> int:
     return value
 
 
-def add_parser(sub):
-    from scara_drake.control import registry
+HELP = "live Meshcat: sliders set the target, the controller tracks it in real time"
+DESCRIPTION = ("Open a live Meshcat page (bound to localhost): sliders set the tool point x, y, z and "
+               "yaw (or the four joints), the chosen controller tracks them in real time, a trail shows "
+               "the tool path, and buttons run the eight setpoint tests. Ctrl-C (or the page's quit "
+               "button) ends it.")
 
-    p = sub.add_parser(
-        "meshcat", help="live Meshcat: sliders set the target, the controller tracks it in real time",
-        description="Open a live Meshcat page (bound to localhost): sliders set the tool point x, y, z and "
-                    "yaw (or the four joints), the chosen controller tracks them in real time, a trail shows "
-                    "the tool path, and buttons run the eight setpoint tests. Ctrl-C (or the page's quit "
-                    "button) ends it.")
-    p.add_argument("--controller", default="hinf", choices=registry.names())
+
+def add_arguments(p):
+    add_controller_argument(p, default="hinf", help=None)
     p.add_argument("--sliders", default="cartesian",
                    help="cartesian: tool x, y, z, yaw through inverse kinematics (default); joint: theta1..4")
     p.add_argument("--elbow", default="up",
@@ -43,7 +42,6 @@ def add_parser(sub):
                    help="seconds each setpoint test button runs (default: the test's own, 10 s)")
     p.add_argument("--host", default="localhost", help="interface Meshcat listens on (default localhost)")
     p.add_argument("--port", type=port_number, default=None, help="Meshcat port (default: the first free from 7000)")
-    p.set_defaults(func=run)
 
 
 def run(args) -> int:

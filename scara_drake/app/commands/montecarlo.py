@@ -3,6 +3,8 @@
 from scara_drake.app.commands.args import (
     MAX_JOBS,
     MAX_RUNS,
+    add_controller_argument,
+    add_scenario_argument,
     duration_float,
     jobs_int,
     name_text,
@@ -13,15 +15,14 @@ from scara_drake.app.commands.args import (
     seed_int,
 )
 
+HELP = "robustness to perturbed masses, payload and friction (seeded, resumable)"
+DESCRIPTION = ("Runs a scenario (default: setpoint3, 5 s, the default controller) on N robots "
+               "drawn around its own: masses x U(0.4, 1.6), payload + U(0, 2) kg, friction x "
+               "U(0.5, 1.5); counts the runs whose worst 2nd-half position RMSE is within "
+               "--bound.")
 
-def add_parser(sub):
-    from scara_drake.control import registry
 
-    p = sub.add_parser("montecarlo", help="robustness to perturbed masses, payload and friction (seeded, resumable)",
-                       description="Runs a scenario (default: setpoint3, 5 s, the default controller) on N robots "
-                                   "drawn around its own: masses x U(0.4, 1.6), payload + U(0, 2) kg, friction x "
-                                   "U(0.5, 1.5); counts the runs whose worst 2nd-half position RMSE is within "
-                                   "--bound.")
+def add_arguments(p):
     p.add_argument("--runs", type=runs_int, required=True, help=f"robots to draw, 1..{MAX_RUNS}")
     p.add_argument("--jobs", type=jobs_int, default=1, help=f"local worker processes, 1..{MAX_JOBS} (default 1)")
     p.add_argument("--scheduler", type=name_text, default=None,
@@ -29,15 +30,13 @@ def add_parser(sub):
                         "receives)")
     p.add_argument("--out", required=True)
     p.add_argument("--seed", type=seed_int, default=0, help="seed of the robot draws; run i has noise seed SEED + i")
-    p.add_argument("--scenario", type=name_text, default=None, metavar="NAME|FILE.yaml[:NAME]",
-                   help="the scenario every run perturbs (default: setpoint3 for 5 s)")
-    p.add_argument("--controller", default=None, choices=registry.names())
+    add_scenario_argument(p, "the scenario every run perturbs (default: setpoint3 for 5 s)")
+    add_controller_argument(p, help=None)
     p.add_argument("--reference", default=None)
     p.add_argument("--duration", type=duration_float, default=None, help="seconds (default 5)")
     p.add_argument("--noise", type=noise_float, default=None)
     p.add_argument("--bound", type=number(0.0, 1e6, open_lo=True), default=1e-2,
                    help="worst 2nd-half position RMSE [rad or m] that counts as tracking (default 1e-2)")
-    p.set_defaults(func=run)
 
 
 def run(args) -> int:

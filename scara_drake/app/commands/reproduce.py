@@ -1,12 +1,13 @@
 """``scara-drake reproduce``: Tables I-X and the figures, beside the printed values."""
 
-from scara_drake.app.commands.args import MAX_JOBS, jobs_int, name_text
+from scara_drake.app.commands.args import MAX_JOBS, add_scenario_argument, jobs_int, name_text
+
+HELP = "regenerate the paper's Tables I-X and figures beside the printed values"
 
 
-def add_parser(sub):
+def add_arguments(p):
     from scara_drake.control import registry
 
-    p = sub.add_parser("reproduce", help="regenerate the paper's Tables I-X and figures beside the printed values")
     p.add_argument("--out", required=True, help="output directory (tables/, figures/, cache/, REPRODUCTION.md)")
     p.add_argument("--quick", action="store_true", help="3 s runs and m2 changes 0, 30, 60 %% only (CI)")
     p.add_argument("--jobs", type=jobs_int, default=1, help=f"local worker processes, 1..{MAX_JOBS} (default 1)")
@@ -15,9 +16,8 @@ def add_parser(sub):
                         "receives)")
     p.add_argument("--variants", default=None,
                    help=f"comma-separated subset of the controllers: {', '.join(registry.names())}")
-    p.add_argument("--scenario", type=name_text, default=None, metavar="NAME|FILE.yaml[:NAME]",
-                   help="the scenario every run starts from (its robot, noise, seed; default: the defaults); "
-                        "each run sets its own reference, controller and duration")
+    add_scenario_argument(p, "the scenario every run starts from (its robot, noise, seed; default: the defaults); "
+                            "each run sets its own reference, controller and duration")
     p.add_argument("--no-cache", action="store_true", help="recompute every run")
     p.add_argument("--doc", type=name_text, default=None,
                    help="where to write REPRODUCTION.md (default OUT/REPRODUCTION.md)")
@@ -35,7 +35,6 @@ def add_parser(sub):
     p.add_argument("--no-figures", action="store_true")
     p.add_argument("--figure-format", default="png", choices=("png", "svg", "pdf"),
                    help="format of the figures (default png)")
-    p.set_defaults(func=run)
 
 
 def run(args) -> int:

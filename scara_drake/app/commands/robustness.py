@@ -2,14 +2,15 @@
 
 from scara_drake.app.commands.args import MAX_JOBS, MAX_RUNS, jobs_int, name_text, runs_int
 
+HELP = ("external torques, Coulomb friction, a payload pick-up, delay, a misstated "
+        "noise level: every controller against Drake's InverseDynamicsController")
+DESCRIPTION = ("Runs the robustness cases (scara_drake.studies.robustness.CASES) on setpoint3 and "
+               "setpoint5 for each controller, with and without sensor noise, plus the in-class "
+               "Monte Carlo; writes robustness.json, robustness.md and a figure. Seeded, cached "
+               "and resumable like montecarlo.")
 
-def add_parser(sub):
-    p = sub.add_parser("robustness", help="external torques, Coulomb friction, a payload pick-up, delay, a misstated "
-                                          "noise level: every controller against Drake's InverseDynamicsController",
-                       description="Runs the robustness cases (scara_drake.studies.robustness.CASES) on setpoint3 and "
-                                   "setpoint5 for each controller, with and without sensor noise, plus the in-class "
-                                   "Monte Carlo; writes robustness.json, robustness.md and a figure. Seeded, cached "
-                                   "and resumable like montecarlo.")
+
+def add_arguments(p):
     p.add_argument("--out", required=True)
     p.add_argument("--controllers", type=name_text, default=None,
                    help="comma-separated: hinf, hinf-nominal, computed-torque, 'drake-idc ki 0', 'drake-idc ki 100' "
@@ -25,7 +26,6 @@ def add_parser(sub):
                    help="comma-separated packaged scenario names of the cases to run (default: all; "
                         "scara-drake scenarios lists them as robust_*)")
     p.add_argument("--figure-format", choices=("png", "svg", "pdf"), default="png")
-    p.set_defaults(func=run)
 
 
 def run(args) -> int:

@@ -4,16 +4,16 @@
 EXIT_INVALID = 2
 
 
-def add_parser(sub):
-    p = sub.add_parser(
-        "scenarios", help="list the packaged scenarios (or those of a YAML file)",
-        description="List the packaged scenarios, or those of a YAML file: one line each, its name and "
-                    "description; an invalid entry of a file is listed with its error, the valid ones still "
-                    f"are, and the command then exits {EXIT_INVALID} (0 when every entry is valid).")
+HELP = "list the packaged scenarios (or those of a YAML file)"
+DESCRIPTION = ("List the packaged scenarios, or those of a YAML file: one line each, its name and "
+               "description; an invalid entry of a file is listed with its error, the valid ones still "
+               f"are, and the command then exits {EXIT_INVALID} (0 when every entry is valid).")
+
+
+def add_arguments(p):
     p.add_argument("file", nargs="?", default=None, help="a YAML file of named scenarios (default: the packaged ones)")
     p.add_argument("--show", default=None, metavar="NAME",
                    help="print one scenario in full, as plain YAML that loads back to the same scenario")
-    p.set_defaults(func=run)
 
 
 def run(args) -> int:

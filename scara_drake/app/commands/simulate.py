@@ -1,10 +1,11 @@
 """``scara-drake simulate``: one closed-loop run of a scenario."""
 
-import argparse
 import sys
 
 from scara_drake.app.commands.args import (
+    add_controller_argument,
     add_scale_arguments,
+    add_scenario_argument,
     duration_float,
     log_every_int,
     name_text,
@@ -18,19 +19,15 @@ from scara_drake.app.commands.args import (
     ts_float,
 )
 
+HELP = "run one closed-loop simulation and write its results"
+DESCRIPTION = ("Run one scenario (a packaged one, a YAML file, or the defaults) and write result.npz, "
+               "metrics.json, scenario.yaml and figures. Every other flag overrides one scenario field.")
 
-def add_parser(sub):
-    from scara_drake.control import registry
 
-    p = sub.add_parser(
-        "simulate", help="run one closed-loop simulation and write its results",
-        description="Run one scenario (a packaged one, a YAML file, or the defaults) and write result.npz, "
-                    "metrics.json, scenario.yaml and figures. Every other flag overrides one scenario field.",
-        epilog="controllers:\n" + registry.describe(), formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--scenario", type=name_text, default=None, metavar="NAME|FILE.yaml[:NAME]",
-                   help="a packaged scenario (scara-drake scenarios) or a YAML file (default: the defaults)")
+def add_arguments(p):
+    add_scenario_argument(p, "a packaged scenario (scara-drake scenarios) or a YAML file (default: the defaults)")
     p.add_argument("--out", required=True, help="output directory")
-    p.add_argument("--controller", default=None, choices=registry.names(), help="registry name (default hinf)")
+    add_controller_argument(p, listed=True)
     p.add_argument("--reference", default=None,
                    help="setpoint1..setpoint8, or a CSV file with header t,q1,q2,q3,q4")
     p.add_argument("--duration", type=duration_float, default=None,
@@ -60,7 +57,6 @@ def add_parser(sub):
                    help="interface Meshcat listens on (default localhost; others warn)")
     p.add_argument("--figure-format", default="png", choices=("png", "svg", "pdf"),
                    help="format of the figures (default png)")
-    p.set_defaults(func=run)
 
 
 def print_metrics(metrics: dict) -> None:

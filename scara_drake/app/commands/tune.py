@@ -2,19 +2,19 @@
 
 from scara_drake.app.commands.args import name_text
 
+HELP = "the controllers' tuning: the H-inf weights and each controller's measured modes"
+DESCRIPTION = ("Prints the H-infinity weights in use (Q, rho and how rho was chosen) and, for "
+               "every registered controller, the natural frequency and damping per joint of "
+               "its closed loop at mid-range, measured from the gain it applies. --fit redoes "
+               "the fit (rho = margin x the smallest rho feasible along the eight references; "
+               "a few minutes); --write stores it as the packaged tuning.")
 
-def add_parser(sub):
-    p = sub.add_parser("tune", help="the controllers' tuning: the H-inf weights and each controller's measured modes",
-                       description="Prints the H-infinity weights in use (Q, rho and how rho was chosen) and, for "
-                                   "every registered controller, the natural frequency and damping per joint of "
-                                   "its closed loop at mid-range, measured from the gain it applies. --fit redoes "
-                                   "the fit (rho = margin x the smallest rho feasible along the eight references; "
-                                   "a few minutes); --write stores it as the packaged tuning.")
+
+def add_arguments(p):
     p.add_argument("--fit", action="store_true", help="fit the H-inf weights afresh instead of reading them")
     p.add_argument("--write", action="store_true", help="with --fit: store the result in scara_drake/data/"
                                                         "hinf_tuning.json (the packaged URDF only)")
     p.add_argument("--urdf", type=name_text, default=None, help="the robot (default: the packaged URDF)")
-    p.set_defaults(func=run)
 
 
 def run(args) -> int:
