@@ -179,3 +179,31 @@ def test_cli_cycle_repeats_and_reports_each_cycle(tmp_path, cli):
     assert "  cycle 2: tool error max" in done.out
     done = cli("cycle", "--cycles", "0", "--out", tmp_path / "bad")
     assert done.code == 2 and "--cycles" in done.err and "Traceback" not in done.err
+
+
+def test_a_task_is_planned_once_per_task_and_robot(tmp_path, monkeypatch):
+    """Planning happens once per task and robot in a process (sim/loop_reference.plan_task):
+    a sweep's hundreds of builds on one cycle do not re-run Toppra (0.15 s of a 0.17 s
+    build), while any input of the plan (the task, the waypoints file's content, the
+    declared payload) plans afresh."""
+    from scara_drake.sim import loop_reference
+    from scara_drake.sim.closed_loop import build_closed_loop
+
+    calls = []
+    real_plan = loop_reference.plan
+    monkeypatch.setattr(loop_reference, "plan", lambda *a, **k: calls.append(k["payload_kg"]) or real_plan(*a, **k))
+    monkeypatch.setattr(loop_reference, "_PLANS", {})
+    path = tmp_path / "points.csv"
+    path.write_text("x,y,z,yaw\n0.40,-0.10,0.20,0.0\n0.40,0.10,0.20,0.0\n")
+    scenario = load_scenario("cycle").replace(reference=TaskReference(waypoints_file=str(path)))
+    first = build_closed_loop(scenario, log=False)
+    second = build_closed_loop(scenario, log=False)
+    assert second.trajectory is first.trajectory and len(calls) == 1
+    build_closed_loop(scenario.replace(robot=scenario.robot.replace(payload_kg=0.5)), log=False)
+    assert calls == [0.0, 0.5]
+    path.write_text("x,y,z,yaw\n0.40,-0.10,0.20,0.0\n0.40,0.12,0.20,0.0\n")  # the same file, edited
+    edited = build_closed_loop(scenario, log=False)
+    assert len(calls) == 3 and edited.trajectory.duration != first.trajectory.duration
+    monkeypatch.setattr(loop_reference, "MAX_PLANS", 2)
+    build_closed_loop(scenario.replace(reference=TaskReference()), log=False)
+    assert len(loop_reference._PLANS) == 2  # the oldest plan made room

@@ -354,8 +354,10 @@ def build_closed_loop(scenario=None, *, controller=None, reference=None, referen
             ``unrecorded`` and gets the filter of what it reads (parameters for an input
             ``theta_hat``, forces for ``d_hat``, else the paper's 8-state filter).
         reference: overrides ``scenario.reference``: a name, a CSV path, a
-            :class:`~scara_drake.robot.reference.Trajectory` or a Drake ``PiecewisePolynomial`` of
-            the four joint positions.
+            :class:`~scara_drake.robot.reference.Trajectory` (used as given: e.g. a plan of
+            :func:`~scara_drake.sim.loop_reference.plan_task`) or a Drake ``PiecewisePolynomial``
+            of the four joint positions. A task-space reference is planned before any system
+            is added, once per task and robot in a process.
         reference_source: a System with output ports ``x_ref`` (8) and ``a_ref`` (4) to use
             instead of a ReferenceSource (e.g. the live
             :class:`~scara_drake.sim.teleop_reference.TeleopReference`); the reference

@@ -5,6 +5,10 @@ Toppra, :mod:`scara_drake.planning.task_space`), before any loop is built.
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
+from pathlib import Path
+
 import numpy as np
 from pydrake.trajectories import PiecewisePolynomial
 
@@ -17,17 +21,53 @@ from scara_drake.sim.scenario import Scenario, TaskReference
 REST_TOLERANCE = 1e-9
 
 
+#: the plans of this process, by what decides them (:func:`_plan_key`); the oldest goes first
+_PLANS: dict = {}
+#: plans kept (one per task and robot a sweep uses; a plan of the standard cycle is ~0.1 MB)
+MAX_PLANS = 32
+
+
+def _file_digest(path) -> str | None:
+    """The content's hash of a file a plan reads (an edited file is planned again), None when
+    there is none or it cannot be read (the planner then reports the file's error itself)."""
+    if path is None:
+        return None
+    try:
+        return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    except OSError:
+        return None
+
+
+def _plan_key(task: TaskReference, scenario: Scenario, payload: float) -> tuple:
+    robot = scenario.robot
+    return (tuple(getattr(task, f.name) for f in dataclasses.fields(task)), _file_digest(task.waypoints_file),
+            robot.urdf, _file_digest(robot.urdf), float(payload), float(robot.payload_radius_m))
+
+
 def plan_task(task: TaskReference, scenario: Scenario) -> Trajectory:
     """The joint reference of a task-space path: IK + Toppra (:mod:`scara_drake.planning.task_space`)
-    for the nominal model plus the declared payload (default: the scenario robot's)."""
+    for the nominal model plus the declared payload (default: the scenario robot's).
+
+    Planned once per process for a task and a robot (the task's fields and waypoints file,
+    the URDF, the declared payload and its radius): a sweep builds hundreds of loops on one
+    cycle, and the plan took 0.15 s of a 0.17 s build (measured, the standard cycle). The
+    trajectory is shared, and read only (the systems evaluate it)."""
     payload = task.payload_kg if task.payload_kg is not None else scenario.robot.payload_kg
+    key = _plan_key(task, scenario, payload)
+    if key in _PLANS:
+        return _PLANS[key]
     if task.waypoints_file is not None:
         path = load_waypoints(task.waypoints_file)
     else:
         path = adept_cycle_path(distance_m=task.distance_m, height_m=task.height_m, dwell_s=task.dwell_s)
     path = repeat_path(path, task.cycles)
-    return plan(path, payload_kg=payload, payload_radius_m=scenario.robot.payload_radius_m, margin=task.margin,
-                elbow=task.elbow, urdf=scenario.robot.urdf, name=task.name)
+    trajectory = plan(path, payload_kg=payload, payload_radius_m=scenario.robot.payload_radius_m,
+                      margin=task.margin, elbow=task.elbow, urdf=scenario.robot.urdf, name=task.name)
+    if MAX_PLANS > 0:
+        while len(_PLANS) >= MAX_PLANS:
+            _PLANS.pop(next(iter(_PLANS)))
+        _PLANS[key] = trajectory
+    return trajectory
 
 
 def reference_trajectory(reference, scenario: Scenario) -> Trajectory:
