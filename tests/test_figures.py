@@ -239,3 +239,19 @@ def test_cycle_figure_marks_the_phases_along_the_path():
     # every phase is named in the figure's legend
     (legend,) = fig.legends
     assert [text.get_text() for text in legend.get_texts()] == ["pick", "lift", "move", "lower", "place"]
+
+
+def test_a_results_metrics_are_computed_once(monkeypatch):
+    """SimulationResult.metrics() computes on its first call and copies after (the CLI wrote
+    and then printed them: a 120 s simulate peaked 21 MiB higher, 266 against 245 MiB);
+    each caller gets its own dict to change."""
+    from scara_drake.sim import simulate as simulate_module
+
+    calls = []
+    real = simulate_module.compute_metrics
+    monkeypatch.setattr(simulate_module, "compute_metrics", lambda *a: calls.append(1) or real(*a))
+    r = made_up_result()
+    first = r.metrics()
+    first["rmse"]["x1"] = -1.0
+    second = r.metrics()
+    assert len(calls) == 1 and second["rmse"]["x1"] == real(r.t, r.x, r.x_hat, r.x_ref, r.u)["rmse"]["x1"] > 0

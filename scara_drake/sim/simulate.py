@@ -8,6 +8,7 @@
 
 from __future__ import annotations
 
+import copy
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -55,6 +56,7 @@ class SimulationResult:
     events: tuple = ()  # the reference's step times (Trajectory.events)
     attenuation: dict | None = None  # eq. (100) on this run (H-infinity controllers): attenuation.py
     periods: int = 0  # sampling periods simulated (0: len(t); more with the scenario's log_every)
+    _metrics: dict | None = field(default=None, init=False, repr=False, compare=False)
 
     @property
     def has_lyapunov(self) -> bool:
@@ -62,6 +64,14 @@ class SimulationResult:
         return bool(np.isfinite(self.V).any())
 
     def metrics(self) -> dict:
+        """The run's metrics (metrics.json), computed on the first call and copied on the
+        others: the samples are the run's record, and a 120 s run's metrics take ~20 MiB of
+        temporaries (``simulate`` with ``out`` writes them, the CLI then prints them)."""
+        if self._metrics is None:
+            self._metrics = self._compute_metrics()
+        return copy.deepcopy(self._metrics)
+
+    def _compute_metrics(self) -> dict:
         m = compute_metrics(self.t, self.x, self.x_hat, self.x_ref, self.u, self.events)
         m["counters"] = dict(self.counters)
         Ts = float(self.config.get("Ts", 1e-3))
