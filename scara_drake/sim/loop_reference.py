@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import os
+import stat
 from pathlib import Path
 
 import numpy as np
@@ -27,14 +29,22 @@ _PLANS: dict = {}
 MAX_PLANS = 32
 
 
+#: a file larger than this is not hashed (the planner refuses a waypoint file over 1 MiB itself)
+_DIGEST_MAX_BYTES = 16 * 1024 * 1024
+
+
 def _file_digest(path) -> str | None:
-    """The content's hash of a file a plan reads (an edited file is planned again), None when
-    there is none or it cannot be read (the planner then reports the file's error itself)."""
+    """The content's hash of a file a plan reads (an edited file is planned again); None when
+    there is none, it is not a regular file (a pipe would block the read) or it is too large:
+    the planner then reports the file's error itself, and nothing is kept."""
     if path is None:
         return None
     try:
+        info = os.stat(path)
+        if not stat.S_ISREG(info.st_mode) or info.st_size > _DIGEST_MAX_BYTES:
+            return None
         return hashlib.sha256(Path(path).read_bytes()).hexdigest()
-    except OSError:
+    except (OSError, ValueError):
         return None
 
 
@@ -63,7 +73,7 @@ def plan_task(task: TaskReference, scenario: Scenario) -> Trajectory:
     path = repeat_path(path, task.cycles)
     trajectory = plan(path, payload_kg=payload, payload_radius_m=scenario.robot.payload_radius_m,
                       margin=task.margin, elbow=task.elbow, urdf=scenario.robot.urdf, name=task.name)
-    if MAX_PLANS > 0:
+    if MAX_PLANS > 0 and (task.waypoints_file is None or key[1] is not None):  # a file read in full
         while len(_PLANS) >= MAX_PLANS:
             _PLANS.pop(next(iter(_PLANS)))
         _PLANS[key] = trajectory
