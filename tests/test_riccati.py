@@ -39,7 +39,7 @@ def test_large_rho_is_lqr_with_half_weight():
         assert np.abs(P - P_lqr).max() <= 1e-6 * np.abs(P_lqr).max()
 
 
-@pytest.mark.parametrize("method", ["scipy", "schur"])
+@pytest.mark.parametrize("method", ["scipy", "schur", "sign", "auto"])
 def test_solution_satisfies_eq_82_on_random_problems(method):
     rng = np.random.default_rng(1)
     solved = 0
@@ -70,6 +70,45 @@ def test_scipy_and_schur_agree_on_scara_linearizations():
         P2 = solve_hinf_riccati(A, B, Q, R, rho, method="schur")
         worst = max(worst, np.abs(P1 - P2).max() / np.abs(P1).max())
     assert worst < 1e-7  # measured ~2e-9
+
+
+def test_the_sign_function_solver_is_scipys_solution():
+    """The default cold solver ("auto": the matrix sign function, numpy only) against scipy's
+    on SCARA linearizations: measured 5e-14 relative (largest entry), bound 1e-12; and the
+    smallest feasible rho, where the sign iteration meets eigenvalues near the imaginary
+    axis, agrees to the bisection's 1e-6 (measured: the same rho at all five points)."""
+    model = ScaraModel()
+    Q, R, rho = default_hinf_weights(model)
+    xs, us = random_states(model.params, 40, seed=3, speed_factor=0.5, effort_fraction=0.2)
+    worst = 0.0
+    for x, u in zip(xs, us):
+        A, B = model.jacobians(x, u)
+        P1 = solve_hinf_riccati(A, B, Q, R, rho, method="scipy")
+        P2 = solve_hinf_riccati(A, B, Q, R, rho, method="sign")
+        worst = max(worst, np.abs(P1 - P2).max() / np.abs(P1).max())
+    assert worst < 1e-12
+    for x, u in zip(xs[:5], us[:5]):
+        A, B = model.jacobians(x, u)
+        rhos = [min_feasible_rho(A, B, Q, R, method=m, rtol=1e-6) for m in ("scipy", "sign")]
+        assert rhos[1] == pytest.approx(rhos[0], rel=2e-6)
+
+
+def test_auto_asks_scipy_when_the_sign_iteration_fails(monkeypatch):
+    from scara_drake.control import riccati
+
+    model = ScaraModel()
+    Q, R, rho = default_hinf_weights(model)
+    A, B = model.jacobians(np.array([0.3, 0.0, 0.5, 0.0, 0.1, 0.0, 0.2, 0.0]), np.array([0, 0, 24.5, 0]))
+
+    def fails(*args):
+        raise RiccatiError("the sign iteration did not converge")
+
+    monkeypatch.setattr(riccati, "_solve_sign", fails)
+    monkeypatch.setitem(riccati._SOLVERS, "sign", fails)
+    expected = solve_hinf_riccati(A, B, Q, R, rho, method="scipy")
+    np.testing.assert_array_equal(solve_hinf_riccati(A, B, Q, R, rho), expected)
+    with pytest.raises(RiccatiError, match="did not converge"):
+        solve_hinf_riccati(A, B, Q, R, rho, method="sign")
 
 
 def test_too_small_rho_raises_naming_r_and_rho():

@@ -135,3 +135,18 @@ def test_start_shaping_refuses_bad_input():
         StartShaping(np.zeros(4), np.zeros(4), 0.0)
     with pytest.raises(Exception, match="finite"):
         StartShaping(np.array([np.nan, 0, 0, 0]), np.zeros(4), 8.0)
+
+
+@pytest.mark.parametrize("w,Ts", [(8.0, 1e-3), (40.0, 1e-3), (3.0, 2e-2), (200.0, 5e-3)])
+def test_the_shaping_transition_is_the_pairs_matrix_exponential(w, Ts):
+    """The closed form of expm(A Ts) StartShaping uses (no scipy in a run) against scipy's
+    expm: measured at most 3.9e-16 here (w 200 rad/s, Ts 5 ms; relative to the largest
+    entry); bound 2e-15."""
+    import scipy.linalg
+
+    shaping = StartShaping(np.zeros(4), np.zeros(4), w, Ts)
+    Ad = shaping.GetSubsystemByName("shaped_reference").A()
+    eye, zero = np.eye(4), np.zeros((4, 4))
+    A = np.block([[zero, eye], [-w * w * eye, -2.0 * w * eye]])
+    expected = scipy.linalg.expm(A * Ts)
+    assert np.abs(Ad - expected).max() <= 2e-15 * np.abs(expected).max()

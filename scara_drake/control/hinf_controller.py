@@ -55,7 +55,8 @@ class NonlinearHinfController(HeldTorqueController):
 
     At every period Ts the model is linearized at an operating point (x_hat(t), u_op) with
     ``ScaraModel.jacobians`` (eq. 16-17), the Riccati equation is solved for
-    P (warm-started Newton-Kleinman from the last period's P, certified, else scipy's solver),
+    P (warm-started Newton-Kleinman from the last period's P, certified, else the cold solver:
+    the sign function, scipy where that fails),
     and the torque is held until the next update (zero-order hold,
     :class:`~scara_drake.control.held_torque.HeldTorqueController`). With an estimator that
     estimates the robot's parameters (``theta_hat``) or disturbance forces (``d_hat``), the
@@ -114,7 +115,8 @@ class NonlinearHinfController(HeldTorqueController):
     Every update is one call of :func:`scara_drake.kernels.laws.hinf_step` (linearization, warm
     Newton-Kleinman, certificate, law, guard); in the rare periods where the warm start does
     not certify a solution, Python decides (:meth:`_decide`: the eigenvalue validation, the
-    scipy solver, the rho back-offs) and :func:`scara_drake.kernels.laws.hinf_output` finishes the update.
+    cold solver (riccati_method), the rho back-offs) and :func:`scara_drake.kernels.laws.hinf_output`
+    finishes the update.
     """
 
     COUNTERS = HeldTorqueController.COUNTERS + ("riccati_failures", "rho_backoffs")
@@ -122,7 +124,7 @@ class NonlinearHinfController(HeldTorqueController):
     TEXT_OPTIONS = ("operating_point", "urdf")
 
     def __init__(self, model, *, design: str = "consistent", Q=None, R=None, rho=None, L=None, Ts: float = 1e-3,
-                 law: str = "feedforward", rho_backoff=None, riccati_method: str = "scipy",
+                 law: str = "feedforward", rho_backoff=None, riccati_method: str = "auto",
                  warm_start: bool = True, u_limit=None, u0=None, actuated=(True, True, True, True),
                  tracked=(True,) * 8, feedforward_midpoint: bool = True, feedforward: bool | None = None,
                  operating_point: str | None = None, urdf=None, bandwidth: float | None = None,
@@ -233,7 +235,7 @@ class NonlinearHinfController(HeldTorqueController):
 
     def _decide(self, status, mem) -> None:
         """The periods the warm start leaves: validate Newton's P by eigenvalues, else the
-        scipy solver at rho, else at each back-off rho (counted); if all fail the last gain is
+        cold solver (riccati_method) at rho, else at each back-off rho (counted); if all fail the last gain is
         kept (a Riccati failure). K, P go into the memory."""
         n, m, sc, s = self._n, self._m, self._scratch, self.solver
         A, B = sc[:n * n].reshape(n, n).copy(), sc[n * n:n * n + n * m].reshape(n, m).copy()

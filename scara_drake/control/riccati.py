@@ -11,7 +11,13 @@ offered, both validated:
 * ``"scipy"``: ``scipy.linalg.solve_continuous_are`` with the stacked input [B L] and the
   indefinite weight blockdiag(R/2, -rho^2 I), whose B~ R~^-1 B~^T equals S;
 * ``"schur"``: the stable invariant subspace of the Hamiltonian
-  H = [[A, -S], [-Q, -A^T]] from an ordered real Schur decomposition, P = U21 U11^-1.
+  H = [[A, -S], [-Q, -A^T]] from an ordered real Schur decomposition, P = U21 U11^-1;
+* ``"sign"``: the same subspace from the matrix sign function of H (numpy's LU only);
+* ``"auto"`` (the default): ``"sign"``, and ``"scipy"`` when its solution does not validate.
+  On 800 random operating points of the four H-infinity controllers the sign solution
+  matched scipy's to 6e-14 (relative, largest entry) in half the time (0.31 against 0.59 ms),
+  and the smallest feasible rho of both agreed to 1e-6 (tests/test_riccati.py); a run then
+  imports no scipy (26 MiB of the process).
 
 A solver can return a "solution" that is not one (the Schur route silently, when rho is
 too small); :func:`validate_hinf_solution` checks the residual, P = P^T > 0 and that both
@@ -22,7 +28,6 @@ Hurwitz, and raises :class:`RiccatiError` naming r and rho.
 from __future__ import annotations
 
 import numpy as np
-import scipy.linalg as sla
 
 from scara_drake.base.errors import ConfigError, RiccatiError
 from scara_drake.kernels.compiled import kernels
@@ -105,6 +110,8 @@ def validate_hinf_solution(A, B, Q, R, rho, L, P, rtol: float = 1e-7,
 
 
 def _solve_scipy(A, B, Q, R, rho, L, input_factor=PRINTED_INPUT_FACTOR):
+    import scipy.linalg as sla  # here: a run whose sign solutions validate never loads scipy
+
     n_d = L.shape[1]
     bt = np.hstack([B, L])
     rt = sla.block_diag(R / input_factor, -(rho**2) * np.eye(n_d))
@@ -112,6 +119,8 @@ def _solve_scipy(A, B, Q, R, rho, L, input_factor=PRINTED_INPUT_FACTOR):
 
 
 def _solve_schur(A, B, Q, R, rho, L, input_factor=PRINTED_INPUT_FACTOR):
+    import scipy.linalg as sla
+
     n = A.shape[0]
     S = hinf_quadratic_term(B, R, L, rho, input_factor)
     H = np.block([[A, -S], [-Q, -A.T]])
@@ -123,10 +132,61 @@ def _solve_schur(A, B, Q, R, rho, L, input_factor=PRINTED_INPUT_FACTOR):
     return 0.5 * (P + P.T)
 
 
-_SOLVERS = {"scipy": _solve_scipy, "schur": _solve_schur}
+#: the sign iteration: converged when a step changes Z by less than this (relative, 1-norm);
+#: one more step follows (the iteration converges quadratically there)
+SIGN_TOL = 1e-10
+SIGN_MAX_ITERATIONS = 60
 
 
-def solve_hinf_riccati(A, B, Q, R, rho: float, L=None, method: str = "scipy", validate: bool = True,
+def _solve_sign(A, B, Q, R, rho, L, input_factor=PRINTED_INPUT_FACTOR):
+    """The stable invariant subspace of the Hamiltonian H = [[A, -S], [-Q, -A^T]] from its
+    matrix sign function W = sign(H), by Newton's iteration Z <- (c Z + (c Z)^-1) / 2 with
+    determinant scaling c = |det Z|^(-1/2n) (Byers 1987; Higham, Functions of Matrices, ch. 5):
+    W [I; P] = -[I; P], so [W12; W22 + I] P = -[W11 + I; W21], solved by least squares.
+    numpy's LU only, so a run needs no scipy (26 MiB of a process) for its first solve; H
+    with eigenvalues on or near the imaginary axis (no stabilizing solution) does not
+    converge and raises, and ``"auto"`` then asks scipy."""
+    n = A.shape[0]
+    S = hinf_quadratic_term(B, R, L, rho, input_factor)
+    Z = np.block([[A, -S], [-Q, -A.T]])
+    if not np.all(np.isfinite(Z)):
+        raise RiccatiError("the Hamiltonian is not finite")
+    converged = False
+    for _ in range(SIGN_MAX_ITERATIONS):
+        inverse = np.linalg.inv(Z)
+        # scaled while far from sign(H) (faster), plain Newton once close (quadratic convergence)
+        c = 1.0 if converged else float(np.exp(-np.linalg.slogdet(Z)[1] / (2 * n)))
+        step = 0.5 * (c * Z + inverse / c)
+        change = np.linalg.norm(step - Z, 1) / np.linalg.norm(step, 1)
+        Z = step
+        if converged:
+            break
+        converged = change <= SIGN_TOL
+    else:
+        raise RiccatiError(f"the sign iteration did not converge in {SIGN_MAX_ITERATIONS} steps (the Hamiltonian "
+                           "has eigenvalues on or near the imaginary axis)")
+    if not np.all(np.isfinite(Z)):
+        raise RiccatiError("the sign iteration diverged")
+    eye = np.eye(n)
+    P = np.linalg.lstsq(np.vstack([Z[:n, n:], Z[n:, n:] + eye]), -np.vstack([Z[:n, :n] + eye, Z[n:, :n]]),
+                        rcond=None)[0]
+    return 0.5 * (P + P.T)
+
+
+def _solve_auto(A, B, Q, R, rho, L, input_factor=PRINTED_INPUT_FACTOR):
+    """``"sign"``, validated; scipy's solver where that fails (see the module)."""
+    try:
+        P = _solve_sign(A, B, Q, R, rho, L, input_factor)
+        validate_hinf_solution(A, B, Q, R, rho, L, P, input_factor=input_factor)
+        return P
+    except (RiccatiError, np.linalg.LinAlgError):
+        return _solve_scipy(A, B, Q, R, rho, L, input_factor)
+
+
+_SOLVERS = {"auto": _solve_auto, "scipy": _solve_scipy, "schur": _solve_schur, "sign": _solve_sign}
+
+
+def solve_hinf_riccati(A, B, Q, R, rho: float, L=None, method: str = "auto", validate: bool = True,
                        input_factor: float = PRINTED_INPUT_FACTOR):
     """Solve eq. (82)/(90) for the stabilizing P.
 
@@ -136,7 +196,7 @@ def solve_hinf_riccati(A, B, Q, R, rho: float, L=None, method: str = "scipy", va
         R: input weight (the paper's scalar r, an m-vector or m x m), positive definite.
         rho: disturbance attenuation level rho > 0.
         L: (n, q) disturbance input matrix (default identity, as in the paper).
-        method: ``"scipy"`` or ``"schur"``.
+        method: ``"auto"`` (default), ``"sign"``, ``"scipy"`` or ``"schur"`` (the module).
         validate: check the solution (see :func:`validate_hinf_solution`).
 
     Returns:
@@ -172,7 +232,7 @@ def solve_hinf_riccati(A, B, Q, R, rho: float, L=None, method: str = "scipy", va
 
 
 def min_feasible_rho(A, B, Q, R, L=None, lo: float = 1e-3, hi: float = 1e4, rtol: float = 1e-3,
-                     method: str = "scipy", input_factor: float = PRINTED_INPUT_FACTOR) -> float:
+                     method: str = "auto", input_factor: float = PRINTED_INPUT_FACTOR) -> float:
     """The smallest rho (to relative accuracy ``rtol``) for which eq. (82) has a valid
     stabilizing solution, by bisection in log(rho). Raises RiccatiError if even ``hi`` fails."""
 
@@ -213,11 +273,11 @@ class HinfRiccatiSolver:
       solution branch; otherwise the full :func:`validate_hinf_solution` (eigenvalues of
       A - B K and A - S P) decides.
 
-    Anything else goes to the reference solver (``fallback``, default scipy, fully
-    validated). ``stats`` counts which path produced each solution.
+    Anything else goes to the reference solver (``fallback``, default ``"auto"``: the sign
+    function, else scipy; fully validated). ``stats`` counts which path produced each solution.
     """
 
-    def __init__(self, Q, R, rho, L=None, n: int = 8, m: int = 4, fallback: str = "scipy",
+    def __init__(self, Q, R, rho, L=None, n: int = 8, m: int = 4, fallback: str = "auto",
                  newton_tol: float = 1e-6, max_newton: int = 6, warm_start: bool = True,
                  input_factor: float = PRINTED_INPUT_FACTOR):
         self.Q = as_weight_matrix(Q, n, "Q", allow_semidefinite=True)

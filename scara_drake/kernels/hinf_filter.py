@@ -421,7 +421,9 @@ def step(cfg, mem, y, u, out):
         else:  # a singular S: restart below
             reset = True
             Sinv_nu, K0 = nu_u, np.zeros((n, m))
-        nis = nu_u @ Sinv_nu
+        nis = 0.0  # by element: numba's @ is a BLAS call, and BLAS is scipy's (26 MiB of a process)
+        for a in range(m):
+            nis += nu_u[a] * Sinv_nu[a]
         rest = False
         if npar:
             held = nis > hold_nis
@@ -459,7 +461,10 @@ def step(cfg, mem, y, u, out):
                 for k in range(N_THETA):
                     if k != P4:
                         K[t0 + k] = 0.0
-        z = zp + K @ nu_u
+        z = zp.copy()
+        for i in range(n):
+            for a in range(m):
+                z[i] += K[i, a] * nu_u[a]
         symmetrize_into(P, P)  # in place: P is this step's
         if npar and not reset:  # bounds and plausibility, else the prior's theta
             tc = np.minimum(np.maximum(z[t0:t0 + 9], lo), hi)

@@ -16,7 +16,6 @@ The loggers keep the true reference: the shaped start is part of the error the m
 from __future__ import annotations
 
 import numpy as np
-import scipy.linalg
 from pydrake.systems.framework import Diagram, DiagramBuilder
 from pydrake.systems.primitives import Demultiplexer, LinearSystem
 
@@ -44,7 +43,11 @@ class StartShaping(Diagram):
         self.start_wn, self.e0, self.de0 = float(start_wn), e0, de0
         w, eye, zero = self.start_wn, np.eye(4), np.zeros((4, 4))
         A = np.block([[zero, eye], [-w * w * eye, -2.0 * w * eye]])  # E'' + 2 w E' + w^2 E = 0
-        Ad, x0 = scipy.linalg.expm(A * Ts), np.concatenate([e0, de0])
+        # expm(A Ts) of the critically damped pair in closed form (exp(-w Ts) [[1 + w Ts, Ts],
+        # [-w^2 Ts, 1 - w Ts]] per joint; scipy's expm agrees to 4e-16, tests/test_robust_estimator.py)
+        decay, wt = np.exp(-w * Ts), w * Ts
+        Ad = decay * np.block([[(1.0 + wt) * eye, Ts * eye], [-w * wt * eye, (1.0 - wt) * eye]])
+        x0 = np.concatenate([e0, de0])
         C = np.vstack([np.eye(8), A[4:]])  # [E; E'; E'']
         builder = DiagramBuilder()
         pair = builder.AddNamedSystem("shaped_reference", LinearSystem(Ad, np.zeros((8, 12)), C, np.eye(12), Ts))
