@@ -129,6 +129,26 @@ def test_a_simulation_without_figures_imports_no_optimizer_and_no_matplotlib(tmp
     assert list(tmp_path.glob("*.png"))
 
 
+def test_a_run_on_the_compiled_kernels_imports_no_scipy(tmp_path):
+    """Memory: a default run (the H-inf controller's cold Riccati solve by the sign function,
+    the filter's kernel without BLAS calls, the shaped start in closed form) loads no
+    scipy.linalg (26 MiB: the 120 s simulate with figures 245 -> 232 MiB). On the JIT kernels
+    numba itself imports it (its BLAS), so the check is for the compiled ones."""
+    from scara_drake.kernels import compiled
+
+    if compiled.load(quiet=True) is None:
+        pytest.skip("no compiled kernels here (no C compiler): numba loads scipy itself")
+    code = (
+        "import sys\n"
+        "from scara_drake.sim.simulate import simulate\n"
+        "simulate('setpoint3', duration_s=0.05, figures=False)\n"
+        "print('scipy.linalg' in sys.modules)\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "False"
+
+
 def test_blas_is_pinned_to_one_thread_unless_the_user_chose(monkeypatch):
     from scara_drake.base import threads
 
