@@ -59,7 +59,11 @@ def test_solution_satisfies_eq_82_on_random_problems(method):
     assert solved >= 25  # measured: all 30 are feasible at rho = 3 sqrt(max Q)
 
 
-def test_scipy_and_schur_agree_on_scara_linearizations():
+@pytest.mark.parametrize("method,bound", [("schur", 1e-11), ("sign", 3e-12)])
+def test_the_solvers_agree_with_scipy_on_scara_linearizations(method, bound):
+    """Relative to the largest entry, over 40 random states: schur measured 8.8e-13 (the
+    bound was 1e-7, from a ~2e-9 measured with the weights of then), the sign function (the
+    default cold solver, numpy only) 2.7e-13; bounds ~11x the measured."""
     model = ScaraModel()
     Q, R, rho = default_hinf_weights(model)
     xs, us = random_states(model.params, 40, seed=2, speed_factor=0.5, effort_fraction=0.2)
@@ -67,27 +71,19 @@ def test_scipy_and_schur_agree_on_scara_linearizations():
     for x, u in zip(xs, us):
         A, B = model.jacobians(x, u)
         P1 = solve_hinf_riccati(A, B, Q, R, rho, method="scipy")
-        P2 = solve_hinf_riccati(A, B, Q, R, rho, method="schur")
+        P2 = solve_hinf_riccati(A, B, Q, R, rho, method=method)
         worst = max(worst, np.abs(P1 - P2).max() / np.abs(P1).max())
-    assert worst < 1e-7  # measured ~2e-9
+    assert worst < bound
 
 
-def test_the_sign_function_solver_is_scipys_solution():
-    """The default cold solver ("auto": the matrix sign function, numpy only) against scipy's
-    on SCARA linearizations: measured 5e-14 relative (largest entry), bound 1e-12; and the
-    smallest feasible rho, where the sign iteration meets eigenvalues near the imaginary
-    axis, agrees to the bisection's 1e-6 (measured: the same rho at all five points)."""
+def test_the_sign_function_finds_scipys_smallest_feasible_rho():
+    """Where the sign iteration meets eigenvalues near the imaginary axis (the feasibility
+    edge), its smallest feasible rho agrees with scipy's to the bisection's 1e-6 (measured:
+    the same rho at all five points)."""
     model = ScaraModel()
-    Q, R, rho = default_hinf_weights(model)
-    xs, us = random_states(model.params, 40, seed=3, speed_factor=0.5, effort_fraction=0.2)
-    worst = 0.0
+    Q, R, _ = default_hinf_weights(model)
+    xs, us = random_states(model.params, 5, seed=3, speed_factor=0.5, effort_fraction=0.2)
     for x, u in zip(xs, us):
-        A, B = model.jacobians(x, u)
-        P1 = solve_hinf_riccati(A, B, Q, R, rho, method="scipy")
-        P2 = solve_hinf_riccati(A, B, Q, R, rho, method="sign")
-        worst = max(worst, np.abs(P1 - P2).max() / np.abs(P1).max())
-    assert worst < 1e-12
-    for x, u in zip(xs[:5], us[:5]):
         A, B = model.jacobians(x, u)
         rhos = [min_feasible_rho(A, B, Q, R, method=m, rtol=1e-6) for m in ("scipy", "sign")]
         assert rhos[1] == pytest.approx(rhos[0], rel=2e-6)
