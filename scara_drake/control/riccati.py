@@ -14,10 +14,11 @@ offered, both validated:
   H = [[A, -S], [-Q, -A^T]] from an ordered real Schur decomposition, P = U21 U11^-1;
 * ``"sign"``: the same subspace from the matrix sign function of H (numpy's LU only);
 * ``"auto"`` (the default): ``"sign"``, and ``"scipy"`` when its solution does not validate.
-  On 800 random operating points of the four H-infinity controllers the sign solution
-  matched scipy's to 6e-14 (relative, largest entry) in half the time (0.31 against 0.59 ms),
-  and the smallest feasible rho of both agreed to 1e-6 (tests/test_riccati.py); a run then
-  imports no scipy (26 MiB of the process).
+  Measured: on 800 random operating points of the four H-infinity controllers the sign
+  solution matched scipy's to 6.2e-14 (relative, largest entry), on the 40 states of
+  tests/test_riccati.py to 2.7e-13, in half the time (0.31 against 0.59 ms), and the smallest
+  feasible rho of both agreed to the bisection's 1e-6; a run then imports no scipy (26 MiB
+  of the process).
 
 A solver can return a "solution" that is not one (the Schur route silently, when rho is
 too small); :func:`validate_hinf_solution` checks the residual, P = P^T > 0 and that both
