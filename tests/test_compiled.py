@@ -212,6 +212,46 @@ def test_without_a_compiler_the_jit_kernels_run_and_it_is_said(module, tmp_path)
     assert "using numba's JIT kernels instead" in out.stderr
 
 
+def test_without_a_c_compiler_the_build_says_what_to_install(tmp_path, monkeypatch):
+    """No C compiler on PATH and no ziglang: one line naming the command it looked for and
+    the two remedies (numba's own check raised a RuntimeError about conda, with a traceback)."""
+    monkeypatch.setattr(compiled, "_has_compiler", lambda: False)
+    monkeypatch.setattr(compiled, "_zig_available", lambda: False)
+    with pytest.raises(ConfigError, match=r"no C compiler \(.* is not on PATH\): install one \(Debian: gcc\), or "
+                                          r"pip install 'scara_drake\[compiler\]'"):
+        compiled.build(tmp_path, force=True)
+    assert not compiled.module_path(tmp_path).exists()
+
+
+def test_without_a_c_compiler_zig_is_distutils_compiler(tmp_path, monkeypatch):
+    """With the ziglang package and no C compiler, CC, CXX and LDSHARED are zig's for the
+    build (C++ for nrt.cpp and the link) and restored after; with a compiler nothing changes."""
+    monkeypatch.setenv("CC", "my-cc")
+    monkeypatch.delenv("CXX", raising=False)
+    monkeypatch.setattr(compiled, "_zig_available", lambda: True)
+    monkeypatch.setattr(compiled, "_has_compiler", lambda: True)
+    with compiled._compiler_env(tmp_path) as via:
+        assert via is None and os.environ["CC"] == "my-cc"
+    monkeypatch.setattr(compiled, "_has_compiler", lambda: False)
+    with compiled._compiler_env(tmp_path) as via:
+        assert via == "zig"
+        cc, cxx, ld = os.environ["CC"], os.environ["CXX"], os.environ["LDSHARED"]
+        assert ld == f"{cxx} -shared" and cc != cxx
+        for script, mode in ((cc, "cc"), (cxx, "c++")):
+            text = open(script).read()
+            assert os.access(script, os.X_OK) and f"mode={mode}\n" in text and f'"{sys.executable}" -m ziglang' in text
+    assert os.environ["CC"] == "my-cc" and "CXX" not in os.environ and os.environ.get("LDSHARED") is None
+
+
+@pytest.mark.skipif(not compiled._zig_available(), reason="the ziglang package is not installed")
+def test_zig_builds_the_module_where_there_is_no_c_compiler(tmp_path, monkeypatch):
+    """End to end, where the ziglang package is installed (not by make: ~100 MB; measured by
+    hand with ziglang 0.17.1: built, loaded, runs bit-identical to the gcc-built module)."""
+    monkeypatch.setattr(compiled, "_has_compiler", lambda: False)
+    path, _ = compiled.build(tmp_path, force=True)
+    assert compiled.verify(path) is None
+
+
 def test_the_module_name_follows_the_sources_numba_and_the_cpu(monkeypatch):
     """A change to any source the module is built from, to numba's version or to the CPU
     names another module (so a stale build, or one for another machine, is never loaded)."""

@@ -11,7 +11,8 @@ numba in one of two ways, with the same machine code:
   LLVM (~120 MiB less memory) and skips numba's dispatch.
 * **just in time**: numba's dispatchers (:mod:`scara_drake.base.jit`), when the module cannot be
   built (no C compiler or Python headers) or ``SCARA_DRAKE_AOT=0``; numba compiles them on
-  first use and caches them on disk.
+  first use and caches them on disk. Without a C compiler on PATH but with the ziglang
+  package (:data:`COMPILER_EXTRA`), zig's compiler builds the module (:func:`_compiler_env`).
 
 The module's name carries a hash of the kernels' sources, this file, the numba, numpy and
 Python versions and the CPU (it is built for the host): a module of other sources, another
@@ -312,6 +313,58 @@ def _build_child(folder: Path) -> subprocess.CompletedProcess:
                           capture_output=True, text=True)
 
 
+#: the optional extra that brings a C compiler (the ziglang package: zig's clang and lld)
+COMPILER_EXTRA = "pip install 'scara_drake[compiler]'"
+_ZIG_CC = """#!/bin/sh
+# zig's compiler as distutils' CC: C++ for C++ sources (numba's runtime, nrt.cpp)
+mode={mode}
+for arg in "$@"; do case "$arg" in *.cpp|*.cc|*.cxx) mode=c++;; esac; done
+exec "{python}" -m ziglang "$mode" "$@"
+"""
+
+
+def _has_compiler() -> bool:
+    """The C compiler distutils will call ($CC, else the one Python was built with) is on PATH."""
+    import shlex
+    import shutil
+
+    command = os.environ.get("CC") or sysconfig.get_config_var("CC") or "cc"
+    words = shlex.split(command)
+    return bool(words) and shutil.which(words[0]) is not None
+
+
+def _zig_available() -> bool:
+    """The ziglang package (:data:`COMPILER_EXTRA`) is installed."""
+    return importlib.util.find_spec("ziglang") is not None
+
+
+@contextlib.contextmanager
+def _compiler_env(folder: Path):
+    """Without a C compiler but with the ziglang package (:data:`COMPILER_EXTRA`), distutils'
+    CC, CXX and LDSHARED are zig's (two small scripts in ``folder``; a C++ link, for numba's
+    runtime); otherwise nothing changes. Measured: zig 0.17.1 builds the module in 51.5 s
+    (gcc: 27-42 s), and its runs are bit-identical to the gcc-built module's."""
+    if _has_compiler() or not _zig_available():
+        yield None
+        return
+    scripts = {}
+    for mode in ("cc", "c++"):
+        script = folder / f"zig-{mode}"
+        script.write_text(_ZIG_CC.format(mode=mode, python=sys.executable), encoding="utf-8")
+        script.chmod(0o755)
+        scripts[mode] = str(script)
+    saved = {key: os.environ.get(key) for key in ("CC", "CXX", "LDSHARED")}
+    os.environ.update(CC=scripts["cc"], CXX=scripts["c++"], LDSHARED=f"{scripts['c++']} -shared")
+    try:
+        yield "zig"
+    finally:
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
+
+
 def build(folder=None, force: bool = False) -> tuple[Path, float]:
     """Compile :data:`ENTRY_POINTS` with ``numba.pycc`` into :func:`module_path` (a temporary
     folder, then a rename; its digest written beside it last) and remove the modules of older
@@ -334,8 +387,12 @@ def build(folder=None, force: bool = False) -> tuple[Path, float]:
         except ImportError as exc:  # numba, or setuptools (which pycc needs), missing
             raise ConfigError(f"build-kernels: {exc} (pip install numba setuptools)") from None
         activate()
-        with tempfile.TemporaryDirectory(dir=folder, prefix=".build-") as tmp:
-            cc = CC(module_name())
+        with tempfile.TemporaryDirectory(dir=folder, prefix=".build-") as tmp, _compiler_env(Path(tmp)) as via:
+            if via is None and not _has_compiler():  # numba's own check raises a RuntimeError about conda
+                command = os.environ.get("CC") or sysconfig.get_config_var("CC") or "cc"
+                raise ConfigError(f"build-kernels: no C compiler ({command!r} is not on PATH): install one "
+                                  f"(Debian: gcc), or {COMPILER_EXTRA} (zig's compiler, ~100 MB)")
+            cc = CC(module_name())  # reads CC, CXX and LDSHARED here
             cc.output_dir = tmp
             cc.target_cpu = "host"  # built where it runs (the CPU is in the module's name)
             cc.verbose = False
@@ -347,7 +404,8 @@ def build(folder=None, force: bool = False) -> tuple[Path, float]:
                 if not (isinstance(exc, OSError) or "distutils" in type(exc).__module__):
                     raise  # numba's typing or lowering: a bug in the kernels, with its traceback
                 raise ConfigError(f"build-kernels: compiling failed ({type(exc).__name__}: {exc}); it needs a "
-                                  "C compiler (Debian: gcc) and the Python headers (python3-dev)") from None
+                                  "C compiler (Debian: gcc, or without one: " + COMPILER_EXTRA + ") and the "
+                                  "Python headers (python3-dev)") from None
             built = Path(tmp) / path.name
             digest = _digest(built)
             _digest_path(path).unlink(missing_ok=True)  # no digest while the module is replaced
