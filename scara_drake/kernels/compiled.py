@@ -39,6 +39,8 @@ import importlib.metadata
 import importlib.util
 import os
 import platform
+import shlex
+import shutil
 import subprocess
 import sys
 import sysconfig
@@ -323,13 +325,14 @@ exec "{python}" -m ziglang "$mode" "$@"
 """
 
 
-def _has_compiler() -> bool:
-    """The C compiler distutils will call ($CC, else the one Python was built with) is on PATH."""
-    import shlex
-    import shutil
+def _cc_command() -> str:
+    """The C compiler distutils will call: $CC, else the one Python was built with."""
+    return os.environ.get("CC") or sysconfig.get_config_var("CC") or "cc"
 
-    command = os.environ.get("CC") or sysconfig.get_config_var("CC") or "cc"
-    words = shlex.split(command)
+
+def _has_compiler() -> bool:
+    """:func:`_cc_command` is on PATH."""
+    words = shlex.split(_cc_command())
     return bool(words) and shutil.which(words[0]) is not None
 
 
@@ -389,8 +392,7 @@ def build(folder=None, force: bool = False) -> tuple[Path, float]:
         activate()
         with tempfile.TemporaryDirectory(dir=folder, prefix=".build-") as tmp, _compiler_env(Path(tmp)) as via:
             if via is None and not _has_compiler():  # numba's own check raises a RuntimeError about conda
-                command = os.environ.get("CC") or sysconfig.get_config_var("CC") or "cc"
-                raise ConfigError(f"build-kernels: no C compiler ({command!r} is not on PATH): install one "
+                raise ConfigError(f"build-kernels: no C compiler ({_cc_command()!r} is not on PATH): install one "
                                   f"(Debian: gcc), or {COMPILER_EXTRA} (zig's compiler, ~100 MB)")
             cc = CC(module_name())  # reads CC, CXX and LDSHARED here
             cc.output_dir = tmp
