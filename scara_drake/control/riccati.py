@@ -5,8 +5,8 @@
 The paper writes a scalar input weight r (R = r I, K = (1/r) B^T P, eq. 81/91); a
 diagonal or full R is the same equation with per-input weights. The quadratic term
 S = 2 B R^-1 B^T - L L^T / rho^2 is indefinite in general, so Drake's
-``ContinuousAlgebraicRiccatiEquation`` (which needs R > 0) does not apply. Two solvers are
-offered, both validated:
+``ContinuousAlgebraicRiccatiEquation`` (which needs R > 0) does not apply. Three solvers are
+offered, and a default that picks between two, all validated:
 
 * ``"scipy"``: ``scipy.linalg.solve_continuous_are`` with the stacked input [B L] and the
   indefinite weight blockdiag(R/2, -rho^2 I), whose B~ R~^-1 B~^T equals S;
@@ -119,13 +119,17 @@ def _solve_scipy(A, B, Q, R, rho, L, input_factor=PRINTED_INPUT_FACTOR):
     return sla.solve_continuous_are(A, bt, Q, rt)
 
 
+def _hamiltonian(A, B, Q, R, rho, L, input_factor):
+    """H = [[A, -S], [-Q, -A^T]], whose stable invariant subspace is span [I; P]."""
+    S = hinf_quadratic_term(B, R, L, rho, input_factor)
+    return np.block([[A, -S], [-Q, -A.T]])
+
+
 def _solve_schur(A, B, Q, R, rho, L, input_factor=PRINTED_INPUT_FACTOR):
     import scipy.linalg as sla
 
     n = A.shape[0]
-    S = hinf_quadratic_term(B, R, L, rho, input_factor)
-    H = np.block([[A, -S], [-Q, -A.T]])
-    _, Z, sdim = sla.schur(H, output="real", sort="lhp")
+    _, Z, sdim = sla.schur(_hamiltonian(A, B, Q, R, rho, L, input_factor), output="real", sort="lhp")
     if sdim != n:
         raise RiccatiError(f"the Hamiltonian has {sdim} stable eigenvalues, {n} needed")
     U11, U21 = Z[:n, :n], Z[n:, :n]
@@ -148,8 +152,7 @@ def _solve_sign(A, B, Q, R, rho, L, input_factor=PRINTED_INPUT_FACTOR):
     with eigenvalues on or near the imaginary axis (no stabilizing solution) does not
     converge and raises, and ``"auto"`` then asks scipy."""
     n = A.shape[0]
-    S = hinf_quadratic_term(B, R, L, rho, input_factor)
-    Z = np.block([[A, -S], [-Q, -A.T]])
+    Z = _hamiltonian(A, B, Q, R, rho, L, input_factor)
     if not np.all(np.isfinite(Z)):
         raise RiccatiError("the Hamiltonian is not finite")
     converged = False
@@ -174,17 +177,9 @@ def _solve_sign(A, B, Q, R, rho, L, input_factor=PRINTED_INPUT_FACTOR):
     return 0.5 * (P + P.T)
 
 
-def _solve_auto(A, B, Q, R, rho, L, input_factor=PRINTED_INPUT_FACTOR):
-    """``"sign"``, validated; scipy's solver where that fails (see the module)."""
-    try:
-        P = _solve_sign(A, B, Q, R, rho, L, input_factor)
-        validate_hinf_solution(A, B, Q, R, rho, L, P, input_factor=input_factor)
-        return P
-    except (RiccatiError, np.linalg.LinAlgError):
-        return _solve_scipy(A, B, Q, R, rho, L, input_factor)
-
-
-_SOLVERS = {"auto": _solve_auto, "scipy": _solve_scipy, "schur": _solve_schur, "sign": _solve_sign}
+_SOLVERS = {"scipy": _solve_scipy, "schur": _solve_schur, "sign": _solve_sign}
+#: the methods: a solver's name, or "auto" (the sign function, validated; scipy where it fails)
+METHODS = ("auto", *_SOLVERS)
 
 
 def solve_hinf_riccati(A, B, Q, R, rho: float, L=None, method: str = "auto", validate: bool = True,
@@ -219,8 +214,15 @@ def solve_hinf_riccati(A, B, Q, R, rho: float, L=None, method: str = "auto", val
         raise ConfigError(f"L must have {n} rows, got shape {L.shape}")
     if not (np.isfinite(rho) and rho > 0):
         raise ConfigError(f"rho = {rho!r}: the attenuation level must be finite and > 0")
-    if method not in _SOLVERS:
-        raise ConfigError(f"method = {method!r}: must be one of {sorted(_SOLVERS)}")
+    if method not in METHODS:
+        raise ConfigError(f"method = {method!r}: must be one of {sorted(METHODS)}")
+    if method == "auto":  # the sign solution where it validates (validated once), else scipy's
+        try:
+            P = _SOLVERS["sign"](A, B, Q, R, rho, L, input_factor)
+            validate_hinf_solution(A, B, Q, R, rho, L, P, input_factor=input_factor)
+            return P
+        except (RiccatiError, np.linalg.LinAlgError):
+            method = "scipy"
     try:
         P = _SOLVERS[method](A, B, Q, R, rho, L, input_factor)
     except (np.linalg.LinAlgError, ValueError) as err:
@@ -289,8 +291,8 @@ class HinfRiccatiSolver:
         self.L = np.eye(n) if L is None else np.asarray(L, float)
         if self.L.ndim != 2 or self.L.shape[0] != n:
             raise ConfigError(f"L must have {n} rows, got shape {self.L.shape}")
-        if fallback not in _SOLVERS:
-            raise ConfigError(f"fallback = {fallback!r}: must be one of {sorted(_SOLVERS)}")
+        if fallback not in METHODS:
+            raise ConfigError(f"fallback = {fallback!r}: must be one of {sorted(METHODS)}")
         self.fallback = fallback
         self.input_factor = float(input_factor)
         self.Rinv = np.linalg.inv(self.R)
